@@ -1,0 +1,1 @@
+"""The control_msgs gripper interfaces (definitions, cmake package, build into the venv)."""
