@@ -1,0 +1,595 @@
+"""``MyoDriver``: modes, subscriptions, arrival stamps, loss detection and reconnect.
+
+The driver talks to one armband through a :class:`drivers.myo.transport.Transport` (bleak for
+a real armband, bumble for the simulator) and writes what arrives into
+:class:`edge.ringbuffer.SampleRing` s:
+
+- EMG (raw/filtered): int16 x 8 at 200 Hz, two samples per notification on EMG0..3 in turn;
+  smoothed: uint16 x 8 at 50 Hz from the FV characteristic;
+- IMU: float32 x 10 (quaternion w, x, y, z; acceleration x, y, z in g; gyro x, y, z in deg/s).
+
+Every sample is stamped with ``time.monotonic_ns()`` first thing in the notification callback:
+the newer sample of a pair gets the arrival time and the older one 5 ms less (clamped so times
+never run backwards when a burst of late notifications catches up), so no sample carries a
+time later than its arrival. The armband numbers nothing, so lost notifications are
+inferred (:class:`ArrivalTracker`) from the characteristic order EMG0->1->2->3 and from arrival
+spacing, counted, and recorded in the ring with ``mark_gap`` where they are noticed: at once for
+losses the order shows, up to 0.5 s later for those only the timing shows (a whole round of
+EMG0..3, or any IMU/FV loss), since a loss must first be told apart from a late burst.
+
+The asyncio core is :meth:`MyoDriver.run`; :meth:`MyoDriver.start`/:meth:`MyoDriver.stop`
+run it in a thread for the synchronous runtime.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any, Literal
+
+import numpy as np
+
+from drivers.myo import protocol as p
+from drivers.myo.transport import Transport
+from edge.errors import ConfigError, DeviceError, DeviceTimeoutError, ProtocolError
+from edge.ringbuffer import SampleRing
+
+logger = logging.getLogger(__name__)
+
+State = Literal["connecting", "streaming", "stalled", "disconnected"]
+StateListener = Callable[[str, str], None]
+
+_MS = 1_000_000
+EMG_PERIOD_NS = 10 * _MS  # one EMG notification every 10 ms (all four characteristics)
+FV_PERIOD_NS = 20 * _MS
+IMU_PERIOD_NS = 20 * _MS
+SAMPLE_NS = 5 * _MS  # 200 Hz
+
+
+class ArrivalTracker:
+    """Infers how many notifications of one stream were lost before each arrival.
+
+    The stream sends notification ``i`` at ``t0 + i * period`` on ``n_chars`` characteristics
+    in turn. Order alone gives the losses modulo ``n_chars`` at once; whole rounds of
+    ``n_chars`` lost notifications (every loss, for a one-characteristic stream such as the
+    IMU) show only in the timing. Timing alone cannot tell "a round lost" from "a round late":
+    a late notification is followed by a burst that catches up, a lost round never is. So the
+    tracker counts k rounds lost only once the stream has stayed at least k rounds behind its
+    slots (to the nearest round) without a break for ``confirm_ns`` (0.5 s); a stream that
+    catches up before that was late, not lossy. A loss only the timing shows is therefore
+    reported ``confirm_ns`` after it happened, and a host that falls behind by half a round or
+    more for longer than that is indistinguishable from loss. Slots are
+    measured against the earliest recent arrival offset (a sliding minimum over ``window_ns``),
+    which follows a slow drift of the armband's clock.
+
+    Not thread-safe: called from the notification callback (and the watchdog) only.
+    """
+
+    def __init__(self, period_ns: int, n_chars: int, window_ns: int = 10_000_000_000,
+                 confirm_ns: int = 500_000_000) -> None:
+        if period_ns <= 0 or n_chars < 1:
+            raise ConfigError(f"tracker needs period > 0 and n_chars >= 1, got {period_ns}, "
+                              f"{n_chars}")
+        self.period = period_ns
+        self.n = n_chars
+        # Long enough that a run of open suspicions (at a few % loss they overlap) never
+        # outlasts it, short enough that a 200 ppm clock drift moves the slots by only 2 ms.
+        self.window = max(1, window_ns // period_ns)
+        self.confirm_ns = confirm_ns
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream (a new link starts a new stream)."""
+        self._last_char: int | None = None
+        self._index = 0
+        self._last_t = 0
+        self._offsets: deque[tuple[int, int]] = deque()  # (index, t - index*period), min first
+        # one entry per round the stream is behind: [since when, arrivals at normal spacing]
+        self._behind: list[list[int]] = []
+
+    def _push(self, index: int, t: int) -> None:
+        off = t - index * self.period
+        while self._offsets and self._offsets[-1][1] >= off:
+            self._offsets.pop()
+        self._offsets.append((index, off))
+        while self._offsets[0][0] <= index - self.window:
+            self._offsets.popleft()
+
+    def _rounds_behind(self, t_ns: int) -> int:
+        round_ns = self.n * self.period
+        lateness = t_ns - (self._offsets[0][1] + self._index * self.period)
+        return max(0, (lateness + round_ns // 2) // round_ns)
+
+    def _take(self, rounds: int) -> int:
+        del self._behind[:rounds]
+        self._index += rounds * self.n
+        return rounds * self.n
+
+    def flush(self) -> int:
+        """The stream went silent: settle what is still open. Returns the notifications lost.
+
+        A round still behind counts as lost only if a normally spaced arrival followed it; a
+        stream that ends inside a late burst was late, not lossy (so a loss right before the
+        very last arrival of a one-characteristic stream cannot be told from a delay).
+        """
+        settled = 0
+        while settled < len(self._behind) and self._behind[settled][1] >= 1:
+            settled += 1
+        lost = self._take(settled) if settled else 0
+        self._behind.clear()
+        return lost
+
+    MIN_NORMAL = 3  # normally spaced arrivals a round must stay behind through to be lost
+
+    def arrive(self, char: int, t_ns: int) -> int:
+        """Account for a notification on characteristic ``char`` (0..n-1) at ``t_ns``.
+
+        Returns the number of notifications newly known lost (usually 0).
+        """
+        if self._last_char is None:
+            self._last_char, self._index, self._last_t = char, 0, t_ns
+            self._push(0, t_ns)
+            return 0
+        lost = (char - self._last_char - 1) % self.n
+        self._index += 1 + lost
+        behind = self._rounds_behind(t_ns)
+        del self._behind[behind:]  # caught up from the levels above: those were delays
+        if t_ns - self._last_t >= self.period // 2:  # not part of a catch-up burst
+            for level in self._behind:
+                level[1] += 1
+        while len(self._behind) < behind:
+            self._behind.append([t_ns, 0])
+        confirmed = 0
+        while (confirmed < len(self._behind)
+               and t_ns - self._behind[confirmed][0] >= self.confirm_ns
+               and self._behind[confirmed][1] >= self.MIN_NORMAL):
+            confirmed += 1
+        if confirmed:
+            lost += self._take(confirmed)
+        self._last_char, self._last_t = char, t_ns
+        self._push(self._index, t_ns)
+        return lost
+
+
+class MyoDriver:
+    """One armband, streaming into rings, reconnecting by itself.
+
+    ``emg_mode`` is ``"raw"``, ``"filtered"``, ``"smoothed"`` or ``"none"``. Rings are created
+    when not given (``ring_seconds`` of data). ``stall_timeout_s`` without data turns
+    ``streaming`` into ``stalled``; after ``stall_reconnect_s`` stalled (None: never) the
+    driver drops the link and reconnects. Reconnect attempts back off from
+    ``backoff_initial_s`` doubling up to ``backoff_max_s``.
+    """
+
+    def __init__(
+        self,
+        transport: Transport,
+        *,
+        emg_mode: str = "raw",
+        imu: bool = True,
+        never_sleep: bool = True,
+        reconnect: bool = True,
+        emg_ring: SampleRing | None = None,
+        imu_ring: SampleRing | None = None,
+        classifier: bool = False,
+        ring_seconds: float = 120.0,
+        connect_timeout_s: float = 10.0,
+        stall_timeout_s: float = 0.5,
+        stall_reconnect_s: float | None = 5.0,
+        backoff_initial_s: float = 0.1,
+        backoff_max_s: float = 5.0,
+    ) -> None:
+        try:
+            self.emg_mode = p.EmgMode.from_name(emg_mode)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        self.transport = transport
+        self.imu = imu
+        self.never_sleep = never_sleep
+        self.reconnect = reconnect
+        self.classifier = classifier
+        self.connect_timeout_s = connect_timeout_s
+        self.stall_timeout_s = stall_timeout_s
+        self.stall_reconnect_s = stall_reconnect_s
+        self.backoff_initial_s = backoff_initial_s
+        self.backoff_max_s = backoff_max_s
+        smoothed = self.emg_mode == p.EmgMode.SMOOTHED
+        self.rate_hz = p.FV_RATE_HZ if smoothed else p.EMG_RATE_HZ
+        if emg_ring is None:
+            emg_ring = SampleRing(int(ring_seconds * self.rate_hz), p.EMG_CHANNELS,
+                                  np.uint16 if smoothed else np.int16)
+        want = np.dtype(np.uint16 if smoothed else np.int16)
+        if emg_ring.channels != p.EMG_CHANNELS or emg_ring.dtype != want:
+            raise ConfigError(f"EMG ring must be {want} x 8 in {self.emg_mode.name.lower()} mode,"
+                              f" got {emg_ring.dtype} x {emg_ring.channels}")
+        self.emg_ring = emg_ring
+        if imu_ring is None:
+            imu_ring = SampleRing(int(ring_seconds * p.IMU_RATE_HZ), 10, np.float32)
+        self.imu_ring = imu_ring
+
+        self._state: State = "disconnected"
+        self._listeners: list[StateListener] = []
+        self._state_cond = threading.Condition()
+        self._emg_tracker = ArrivalTracker(FV_PERIOD_NS if smoothed else EMG_PERIOD_NS,
+                                           1 if smoothed else 4)
+        self._imu_tracker = ArrivalTracker(IMU_PERIOD_NS, 1)
+        # preallocated rows the callbacks fill (the ring copies them): no array per notification
+        self._pair = np.zeros((2, p.EMG_CHANNELS), np.int16)
+        self._pair_t = np.zeros(2, np.int64)
+        self._fv = np.zeros((1, p.EMG_CHANNELS), np.uint16)
+        self._imu_row = np.zeros((1, 10), np.float32)
+        self._counters: dict[str, int] = dict.fromkeys((
+            "notifications", "samples", "imu_samples", "lost_notifications",
+            "lost_emg_notifications", "lost_imu_notifications", "malformed", "reconnects",
+            "stalls", "disconnect_gap_samples", "connect_failures"), 0)
+        self.battery: int | None = None
+        self.firmware: p.FirmwareVersion | None = None
+        self.last_classifier_event: p.ClassifierEvent | None = None
+        self.last_error: str | None = None
+        self._configured = False
+        self._last_arrival_ns = 0
+        self._configured_ns = 0
+        self._last_emg_ns: int | None = None
+        self._resumed = False
+        self._sessions = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._link_down: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._thread_error: BaseException | None = None
+        self._ever_streamed = threading.Event()
+        transport.add_disconnect_callback(self._on_link_down)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    def add_state_listener(self, callback: StateListener) -> None:
+        """``callback(old, new)`` runs on the driver's thread at every state change."""
+        self._listeners.append(callback)
+
+    def _set_state(self, new: State) -> None:
+        old = self._state
+        if new == old:
+            return
+        with self._state_cond:
+            self._state = new
+            self._state_cond.notify_all()
+        if new == "streaming":
+            self._ever_streamed.set()
+        elif new == "stalled":
+            self._counters["stalls"] += 1
+        logger.info("armband %s: %s -> %s", self.transport.address, old, new)
+        for cb in list(self._listeners):
+            try:
+                cb(old, new)
+            except Exception:  # a listener's bug must not stop the stream; it is logged
+                logger.exception("state listener %r failed on %s -> %s", cb, old, new)
+
+    def wait_for_state(self, state: str, timeout_s: float) -> bool:
+        """Block up to ``timeout_s`` until the driver is in ``state``; return whether it is."""
+        with self._state_cond:
+            return self._state_cond.wait_for(lambda: self._state == state, timeout_s)
+
+    def stats(self) -> dict[str, Any]:
+        """Counters and link facts; safe to call from any thread."""
+        out: dict[str, Any] = dict(self._counters)
+        out.update(
+            state=self._state,
+            battery=self.battery,
+            firmware=str(self.firmware) if self.firmware else None,
+            address=self.transport.address,
+            emg_mode=self.emg_mode.name.lower(),
+            rate_hz=self.rate_hz,
+            gaps=len(self.emg_ring.gaps()),
+            last_error=self.last_error,
+        )
+        return out
+
+    # ------------------------------------------------------------------ callbacks
+    # These run on the event loop for every notification: stamp first, never raise.
+
+    def _arrived(self, t: int) -> None:
+        self._last_arrival_ns = t
+        self._counters["notifications"] += 1
+        if self._configured and self._state != "streaming":
+            self._set_state("streaming")
+
+    def _resume_gap(self, t: int, newest_offset_ns: int) -> None:
+        """After a reconnect, mark the samples missed while the link was down."""
+        self._resumed = False
+        if self._last_emg_ns is None:
+            return
+        missed = round((t - newest_offset_ns - self._last_emg_ns) / (1e9 / self.rate_hz)) - 1
+        if missed > 0:
+            self.emg_ring.mark_gap(missed, t)
+            self._counters["disconnect_gap_samples"] += missed
+
+    def _lost_emg(self, lost: int, t: int) -> None:
+        if lost:
+            self.emg_ring.mark_gap(lost * (1 if self.emg_mode == p.EmgMode.SMOOTHED else 2), t)
+            self._counters["lost_emg_notifications"] += lost
+            self._counters["lost_notifications"] += lost
+
+    def _lost_imu(self, lost: int, t: int) -> None:
+        if lost:
+            self.imu_ring.mark_gap(lost, t)
+            self._counters["lost_imu_notifications"] += lost
+            self._counters["lost_notifications"] += lost
+
+    def _settle_trackers(self) -> None:
+        """The stream went silent or the link dropped: settle open loss suspicions."""
+        t = time.monotonic_ns()
+        self._lost_emg(self._emg_tracker.flush(), t)
+        self._lost_imu(self._imu_tracker.flush(), t)
+
+    def _on_emg(self, char: int, data: bytes) -> None:
+        t = time.monotonic_ns()
+        self._arrived(t)
+        if self._resumed:
+            self._resume_gap(t, SAMPLE_NS)
+        self._lost_emg(self._emg_tracker.arrive(char, t), t)
+        try:
+            pair = p.parse_emg(data)
+        except ProtocolError as exc:
+            self._counters["malformed"] += 1
+            self.emg_ring.mark_gap(2, t)  # its two samples are missing from the stream
+            logger.debug("skipped malformed EMG notification: %s", exc)
+            return
+        self._pair[0] = pair.sample1
+        self._pair[1] = pair.sample2
+        # older sample 5 ms before the newer, but never before the previous sample: in a
+        # catch-up burst pairs arrive closer than 10 ms and times must not run backwards
+        self._pair_t[0] = max(t - SAMPLE_NS, self._last_emg_ns or 0)
+        self._pair_t[1] = t
+        self.emg_ring.write(self._pair, self._pair_t)
+        self._last_emg_ns = t
+        self._counters["samples"] += 2
+
+    def _on_fv(self, data: bytes) -> None:
+        t = time.monotonic_ns()
+        self._arrived(t)
+        if self._resumed:
+            self._resume_gap(t, 0)
+        self._lost_emg(self._emg_tracker.arrive(0, t), t)
+        try:
+            fv = p.parse_smoothed(data)
+        except ProtocolError as exc:
+            self._counters["malformed"] += 1
+            self.emg_ring.mark_gap(1, t)
+            logger.debug("skipped malformed FV notification: %s", exc)
+            return
+        self._fv[0] = fv.values
+        self.emg_ring.write(self._fv, t)
+        self._last_emg_ns = t
+        self._counters["samples"] += 1
+
+    def _on_imu(self, data: bytes) -> None:
+        t = time.monotonic_ns()
+        self._arrived(t)
+        self._lost_imu(self._imu_tracker.arrive(0, t), t)
+        try:
+            imu = p.parse_imu(data)
+        except ProtocolError as exc:
+            self._counters["malformed"] += 1
+            self.imu_ring.mark_gap(1, t)
+            logger.debug("skipped malformed IMU notification: %s", exc)
+            return
+        self._imu_row[0] = imu.as_row()
+        self.imu_ring.write(self._imu_row, t)
+        self._counters["imu_samples"] += 1
+
+    def _on_battery(self, data: bytes) -> None:
+        try:
+            self.battery = p.parse_battery(data).percent
+        except ProtocolError as exc:
+            self._counters["malformed"] += 1
+            logger.debug("skipped malformed battery notification: %s", exc)
+
+    def _on_classifier(self, data: bytes) -> None:
+        try:
+            self.last_classifier_event = p.parse_classifier_event(data)
+        except ProtocolError as exc:
+            self._counters["malformed"] += 1
+            logger.debug("skipped malformed classifier event: %s", exc)
+
+    def _on_link_down(self) -> None:
+        # An open loss suspicion is not settled here: whatever went missing before the link
+        # dropped is inside the outage, which the first sample after reconnecting marks.
+        self._configured = False
+        self._configured_ns = 0
+        if self._link_down is not None:
+            self._link_down.set()
+
+    # ------------------------------------------------------------------ session
+
+    async def _setup(self) -> None:
+        """Connect, read facts, subscribe, set modes. Bounded by the transport's timeouts."""
+        assert self._link_down is not None
+        self._link_down.clear()
+        self._configured_ns = 0
+        await self.transport.connect(self.connect_timeout_s)
+        self.firmware = p.parse_firmware_version(await self.transport.read(p.FIRMWARE_VERSION))
+        self.battery = p.parse_battery(await self.transport.read(p.BATTERY_LEVEL)).percent
+        self._emg_tracker.reset()
+        self._imu_tracker.reset()
+        # data of a new link after an earlier one: the first sample marks the outage's gap
+        self._resumed = self._sessions > 0
+        self._sessions += 1
+        await self.transport.subscribe(p.BATTERY_LEVEL, self._on_battery)
+        # subscribe before set_mode so the first notification of the stream is not missed
+        if self.emg_mode == p.EmgMode.SMOOTHED:
+            await self.transport.subscribe(p.EMG_FV, self._on_fv)
+        elif self.emg_mode != p.EmgMode.NONE:
+            for i, uuid in enumerate(p.EMG_DATA):
+                await self.transport.subscribe(uuid, lambda d, i=i: self._on_emg(i, d))
+        if self.imu:
+            await self.transport.subscribe(p.IMU_DATA, self._on_imu)
+        if self.classifier:
+            await self.transport.subscribe(p.CLASSIFIER_EVENT, self._on_classifier)
+        await self.transport.write(p.COMMAND, p.encode_set_sleep_mode(
+            p.SleepMode.NEVER_SLEEP if self.never_sleep else p.SleepMode.NORMAL))
+        self._configured = True
+        await self.transport.write(p.COMMAND, p.encode_set_mode(
+            self.emg_mode, p.ImuMode.DATA if self.imu else p.ImuMode.NONE,
+            p.ClassifierMode.ENABLED if self.classifier else p.ClassifierMode.DISABLED))
+        self._configured_ns = time.monotonic_ns()
+
+    async def _watchdog(self) -> None:
+        """Turn silence into ``stalled``, and long silence into a reconnect."""
+        while True:
+            await asyncio.sleep(0.05)
+            if not self._configured or self._configured_ns == 0:
+                continue
+            # silence since the last data, or since the modes were set if none came yet
+            since = max(self._last_arrival_ns, self._configured_ns)
+            silent_s = (time.monotonic_ns() - since) / 1e9
+            if self._state in ("streaming", "connecting") and silent_s > self.stall_timeout_s:
+                self._settle_trackers()
+                self._set_state("stalled")
+            elif (self._state == "stalled" and self.stall_reconnect_s is not None
+                  and silent_s > self.stall_reconnect_s):
+                logger.warning("armband %s silent for %.1f s; reconnecting",
+                               self.transport.address, silent_s)
+                self._configured = False
+                await self.transport.disconnect()
+
+    async def _sleep_or_stop(self, seconds: float) -> None:
+        assert self._stop is not None
+        try:
+            await asyncio.wait_for(self._stop.wait(), seconds)
+        except asyncio.TimeoutError:
+            pass  # the usual case: the backoff passed without a stop request
+
+    async def run(self) -> None:
+        """Stream until :meth:`request_stop`; reconnect with backoff when the link drops.
+
+        Raises the connection error only when ``reconnect`` is False.
+        """
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        self._link_down = asyncio.Event()
+        watchdog = asyncio.create_task(self._watchdog())
+        backoff = self.backoff_initial_s
+        first = True
+        try:
+            while not self._stop.is_set():
+                self._set_state("connecting")
+                try:
+                    await asyncio.wait_for(self._setup(), self.connect_timeout_s + 15.0)
+                except Exception as exc:  # any failure of one attempt: record it and retry
+                    self._configured = False
+                    self._counters["connect_failures"] += 1
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+                    logger.warning("armband connection attempt failed: %s", self.last_error)
+                    if self.transport.is_connected:
+                        await self.transport.disconnect()
+                    self._set_state("disconnected")
+                    if not self.reconnect:
+                        raise
+                    await self._sleep_or_stop(backoff)
+                    backoff = min(backoff * 2, self.backoff_max_s)
+                    continue
+                if not first:
+                    self._counters["reconnects"] += 1
+                first = False
+                backoff = self.backoff_initial_s
+                stop_wait = asyncio.create_task(self._stop.wait())
+                down_wait = asyncio.create_task(self._link_down.wait())
+                await asyncio.wait({stop_wait, down_wait}, return_when=asyncio.FIRST_COMPLETED)
+                stop_wait.cancel()
+                down_wait.cancel()
+                self._configured = False
+                if self._stop.is_set():
+                    break
+                self._set_state("disconnected")
+                if not self.reconnect:
+                    break
+                await self._sleep_or_stop(backoff)
+        finally:
+            watchdog.cancel()
+            self._configured = False
+            try:
+                await self.transport.close()
+            finally:
+                self._set_state("disconnected")
+
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to finish; safe from any thread. Does not block."""
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+
+    def send_command(self, command: bytes, timeout_s: float = 2.0) -> None:
+        """Write a command (see ``protocol.encode_*``, e.g. ``encode_vibrate(1)``) from any
+        thread. Blocks until the armband acknowledged it, at most ``timeout_s``."""
+        loop = self._loop
+        if loop is None or not self._configured:
+            raise DeviceError(f"armband is {self._state}; send commands while it streams")
+        future = asyncio.run_coroutine_threadsafe(
+            self.transport.write(p.COMMAND, command), loop)
+        try:
+            future.result(timeout_s)
+        except TimeoutError:
+            future.cancel()
+            raise DeviceTimeoutError(
+                f"armband did not acknowledge command {command.hex()} within {timeout_s:g} s"
+            ) from None
+
+    def vibrate(self, kind: p.VibrationType | int = p.VibrationType.SHORT) -> None:
+        """Buzz the armband (haptic feedback). Blocks for one acknowledged write."""
+        self.send_command(p.encode_vibrate(kind))
+
+    # ------------------------------------------------------------------ thread facade
+
+    def start(self, timeout_s: float = 20.0) -> None:
+        """Run the driver's event loop in a thread; return once data streams.
+
+        Blocks up to ``timeout_s``; on timeout stops the thread and raises
+        ``DeviceTimeoutError`` with the last connection error.
+        """
+        if self._thread is not None and self._thread.is_alive():
+            raise DeviceError("MyoDriver.start() called twice; call stop() first")
+        self._ever_streamed.clear()
+        self._thread_error = None
+        self._thread = threading.Thread(target=self._thread_main, name="myo-driver", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + timeout_s
+        while not self._ever_streamed.wait(0.05):
+            if not self._thread.is_alive() or time.monotonic() > deadline:
+                error = self._thread_error or self.last_error
+                self.stop()
+                if isinstance(error, BaseException):
+                    raise DeviceError(f"armband driver failed: {error}") from error
+                raise DeviceTimeoutError(
+                    f"armband via {type(self.transport).__name__} not streaming after "
+                    f"{timeout_s:g} s (last error: {error or 'none'}); is it awake and in range?"
+                )
+
+    def _thread_main(self) -> None:
+        try:
+            asyncio.run(self.run())
+        except BaseException as exc:  # handed to start()/stop() callers via _thread_error
+            self._thread_error = exc
+            logger.error("armband driver ended: %s", exc)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop streaming and disconnect. Blocks up to ``timeout_s`` for the thread to end."""
+        self.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                logger.warning("armband driver thread did not end within %.1f s", timeout_s)
+            self._thread = None
+
+    def __enter__(self) -> MyoDriver:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,241 @@
+"""Loss inference from characteristic order and arrival spacing, and the driver's callbacks
+fed malformed payloads through a fake transport (no radio, no simulator)."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+
+import numpy as np
+import pytest
+
+from drivers.myo import protocol as p
+from drivers.myo.driver import EMG_PERIOD_NS, IMU_PERIOD_NS, ArrivalTracker, MyoDriver
+from drivers.myo.transport import NotificationCallback, Transport, make_transport
+from edge.errors import ConfigError
+
+MS = 1_000_000
+
+
+def feed(tracker: ArrivalTracker, arrivals: list[tuple[int, int]]) -> int:
+    """Total lost, including what the end of the stream settles (as the driver's watchdog)."""
+    return sum(tracker.arrive(char, t) for char, t in arrivals) + tracker.flush()
+
+
+def stream(n: int, period: int, n_chars: int, *, lost: set[int] = frozenset(),  # type: ignore[assignment]
+           jitter_ns: int = 0, seed: int = 0, delays: dict[int, int] | None = None,
+           ppm: float = 0.0) -> list[tuple[int, int]]:
+    """Arrivals of notifications 0..n-1 minus ``lost``; ``delays`` holds an extra delay of
+    notification i, which (as on a real link) also holds back the ones queued behind it."""
+    rng = random.Random(seed)
+    out: list[tuple[int, int]] = []
+    hold = 0
+    for i in range(n):
+        t = int(i * period * (1 + ppm * 1e-6)) + 1_000_000_000 + rng.randint(0, jitter_ns)
+        if delays and i in delays:
+            hold = max(hold, t + delays[i])
+        t = max(t, hold)  # in-order delivery: nothing overtakes a delayed notification
+        if i not in lost:
+            out.append((i % n_chars, t))
+    return out
+
+
+def test_regular_stream_loses_nothing() -> None:
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), stream(400, EMG_PERIOD_NS, 4,
+                                                         jitter_ns=3 * MS)) == 0
+
+
+@pytest.mark.parametrize("lost", [{5}, {5, 6}, {5, 6, 7}, {10, 11, 12, 13}, {20, 21, 22, 23, 24},
+                                  set(range(30, 39)), {3, 50, 51, 52, 53, 54, 55, 56, 57}])
+def test_order_and_spacing_count_every_lost_emg_notification(lost: set[int]) -> None:
+    arrivals = stream(200, EMG_PERIOD_NS, 4, lost=lost, jitter_ns=2 * MS, seed=len(lost))
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), arrivals) == len(lost)
+
+
+@pytest.mark.parametrize("delay_ms", [15, 30, 45, 80, 150, 400])
+def test_a_delay_with_a_catch_up_burst_is_not_a_loss(delay_ms: int) -> None:
+    arrivals = stream(300, EMG_PERIOD_NS, 4, delays={100: delay_ms * MS}, jitter_ns=1 * MS)
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), arrivals) == 0
+    imu = stream(200, IMU_PERIOD_NS, 1, delays={50: delay_ms * MS}, jitter_ns=1 * MS)
+    assert feed(ArrivalTracker(IMU_PERIOD_NS, 1), imu) == 0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_five_percent_loss_is_counted_exactly(seed: int) -> None:
+    rng = random.Random(seed)
+    # the first and the last two always arrive (a loss right before the very last arrival of
+    # a one-characteristic stream is indistinguishable from a delay)
+    lost = {i for i in range(1, 2997) if rng.random() < 0.05}
+    emg = stream(3000, EMG_PERIOD_NS, 4, lost=lost, jitter_ns=3 * MS, seed=seed)
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), emg) == len(lost)
+    imu = stream(3000, IMU_PERIOD_NS, 1, lost=lost, jitter_ns=3 * MS, seed=seed)
+    assert feed(ArrivalTracker(IMU_PERIOD_NS, 1), imu) == len(lost)
+
+
+def test_a_slowly_drifting_armband_clock_is_not_taken_for_loss() -> None:
+    # 200 ppm slow over ten minutes: 120 ms behind the host clock by the end
+    arrivals = stream(60_000, EMG_PERIOD_NS, 4, jitter_ns=2 * MS, ppm=200)
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), arrivals) == 0
+
+
+def test_tracker_rejects_nonsense() -> None:
+    with pytest.raises(ConfigError):
+        ArrivalTracker(0, 4)
+
+
+# --------------------------------------------------------------------------- fake transport
+
+
+class FakeTransport(Transport):
+    """Answers reads like an armband and lets the test deliver any bytes as notifications."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.subscriptions: dict[str, NotificationCallback] = {}
+        self.writes: list[tuple[str, bytes]] = []
+        self._up = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._up
+
+    @property
+    def address(self) -> str | None:
+        return "FA:4E:00:00:00:01"
+
+    async def connect(self, timeout_s: float = 10.0) -> None:
+        self._up = True
+
+    async def disconnect(self) -> None:
+        if self._up:
+            self._up = False
+            self._fire_disconnected()
+
+    async def read(self, uuid: str) -> bytes:
+        return {p.FIRMWARE_VERSION: bytes.fromhex("01000500b2070200"),
+                p.BATTERY_LEVEL: b"\x50"}[uuid]
+
+    async def write(self, uuid: str, data: bytes, *, response: bool = True) -> None:
+        self.writes.append((uuid, data))
+
+    async def subscribe(self, uuid: str, callback: NotificationCallback) -> None:
+        self.subscriptions[uuid] = callback
+
+
+def test_malformed_and_short_payloads_are_counted_and_skipped() -> None:
+    fake = FakeTransport()
+    driver = MyoDriver(fake, emg_mode="raw", imu=True)
+    states: list[tuple[str, str]] = []
+    driver.add_state_listener(lambda old, new: states.append((old, new)))
+
+    async def scenario() -> None:
+        task = asyncio.create_task(driver.run())
+        while len(fake.writes) < 2:
+            await asyncio.sleep(0.001)
+        sub = fake.subscriptions
+        good = p.encode_emg(range(8), range(-8, 0))
+        sub[p.EMG_DATA[0]](good)
+        sub[p.EMG_DATA[1]](b"\x01\x02\x03")  # short
+        sub[p.EMG_DATA[2]](bytes(17))  # long
+        sub[p.EMG_DATA[3]](good)
+        sub[p.IMU_DATA](bytes(3))
+        sub[p.IMU_DATA](p.encode_imu((1, 0, 0, 0), (0, 0, 1), (0, 0, 0)))
+        sub[p.BATTERY_LEVEL](b"")
+        sub[p.BATTERY_LEVEL](b"\x2a")
+        assert driver.state == "streaming"
+        driver.request_stop()
+        await task
+
+    asyncio.run(scenario())
+    stats = driver.stats()
+    assert stats["malformed"] == 4
+    assert stats["notifications"] == 6  # data notifications; battery is not stream data
+    assert stats["samples"] == 4 and stats["imu_samples"] == 1
+    assert stats["lost_notifications"] == 0  # malformed ones arrived: not lost
+    assert stats["battery"] == 42 and stats["firmware"] == "1.5.1970 RevD"
+    # the malformed notifications' samples are gaps where they were
+    assert [(g.index, g.lost) for g in driver.emg_ring.gaps()] == [(2, 2), (2, 2)]
+    window = driver.emg_ring.read(0, 4)
+    assert window.data[0].tolist() == list(range(8)) and window.data[1].tolist() == list(
+        range(-8, 0))
+    # the second sample of a pair is 5 ms after the first; the newer one carries the arrival
+    assert window.t_ns[1] - window.t_ns[0] == 5 * MS
+    # these arrived back to back (a catch-up burst): times are clamped, never backwards
+    assert np.all(np.diff(window.t_ns) >= 0)
+    # subscriptions before set_mode, never-sleep set, modes raw + IMU data
+    assert set(fake.subscriptions) >= {*p.EMG_DATA, p.IMU_DATA, p.BATTERY_LEVEL}
+    assert [w for _, w in fake.writes] == [p.encode_set_sleep_mode(1),
+                                           p.encode_set_mode(3, 1, 0)]
+    assert ("connecting", "streaming") in states and states[-1][1] == "disconnected"
+
+
+def test_smoothed_mode_subscribes_fv_and_uses_a_uint16_ring() -> None:
+    fake = FakeTransport()
+    driver = MyoDriver(fake, emg_mode="smoothed", imu=False, never_sleep=False)
+
+    async def scenario() -> None:
+        task = asyncio.create_task(driver.run())
+        while len(fake.writes) < 2:
+            await asyncio.sleep(0.001)
+        fake.subscriptions[p.EMG_FV](p.encode_smoothed([1000] * 8, 0))
+        driver.request_stop()
+        await task
+
+    asyncio.run(scenario())
+    assert p.EMG_FV in fake.subscriptions and p.EMG_DATA[0] not in fake.subscriptions
+    assert driver.emg_ring.dtype == np.uint16 and driver.rate_hz == 50
+    assert driver.emg_ring.read(0, 1).data.tolist() == [[1000] * 8]
+    assert [w for _, w in fake.writes] == [p.encode_set_sleep_mode(0),
+                                           p.encode_set_mode(1, 0, 0)]
+
+
+def test_transports_are_built_by_name_without_touching_a_radio() -> None:
+    bleak = make_transport("bleak", name="Myo Left")
+    assert type(bleak).__name__ == "BleakTransport" and bleak.address is None
+    assert not bleak.is_connected
+    bumble = make_transport("bumble", hci="tcp-client:127.0.0.1:1", name="Myo")
+    assert type(bumble).__name__ == "BumbleTransport" and not bumble.is_connected
+    with pytest.raises(ConfigError, match="address or its name, not both"):
+        make_transport("bleak", address="C4:EF:50:4D:79:6F", name="Myo")
+
+
+def test_unknown_transport_and_mode_names_say_what_is_allowed() -> None:
+    with pytest.raises(ConfigError, match="bleak, bumble"):
+        make_transport("serial")
+    with pytest.raises(ConfigError, match="raw"):
+        MyoDriver(FakeTransport(), emg_mode="fast")
+
+
+def test_latency_spikes_shorter_than_the_confirmation_are_not_taken_for_loss() -> None:
+    """A busy host: every 250 ms up to 200 ms of 5-60 ms extra latency, delivered in order."""
+    rng = random.Random(5)
+    arrivals = []
+    hold = 0
+    for i in range(3000):
+        t = 1_000_000_000 + i * EMG_PERIOD_NS + rng.randint(0, 4 * MS)
+        phase = i % 25
+        if phase == 0:
+            spike_len, extra = rng.randint(0, 20), rng.randint(5, 60) * MS
+        if phase < spike_len:
+            t += extra
+        hold = max(hold, t)
+        arrivals.append((i % 4, hold))
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), arrivals) == 0
+    imu = [(0, t) for _, t in arrivals[::2]]
+    assert feed(ArrivalTracker(IMU_PERIOD_NS, 1), imu) == 0
+
+
+def test_a_stream_that_ends_inside_a_late_burst_loses_nothing() -> None:
+    arrivals = stream(300, EMG_PERIOD_NS, 4, jitter_ns=1 * MS)
+    # the last 30 notifications are held back 60 ms and then arrive back to back
+    late_from = arrivals[270][1] + 60 * MS
+    arrivals = arrivals[:270] + [(c, late_from + k * 1000) for k, (c, _) in
+                                 enumerate(arrivals[270:])]
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), arrivals) == 0
+
+
+def test_a_round_lost_just_before_the_stream_ends_is_still_counted() -> None:
+    arrivals = stream(300, IMU_PERIOD_NS, 1, lost={290}, jitter_ns=1 * MS)
+    tracker = ArrivalTracker(IMU_PERIOD_NS, 1)
+    assert sum(tracker.arrive(c, t) for c, t in arrivals) == 0  # not yet: too recent
+    assert tracker.flush() == 1
