@@ -239,3 +239,21 @@ def test_a_round_lost_just_before_the_stream_ends_is_still_counted() -> None:
     tracker = ArrivalTracker(IMU_PERIOD_NS, 1)
     assert sum(tracker.arrive(c, t) for c, t in arrivals) == 0  # not yet: too recent
     assert tracker.flush() == 1
+
+
+def test_stop_after_the_driver_loop_has_ended_is_harmless() -> None:
+    """The runtime stops the driver on every exit path, including after run() has ended."""
+    fake = FakeTransport()
+    driver = MyoDriver(fake, emg_mode="raw", imu=False)
+
+    async def scenario() -> None:
+        task = asyncio.create_task(driver.run())
+        while len(fake.writes) < 2:
+            await asyncio.sleep(0.001)
+        driver.request_stop()
+        await task
+
+    asyncio.run(scenario())  # the loop is closed now
+    driver.request_stop()
+    driver.stop()
+    assert driver.state == "disconnected"

@@ -522,8 +522,14 @@ class MyoDriver:
 
     def request_stop(self) -> None:
         """Ask :meth:`run` to finish; safe from any thread. Does not block."""
-        if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
+        loop, stop = self._loop, self._stop
+        if loop is None or stop is None or loop.is_closed():
+            return  # never started, or run() has already ended: nothing to stop
+        try:
+            loop.call_soon_threadsafe(stop.set)
+        except RuntimeError:
+            # The loop closed between the check and the call: run() has ended, as asked.
+            pass
 
     def send_command(self, command: bytes, timeout_s: float = 2.0) -> None:
         """Write a command (see ``protocol.encode_*``, e.g. ``encode_vibrate(1)``) from any
