@@ -1,0 +1,169 @@
+"""The edge classifier: an ONNX model and its manifest, run with onnxruntime only.
+
+``Classifier.from_manifest`` verifies the file's sha256 and its input shape against the
+manifest, refuses an int8 model the export marked unfit (unless ``force``), and builds one
+onnxruntime session with explicit thread counts, spinning off, sequential execution and
+graph optimisation done at load (the shipped files are unoptimised so that the optimised
+graph matches the CPU it runs on).
+
+``predict(window)`` takes raw samples ``(W, C)`` exactly as the armband sends them and
+applies ``edge.preprocess`` with the manifest's constants, so the runtime cannot disagree
+with training.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from edge.errors import ModelError
+from edge.manifest import VARIANTS, Manifest, ModelEntry, load_manifest
+from edge.preprocess import PreprocessConfig, as_batch, feature_input, network_input
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 16), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def available_cores() -> int:
+    """Cores this process may run on (affinity), not the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def session_options(threads: int = 1, spinning: bool = False) -> ort.SessionOptions:
+    """Options for low, steady latency on a small CPU.
+
+    Spinning threads burn a core between sensor ticks and raise tail latency on 2 cores,
+    so it is off by default; one inter-op thread and sequential execution because these
+    graphs are a chain with nothing to run in parallel.
+    """
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    flag = "1" if spinning else "0"
+    so.add_session_config_entry("session.intra_op.allow_spinning", flag)
+    so.add_session_config_entry("session.inter_op.allow_spinning", flag)
+    return so
+
+
+def _check_input(sess: ort.InferenceSession, entry: ModelEntry, path: Path) -> None:
+    inputs = sess.get_inputs()
+    if len(inputs) != 1:
+        raise ModelError(f"{path}: expected one input, the model has "
+                         f"{[i.name for i in inputs]}")
+    got = inputs[0]
+    if got.name != entry.input.name:
+        raise ModelError(f"{path}: input is named {got.name!r}, the manifest says "
+                         f"{entry.input.name!r}")
+    if got.type != "tensor(float)":
+        raise ModelError(f"{path}: input type {got.type}, expected tensor(float)")
+    shape = list(got.shape)
+    want = list(entry.input.shape)
+    # The batch dimension must be symbolic (dynamic): a model frozen at batch 1 would fail
+    # the batch API; the rest must equal the manifest exactly.
+    if len(shape) != len(want) or isinstance(shape[0], int) or shape[1:] != want[1:]:
+        raise ModelError(f"{path}: input shape {shape} does not match the manifest's {want} "
+                         f"(first dimension dynamic)")
+    outputs = [o.name for o in sess.get_outputs()]
+    if entry.output not in outputs:
+        raise ModelError(f"{path}: no output {entry.output!r}; the model has {outputs}")
+
+
+class Classifier:
+    """One model variant of a manifest, ready to classify raw EMG windows.
+
+    Each ``predict`` blocks for one preprocessing + inference: about half a millisecond for
+    the CRNN on one x86 core, a few milliseconds on a Cortex-A72. The onnxruntime session
+    accepts concurrent ``run`` calls, but the pipeline's single recognition thread is the
+    intended caller (with ``threads=1`` there is nothing to gain from more).
+    """
+
+    def __init__(self, manifest: Manifest, variant: str, session: ort.InferenceSession) -> None:
+        self.manifest = manifest
+        self.variant = variant
+        self.entry = manifest.entry(variant)
+        self.session = session
+        self.preprocessing: PreprocessConfig = manifest.preprocessing
+        self.classes: tuple[str, ...] = manifest.classes
+        self._input = self.entry.input.name
+        self._output = self.entry.output
+
+    @classmethod
+    def from_manifest(cls, path: str | Path, variant: str = "int8", threads: int = 1,
+                      spinning: bool = False, force: bool = False) -> Classifier:
+        """Load ``variant`` (``int8``, ``fp32`` or ``baseline``) of the manifest at ``path``.
+
+        ``path`` is ``manifest.json`` or its folder. Raises ``ModelError`` when the file is
+        missing, its sha256 or input shape differ from the manifest, or int8 is marked unfit
+        and ``force`` is false. Blocks while onnxruntime optimises the graph (tens of ms).
+        """
+        if variant not in VARIANTS:
+            raise ModelError(f"variant {variant!r} is not one of {list(VARIANTS)}")
+        manifest = load_manifest(path)
+        entry = manifest.entry(variant)
+        if variant == "int8" and not entry.fit and not force:
+            gate = entry.extra.get("gate", {})
+            raise ModelError(
+                f"{manifest.path}: the int8 model is marked unfit (accuracy gate: {gate}); "
+                f"use variant='fp32', or force=True to run it anyway")
+        model_path = manifest.model_path(variant)
+        if not model_path.is_file():
+            raise ModelError(f"{model_path}: model file named in {manifest.path} is missing")
+        digest = sha256_file(model_path)
+        if digest != entry.sha256:
+            raise ModelError(f"{model_path}: sha256 {digest} differs from the manifest's "
+                             f"{entry.sha256}; the file is corrupt or from another export")
+        try:
+            session = ort.InferenceSession(str(model_path), sess_options=session_options(
+                threads, spinning), providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ModelError(f"{model_path}: onnxruntime cannot load it ({exc})") from exc
+        _check_input(session, entry, model_path)
+        return cls(manifest, variant, session)
+
+    @property
+    def window(self) -> int:
+        return self.preprocessing.window
+
+    @property
+    def channels(self) -> int:
+        return self.preprocessing.channels
+
+    def prepare(self, windows: np.ndarray) -> np.ndarray:
+        """Model input for raw windows ``(W, C)`` or ``(k, W, C)``: a batch, float32."""
+        batch = as_batch(windows, self.preprocessing)
+        if self.entry.kind == "crnn":
+            return network_input(batch, self.preprocessing)
+        return feature_input(batch, self.preprocessing)
+
+    def run_prepared(self, x: np.ndarray) -> np.ndarray:
+        """Probabilities ``(k, n_classes)`` for already prepared input."""
+        (probs,) = self.session.run([self._output], {self._input: x})
+        return np.asarray(probs, dtype=np.float32)
+
+    def predict(self, window: np.ndarray) -> np.ndarray:
+        """Class probabilities ``(n_classes,)`` for one raw window ``(W, C)``."""
+        w = np.asarray(window)
+        if w.ndim != 2:
+            raise ValueError(f"predict takes one window (W, C); got shape {w.shape}; "
+                             f"use predict_batch for (k, W, C)")
+        return self.run_prepared(self.prepare(w))[0]
+
+    def predict_batch(self, windows: np.ndarray) -> np.ndarray:
+        """Class probabilities ``(k, n_classes)`` for raw windows ``(k, W, C)``."""
+        return self.run_prepared(self.prepare(windows))

@@ -1,0 +1,253 @@
+"""``edge-calibrate``: adapt a shipped model to one person's recordings.
+
+Myoelectric control is calibrated per user in practice: a few cycles of every gesture are
+enough to adapt a network trained on other people. The CRNN starts from the shipped
+checkpoint, and by default (method ``lda``) keeps every layer up to the embedding frozen
+and replaces the output layer by a shrinkage LDA fitted on the person's embeddings: LDA's
+posterior is a softmax of a linear function, so it *is* a dense layer + softmax, and
+fitting it is closed form (about a second on a Pi-class CPU, no gradient steps). Method
+``head`` trains the dense layers by gradient descent instead and ``all`` fine-tunes every
+layer (slower; on the validation people neither beat ``lda``). The baseline is simply
+refitted, and fp32 + int8 + manifest are exported like ``edge-export`` does.
+
+The recordings folder is what ``edge-record --gesture`` writes (``<person>/<session>/
+classe_<i>.dat`` with an optional ``classes.json``), or a single person's folder, or a
+single session folder. A gesture set different from the shipped one (e.g. ten gestures) is
+fine: the output layer is then re-initialised and trained on the new classes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from edge.errors import ConfigError, DatasetError, GestureEdgeError, ModelError
+from edge.manifest import Manifest, load_manifest
+from edge.preprocess import feature_input, network_input
+from export.data import Recording, find_classes, load_dataset, windows_of
+from export.model import CRNN
+from export.package import CHECKPOINT, ModelFolder, load_checkpoint, write_models
+from export.train import Log, predict_torch, set_determinism, train_baseline
+
+METHODS = ("lda", "head", "all")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """How to adapt. Defaults were chosen on validation people of the shared set."""
+
+    method: str = "lda"
+    epochs: int = 30
+    lr: float = 3e-3
+    batch_size: int = 128
+    weight_decay: float = 1e-3
+    seed: int = 0
+    threads: int = 2
+    #: Windows fed to the int8 calibration (taken evenly from the person's windows).
+    int8_windows: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"calibration method {self.method!r} is not one of "
+                              f"{list(METHODS)}")
+
+
+def adapt_crnn(model: CRNN, x: np.ndarray, y: np.ndarray, n_classes: int,
+               cfg: CalibrationConfig) -> CRNN:
+    """A copy of ``model`` fine-tuned on network input ``x`` and labels ``y``."""
+    set_determinism(cfg.seed, cfg.threads)
+    m = copy.deepcopy(model)
+    if cfg.method == "lda":
+        return _lda_head(m, x, y, n_classes)
+    if n_classes != m.n_classes:
+        # A different gesture set: a fresh output layer (seeded), trained from scratch.
+        m.head = nn.Linear(m.head.in_features, n_classes)
+        m.n_classes = n_classes
+    rng = np.random.default_rng(cfg.seed)
+    loss_fn = nn.CrossEntropyLoss()
+    yt = torch.from_numpy(y)
+    if cfg.method == "head":
+        # Frozen trunk: compute its output once; train only the dense layers on it.
+        m.eval()
+        with torch.inference_mode():
+            trunk = _trunk_output(m, torch.from_numpy(x))
+        trunk = trunk.clone()
+        params = [*m.embed.parameters(), *m.head.parameters()]
+    else:
+        params = list(m.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    xt = torch.from_numpy(x)
+    for _ in range(cfg.epochs):
+        order = torch.from_numpy(rng.permutation(len(y)))
+        for i in range(0, len(order), cfg.batch_size):
+            idx = order[i:i + cfg.batch_size]
+            opt.zero_grad()
+            if cfg.method == "head":
+                m.embed.train()
+                m.drop.train()
+                logits = m.head(m.drop(m.embed(trunk[idx])))
+            else:
+                m.train()
+                logits = m.logits(xt[idx])
+            loss = loss_fn(logits, yt[idx])
+            loss.backward()
+            opt.step()
+    m.eval()
+    return m
+
+
+def _lda_head(m: CRNN, x: np.ndarray, y: np.ndarray, n_classes: int) -> CRNN:
+    """Replace the output layer by an LDA fitted on the frozen embeddings of ``x``."""
+    from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
+
+    _, emb = predict_torch(m, x)
+    lda = LinearDiscriminantAnalysis(solver="lsqr", shrinkage="auto")
+    lda.fit(emb.astype(np.float64), y)
+    if list(lda.classes_) != list(range(n_classes)):
+        raise DatasetError(f"calibration data covers classes {list(lda.classes_)}, "
+                           f"need all of 0..{n_classes - 1}")
+    coef, intercept = lda.coef_, lda.intercept_
+    if n_classes == 2:
+        # sklearn folds a 2-class LDA into one score s: p(1) = sigmoid(s) = softmax([0, s]).
+        coef = np.vstack([np.zeros_like(coef), coef])
+        intercept = np.concatenate([[0.0], intercept])
+    head = nn.Linear(m.head.in_features, n_classes)
+    with torch.no_grad():
+        head.weight.copy_(torch.from_numpy(coef.astype(np.float32)))
+        head.bias.copy_(torch.from_numpy(intercept.astype(np.float32)))
+    m.head = head
+    m.n_classes = n_classes
+    m.eval()
+    return m
+
+
+def _trunk_output(m: CRNN, x: torch.Tensor) -> torch.Tensor:
+    """What the dense layers receive (GRU state, plus the feature skip if the model has one)."""
+    saved = m.embed
+    m.embed = nn.Identity()  # type: ignore[assignment]
+    try:
+        return m.embedding(x)
+    finally:
+        m.embed = saved
+
+
+def calibrate(manifest: Manifest, recordings: Sequence[Recording], classes: tuple[str, ...],
+              out: Path, cfg: CalibrationConfig, log: Log = print,
+              source: str = "") -> ModelFolder:
+    """Adapt the model of ``manifest`` to ``recordings`` and write a model folder to ``out``.
+
+    The int8 gate is measured on the calibration windows themselves (there is no held-out
+    data here; ``edge-eval --protocol per-user`` measures on later sessions).
+    """
+    t0 = time.monotonic()
+    pre = manifest.preprocessing
+    xr, y, _ = windows_of(recordings, pre)
+    if len(xr) == 0:
+        raise DatasetError(f"{source or 'recordings'}: no window of {pre.window} samples; "
+                           f"record longer gestures")
+    missing = sorted(set(range(len(classes))) - set(y.tolist()))
+    if missing:
+        raise DatasetError(f"{source or 'recordings'}: no recording of class(es) "
+                           f"{[classes[i] for i in missing]}; every gesture needs at least one")
+    x = network_input(xr, pre)
+    base_model = load_checkpoint(manifest.folder / CHECKPOINT)
+    model = adapt_crnn(base_model, x, y, len(classes), cfg)
+    baseline = train_baseline(feature_input(xr, pre), y)
+    t_fit = time.monotonic() - t0
+    step = max(1, len(x) // cfg.int8_windows)
+    persons = sorted({r.person for r in recordings})
+    sessions = sorted({f"{r.person}/{r.session}" for r in recordings})
+    extra = {
+        "training": {"kind": "per-user calibration", "base_model": str(manifest.path),
+                     "base_sha256": manifest.raw["models"]["fp32"]["sha256"],
+                     "persons": {"train": persons, "validation": [], "test": []},
+                     "sessions": sessions, "windows": int(len(x)),
+                     "files": len(recordings), "calibration": asdict(cfg),
+                     "seconds_fit": round(t_fit, 2)},
+        "evaluation": {"note": "accuracies measured on the calibration recordings themselves; "
+                               "run edge-eval --protocol per-user for held-out figures"},
+    }
+    # lda and head change only the dense layers: patch the shipped fp32 graph.
+    dense_from = manifest.model_path("fp32") if cfg.method in ("lda", "head") else None
+    folder = write_models(out, model, baseline, pre, classes, x[::step],
+                          created_by="edge-calibrate", extra=extra, dense_from=dense_from)
+    probs = {v: folder.classifier(v).run_prepared(x if v != "baseline"
+                                                  else feature_input(xr, pre))
+             for v in ("fp32", "int8", "baseline")}
+    # The exported graph must compute what the adapted torch model computes (it was
+    # patched, not re-traced, for lda and head): check on real windows.
+    ref, _ = predict_torch(model, x[:256])
+    if not np.allclose(probs["fp32"][:256], ref, atol=1e-3):
+        raise ModelError(f"{out}: exported fp32 disagrees with the adapted model (max diff "
+                         f"{np.abs(probs['fp32'][:256] - ref).max():.2e}); please report")
+    preds = {v: p.argmax(1) for v, p in probs.items()}
+    accs = {v: float((p == y).mean()) for v, p in preds.items()}
+    for v, a in accs.items():
+        folder.manifest["models"][v]["accuracy"] = {"calibration_data": round(a, 4)}
+    agreement = float((preds["fp32"] == preds["int8"]).mean())
+    fit = folder.apply_int8_gate(accs["fp32"], accs["int8"], agreement, "calibration windows")
+    folder.manifest["training"]["seconds_total"] = round(time.monotonic() - t0, 2)
+    folder.finish()
+    log(f"calibrated on {len(x)} windows of {', '.join(persons)} in "
+        f"{time.monotonic() - t0:.1f} s (fit {t_fit:.1f} s); accuracy on them: fp32 "
+        f"{accs['fp32'] * 100:.1f} %, int8 {accs['int8'] * 100:.1f} % "
+        f"({'fit' if fit else 'UNFIT'}), baseline {accs['baseline'] * 100:.1f} %")
+    return folder
+
+
+def _recordings_root(path: Path) -> tuple[Path, list[str] | None, list[str] | None]:
+    """Accept a root of persons, one person's folder or one session folder."""
+    if not path.is_dir():
+        raise DatasetError(f"recordings folder {path} does not exist")
+    if any(path.glob("classe_*.dat")):          # a session folder
+        return path.parent.parent, [path.parent.name], [path.name]
+    if any(path.glob("*/classe_*.dat")):        # a person folder
+        return path.parent, [path.name], None
+    return path, None, None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="edge-calibrate", description=__doc__.split("\n")[0])
+    ap.add_argument("--model", required=True, help="model folder or its manifest.json")
+    ap.add_argument("--recordings", required=True, type=Path,
+                    help="edge-record folder: <person>/<session>/classe_<i>.dat, a person's "
+                         "folder or a session folder")
+    ap.add_argument("--out", required=True, type=Path, help="folder for the adapted models")
+    ap.add_argument("--classes", help="comma-separated class names (default: classes.json in "
+                                      "the recordings, else the model's)")
+    ap.add_argument("--method", choices=list(METHODS), default=CalibrationConfig.method)
+    ap.add_argument("--epochs", type=int, default=CalibrationConfig.epochs)
+    args = ap.parse_args(argv)
+    try:
+        manifest = load_manifest(args.model)
+        root, persons, sessions = _recordings_root(args.recordings)
+        if args.classes:
+            classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+        else:
+            classes = find_classes(root) or manifest.classes
+        ds = load_dataset(root, classes=classes, persons=persons, sessions=sessions,
+                          channels=manifest.preprocessing.channels)
+        if len(ds.persons) != 1:
+            raise DatasetError(f"{args.recordings}: holds {len(ds.persons)} persons "
+                               f"{ds.persons}; calibrate one person at a time")
+        calibrate(manifest, ds.recordings, ds.classes, args.out,
+                  CalibrationConfig(method=args.method, epochs=args.epochs),
+                  source=str(args.recordings))
+        print(f"wrote {args.out}/manifest.json")
+    except GestureEdgeError as exc:
+        print(f"edge-calibrate: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

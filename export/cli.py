@@ -1,0 +1,210 @@
+"""``edge-export``: train the CRNN and the baseline, export fp32/int8/baseline ONNX, gate int8,
+evaluate on held-out people and write the manifest and report.
+
+``make export`` runs ``edge-export --data ../shared/data``, which finds the Myo dataset
+under it and regenerates the release models in ``models/emg-raw/``. ``--quick`` trains
+briefly on large strides, for tests. The run is deterministic: fixed seeds, fixed thread
+count, epoch-based early stopping; the manifest holds no timing, so two runs on the same
+data and library versions write the same model files and manifest (the report adds timings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edge.errors import ConfigError, GestureEdgeError
+from edge.inference import Classifier
+from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation, network_input
+from export.data import Dataset, load_dataset, split_persons, windows_of
+from export.evaluate import evaluate_cross_subject, evaluate_per_user
+from export.metrics import summary
+from export.package import INT8_MAX_LOSS_POINTS, write_models
+from export.report import write_report
+from export.train import TrainConfig, train_baseline, train_crnn
+
+DEFAULT_OUT = Path("models/emg-raw")
+MYO_SUBDIR = Path("myo-armband-dataset/PreTrainingDataset")
+#: Training takes every 10th sample's window: neighbouring windows at stride 5 overlap by 90 %
+#: and add time, not information. Evaluation always uses the manifest's stride.
+TRAIN_STRIDE = 10
+#: Chosen on the validation people (never on the test people).
+FULL_TRAINING = TrainConfig()
+QUICK_TRAINING = TrainConfig(epochs=2, patience=1)
+
+
+def resolve_root(data: Path) -> Path:
+    """``--data`` may be the shared data folder (holding the Myo dataset) or a root itself."""
+    return data / MYO_SUBDIR if (data / MYO_SUBDIR).is_dir() else data
+
+
+def split_sizes(n: int) -> tuple[int, int]:
+    """(test, validation) person counts: 6 + 3 of 22 on the shared set, 1 + 1 when small."""
+    if n >= 16:
+        return 6, 3
+    if n < 3:
+        raise ConfigError(f"need at least 3 persons (train, validation, test), got {n}")
+    return max(1, n // 4), 1
+
+
+def latency_us(clf: Classifier, window: np.ndarray, n: int = 1000, warmup: int = 200
+               ) -> dict[str, float]:
+    """Batch-1 latency percentiles of ``predict`` (preprocessing included), in microseconds."""
+    for _ in range(warmup):
+        clf.predict(window)
+    t = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter_ns()
+        clf.predict(window)
+        t[i] = (time.perf_counter_ns() - t0) / 1000.0
+    return {"p50_us": float(np.percentile(t, 50)), "p90_us": float(np.percentile(t, 90)),
+            "p99_us": float(np.percentile(t, 99)), "queries": n}
+
+
+def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str] | None = None,
+               seed: int = 0, per_user: bool = True, refit: bool | None = None,
+               log: Any = print) -> dict[str, Any]:
+    """The whole export; returns the final manifest dict. Prints progress."""
+    t_start = time.monotonic()
+    root = resolve_root(data)
+    ds: Dataset = load_dataset(root, persons=persons)
+    n_test, n_val = split_sizes(len(ds.persons))
+    train_p, val_p, test_p = split_persons(ds.persons, n_test, n_val, seed)
+    log(f"data: {root} ({len(ds.persons)} persons, {len(ds.recordings)} recordings, classes "
+        f"{list(ds.classes)})")
+    log(f"split (seed {seed}): train {train_p}\n  validation {val_p}\n  test {test_p}")
+    refit = (not quick) if refit is None else refit
+    tcfg = QUICK_TRAINING if quick else FULL_TRAINING
+    tcfg = TrainConfig(**{**tcfg.to_dict(), "seed": seed})
+    train_stride = TRAIN_STRIDE * (2 if quick else 1)
+    pre0 = PreprocessConfig.for_mode("raw")
+    xtr, ytr, _ = windows_of(ds.select(train_p), pre0, stride=train_stride)
+    xva, yva, _ = windows_of(ds.select(val_p), pre0, stride=train_stride)
+    pre = fit_normalisation(xtr, pre0)
+    ntr, nva = network_input(xtr, pre), network_input(xva, pre)
+    log(f"training CRNN on {len(ntr)} windows ({len(nva)} validation), up to {tcfg.epochs} "
+        f"epochs, {tcfg.threads} threads")
+    t0 = time.monotonic()
+    model, history = train_crnn(ntr, ytr, nva, yva, len(ds.classes), tcfg, log=log)
+    fit_p = list(train_p)
+    if refit:
+        # Early stopping chose the epoch count on the validation people; now train again,
+        # same schedule and seed, on training + validation people for that many epochs:
+        # more people is what cross-subject accuracy needs most. The test people stay out.
+        fit_p = sorted(train_p + val_p)
+        xtr = np.concatenate([xtr, xva])
+        ytr = np.concatenate([ytr, yva])
+        pre = fit_normalisation(xtr, pre0)
+        ntr = network_input(xtr, pre)
+        log(f"refit on training + validation people ({len(ntr)} windows) for "
+            f"{history['best_epoch']} epoch(s)")
+        model, _ = train_crnn(ntr, ytr, ntr[:0], ytr[:0], len(ds.classes), tcfg, log=log,
+                              fixed_epochs=int(history["best_epoch"]))
+    t_train = time.monotonic() - t0
+    baseline = train_baseline(feature_input(xtr, pre), ytr)
+    rng = np.random.default_rng(seed)
+    calib = ntr[np.sort(rng.choice(len(ntr), size=min(2048, len(ntr)), replace=False))]
+    def counts(ps: Sequence[str]) -> dict[str, Any]:
+        return {p: v for p, v in ds.summary().items() if p in ps}
+    extra = {
+        "training": {
+            "root": str(root.resolve()), "root_name": str(root.relative_to(data))
+            if root != data else root.name,
+            "persons": {"train": train_p, "validation": val_p, "test": test_p},
+            "fitted_on": fit_p,
+            "refit_on_validation": refit,
+            "sessions": ds.sessions(), "counts": {
+                "train": counts(train_p), "validation": counts(val_p), "test": counts(test_p),
+                "fitted_windows": int(len(ntr)), "validation_windows": int(len(nva))},
+            "train_stride": train_stride, "seed": seed, "quick": quick,
+            "threads": tcfg.threads, "config": tcfg.to_dict(),
+            "history": {k: v for k, v in history.items() if k not in ("seconds", "epochs")},
+            "int8_calibration_windows": int(len(calib)),
+        },
+    }
+    log("exporting fp32, int8 (static QDQ, per-channel, reduce_range), baseline")
+    folder = write_models(out, model, baseline, pre, ds.classes, calib,
+                          created_by="edge-export", extra=extra)
+    folder.manifest["created_from"] = "edge-export" + (" --quick" if quick else "")
+    folder.finish()
+    log(f"evaluating cross-subject on test persons {test_p}")
+    cross = evaluate_cross_subject(out, ds, test_p)
+    for v in ("fp32", "int8", "baseline"):
+        folder.manifest["models"][v]["accuracy"]["cross_subject"] = summary(cross[v])
+        log(f"  {v:8s} mean {cross[v]['mean'] * 100:5.1f} %  min {cross[v]['min'] * 100:5.1f} %")
+    agreement = cross["int8"]["agreement_with_fp32"]
+    fit = folder.apply_int8_gate(cross["fp32"]["mean"], cross["int8"]["mean"], agreement,
+                                 "cross-subject, test persons")
+    if not fit:
+        log(f"WARNING: int8 loses {folder.manifest['models']['int8']['gate']['loss_points']:.2f}"
+            f" points against fp32 (> {INT8_MAX_LOSS_POINTS}); marked UNFIT in the manifest: "
+            f"the runtime refuses it unless forced")
+    pu = None
+    if per_user:
+        log("evaluating per-user (calibrate on cycles 0-1, test on 2-3) on test persons")
+        pu = evaluate_per_user(out, ds, test_p, calibration_cycles=(0, 1), log=log)
+        for v in ("fp32", "int8", "baseline"):
+            folder.manifest["models"][v]["accuracy"]["per_user"] = summary(pu[v])
+            log(f"  {v:8s} mean {pu[v]['mean'] * 100:5.1f} %  min {pu[v]['min'] * 100:5.1f} %")
+    folder.manifest["evaluation"] = {
+        "cross_subject": "model as shipped on the test persons, every window at the "
+                         "manifest's stride",
+        "per_user": None if pu is None else sorted(set(pu["protocols"].values()))[0]
+        + " (edge-calibrate's method, per test person)",
+        "persons": test_p, "int8_agreement_cross_subject": round(agreement, 4),
+        "int8_agreement_per_user": None if pu is None
+        else round(pu["int8"]["agreement_with_fp32"], 4),
+    }
+    folder.finish()
+    lat: dict[str, Any] = {}
+    window = xtr[0]
+    for v in ("fp32", "int8", "baseline"):
+        lat[v] = latency_us(Classifier.from_manifest(out, v, threads=1, force=True), window,
+                            n=300 if quick else 1000, warmup=50 if quick else 200)
+    seconds = time.monotonic() - t_start
+    folder.manifest["training"]["seconds_train"] = t_train
+    folder.manifest["training"]["seconds_total"] = seconds
+    command = "edge-export --data " + str(data) + (" --quick" if quick else "")
+    write_report(out, folder.manifest, cross, pu, lat, command)
+    # Timings go to the report only: the manifest stays byte-identical between runs.
+    del folder.manifest["training"]["seconds_train"], folder.manifest["training"]["seconds_total"]
+    log(f"int8 batch-1 latency p50 {lat['int8']['p50_us']:.0f} us, fp32 "
+        f"{lat['fp32']['p50_us']:.0f} us, baseline {lat['baseline']['p50_us']:.0f} us")
+    log(f"wrote {out}/ (manifest.json, report.md) in {seconds:.0f} s")
+    return folder.manifest
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="edge-export", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True, type=Path,
+                    help="shared data folder (holding myo-armband-dataset/) or a root laid out "
+                         "as <person>/<session>/classe_<i>.dat")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                    help=f"output folder (default {DEFAULT_OUT})")
+    ap.add_argument("--quick", action="store_true", help="short training, for tests")
+    ap.add_argument("--persons", help="comma-separated persons to use (default: all)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-per-user", action="store_true",
+                    help="skip the per-user evaluation (faster)")
+    ap.add_argument("--no-refit", action="store_true",
+                    help="ship the early-stopped model trained on the training people only, "
+                         "instead of refitting on training + validation people")
+    args = ap.parse_args(argv)
+    try:
+        run_export(args.data, args.out, quick=args.quick,
+                   persons=args.persons.split(",") if args.persons else None, seed=args.seed,
+                   per_user=not args.no_per_user, refit=False if args.no_refit else None)
+    except GestureEdgeError as exc:
+        print(f"edge-export: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,235 @@
+"""ONNX export of the CRNN (fp32, dynamic batch), its int8 static QDQ version, and the baseline.
+
+Facts this follows (``../shared/reference/onnxruntime-edge.md``):
+* torch 2.13 exports with the dynamo exporter; a batch-1 example can freeze the batch
+  dimension, so the example has batch 2 and the exported input shape is checked.
+* int8 is static QDQ, per-channel weights, calibrated on real (preprocessed) windows, with
+  ``reduce_range`` (7-bit weights) because x86 CPUs without VNNI saturate U8S8 otherwise.
+  The GRU has no quantised kernel in onnxruntime and stays fp32, so the model is mixed.
+* Files are saved unoptimised; ``edge.inference`` optimises at load for the CPU it runs on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import tempfile
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from onnxruntime.quantization import (
+    CalibrationDataReader,
+    CalibrationMethod,
+    QuantFormat,
+    QuantType,
+    quantize_static,
+)
+from onnxruntime.quantization.shape_inference import quant_pre_process
+from sklearn.pipeline import Pipeline
+
+from edge.errors import ModelError
+from export.model import CRNN
+
+CRNN_INPUT = "emg"
+CRNN_OUTPUTS = ("probs", "embedding")
+BASELINE_INPUT = "features"
+BASELINE_OUTPUT = "probabilities"
+#: Settings of the int8 model, recorded in the manifest.
+QUANT_SETTINGS: dict[str, object] = {
+    "format": "QDQ", "per_channel": True, "reduce_range": True,
+    "activation_type": "QUInt8", "weight_type": "QInt8", "calibrate_method": "MinMax",
+    "fp32_ops": ["GRU", "output Gemm (head)", "Softmax"],
+    "gru_weights": "int8 storage (symmetric, per gate row) + DequantizeLinear; fp32 compute",
+}
+
+
+def strip_debug_info(path: Path) -> Path:
+    """Drop what only a debugger reads: per-node torch stack traces and names, doc strings,
+    intermediate shape annotations (onnxruntime infers them at load). About 15 % of the
+    fp32 file and a third of the int8 one; the graph and its weights are untouched."""
+    model = onnx.load(str(path))
+    for node in model.graph.node:
+        del node.metadata_props[:]
+        node.doc_string = ""
+    for coll in (model.graph.input, model.graph.output, model.graph.initializer):
+        for item in coll:
+            del item.metadata_props[:]
+            item.doc_string = ""
+    del model.graph.value_info[:]
+    del model.metadata_props[:]
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def initializer_bytes(path: Path) -> int:
+    """Bytes of the model's stored tensors (weights, scales, zero points)."""
+    model = onnx.load(str(path))
+    return int(sum(onnx.numpy_helper.to_array(i).nbytes for i in model.graph.initializer))
+
+
+def onnx_input_shape(path: Path) -> list[int | str]:
+    """Shape of the model's first input: ints for fixed dims, names for symbolic ones."""
+    model = onnx.load(str(path))
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    return [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?") for d in dims]
+
+
+def export_crnn(model: CRNN, path: Path) -> Path:
+    """Export ``model`` to ``path`` (one file, no external data) with a dynamic batch.
+
+    Raises ``ModelError`` if the exported input's first dimension is not symbolic.
+    """
+    model.eval()
+    example = torch.zeros(2, model.window, model.channels)
+    batch = torch.export.Dim("batch", min=1, max=65536)
+    # The exporter prints progress to stdout and warns about its own internals; neither
+    # is actionable here and both would drown the training log.
+    # torch logs that optional torchvision ops are skipped: irrelevant to this model.
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(
+            model, (example,), dynamo=True, input_names=[CRNN_INPUT],
+            output_names=list(CRNN_OUTPUTS), dynamic_shapes={"x": {0: batch}},
+            external_data=False, optimize=True)
+    if program is None:
+        raise ModelError("torch.onnx.export returned no program")
+    program.save(str(path), external_data=False)
+    strip_debug_info(path)
+    shape = onnx_input_shape(path)
+    if shape[1:] != [model.window, model.channels] or isinstance(shape[0], int):
+        raise ModelError(f"{path}: exported input shape is {shape}, expected "
+                         f"[batch, {model.window}, {model.channels}] with a dynamic batch")
+    return path
+
+
+#: The dense layers at the end of the CRNN, by their ONNX initializer names (the dynamo
+#: exporter keeps torch's parameter names for Gemm weights).
+DENSE_INITIALIZERS = ("embed.0.weight", "embed.0.bias", "head.weight", "head.bias")
+
+
+def replace_dense(src: Path, dst: Path, model: CRNN) -> Path:
+    """Copy the CRNN ONNX ``src`` to ``dst`` with the dense layers of ``model``.
+
+    Used by calibration methods that change only the dense layers: patching four
+    initializers takes milliseconds, where a fresh torch export takes seconds. The output
+    width follows the model (a new gesture set may have another number of classes).
+    """
+    onx = onnx.load(str(src))
+    state = model.state_dict()
+    names = {n: state[n].detach().numpy().astype(np.float32) for n in DENSE_INITIALIZERS}
+    found = set()
+    for init in onx.graph.initializer:
+        if init.name in names:
+            if tuple(init.dims) != names[init.name].shape and not init.name.startswith("head"):
+                raise ModelError(f"{src}: {init.name} has shape {list(init.dims)}, the model "
+                                 f"{list(names[init.name].shape)}; not the same network")
+            init.CopyFrom(onnx.numpy_helper.from_array(names[init.name], init.name))
+            found.add(init.name)
+    if found != set(names):
+        raise ModelError(f"{src}: no initializers {sorted(set(names) - found)}; not a CRNN "
+                         f"exported by export_crnn")
+    for out in onx.graph.output:
+        if out.name == CRNN_OUTPUTS[0]:
+            out.type.tensor_type.shape.dim[1].dim_value = model.n_classes
+    onnx.checker.check_model(onx)
+    onnx.save(onx, str(dst))
+    return dst
+
+
+class WindowReader(CalibrationDataReader):
+    """Feeds preprocessed real windows to the int8 calibration, a batch at a time."""
+
+    def __init__(self, x: np.ndarray, input_name: str = CRNN_INPUT, batch: int = 64) -> None:
+        self._batches: Iterator[np.ndarray] = iter(
+            [x[i:i + batch] for i in range(0, len(x), batch)])
+        self._name = input_name
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        nxt = next(self._batches, None)
+        return None if nxt is None else {self._name: nxt}
+
+
+def quantize_crnn(fp32_path: Path, int8_path: Path, calibration: np.ndarray) -> Path:
+    """Static QDQ int8 of ``fp32_path``, calibrated on ``calibration`` (network input)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        # Shape inference + hardware-independent folding (BatchNorm into Conv) first, as
+        # onnxruntime recommends before static quantisation.
+        quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=False)
+        # The output layer and softmax stay fp32: a per-user LDA head has logits spanning
+        # hundreds of units, which 8-bit activations cannot resolve (int8 lost 7 points
+        # on a calibrated model with them quantised); they are 0.5 k weights, so the size
+        # cost is nothing.
+        graph = onnx.load(str(pre)).graph
+        keep_fp32 = [n.name for n in graph.node
+                     if "head.weight" in n.input or n.op_type == "Softmax"]
+        quantize_static(
+            str(pre), str(int8_path), WindowReader(calibration),
+            quant_format=QuantFormat.QDQ, per_channel=True, reduce_range=True,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep_fp32)
+    return strip_debug_info(int8_gru_weights(int8_path))
+
+
+def int8_gru_weights(path: Path) -> Path:
+    """Store the GRU's weight matrices as int8 with a DequantizeLinear in front (in place).
+
+    onnxruntime has no quantised GRU, so static quantisation leaves its weights fp32 and they
+    are most of the int8 file. Weight-only storage keeps the arithmetic fp32 (the
+    DequantizeLinear of a constant runs once per call, or is folded at load) and cuts the
+    file: symmetric int8, one scale per gate row (axis 1 of ``[dirs, 3*hidden, in]``).
+    """
+    model = onnx.load(str(path))
+    inits = {i.name: i for i in model.graph.initializer}
+    new_nodes = []
+    for node in model.graph.node:
+        if node.op_type != "GRU":
+            continue
+        for pos in (1, 2):  # W and R; the bias (input 3) stays fp32, it is tiny
+            name = node.input[pos]
+            if name not in inits:
+                continue
+            w = onnx.numpy_helper.to_array(inits[name]).astype(np.float32)
+            scale = np.abs(w).max(axis=(0, 2)) / 127.0
+            scale = np.where(scale > 0, scale, 1.0).astype(np.float32)
+            q = np.clip(np.round(w / scale[None, :, None]), -127, 127).astype(np.int8)
+            model.graph.initializer.remove(inits[name])
+            model.graph.initializer.extend([
+                onnx.numpy_helper.from_array(q, f"{name}_int8"),
+                onnx.numpy_helper.from_array(scale, f"{name}_int8_scale"),
+                onnx.numpy_helper.from_array(np.zeros_like(scale, dtype=np.int8),
+                                             f"{name}_int8_zero_point")])
+            new_nodes.append(onnx.helper.make_node(
+                "DequantizeLinear", [f"{name}_int8", f"{name}_int8_scale",
+                                     f"{name}_int8_zero_point"], [name], axis=1,
+                name=f"{name}_dequantize"))
+    # Dequantize nodes go first so the graph stays topologically sorted.
+    nodes = list(model.graph.node)
+    del model.graph.node[:]
+    model.graph.node.extend(new_nodes + nodes)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def export_baseline(pipe: Pipeline, n_features: int, path: Path) -> Path:
+    """The scaler + LDA pipeline through skl2onnx, with a probability tensor output."""
+    from skl2onnx import convert_sklearn
+    from skl2onnx.common.data_types import FloatTensorType
+
+    clf = pipe.steps[-1][1]
+    onx = convert_sklearn(
+        pipe, initial_types=[(BASELINE_INPUT, FloatTensorType([None, n_features]))],
+        options={id(clf): {"zipmap": False}}, target_opset={"": 17, "ai.onnx.ml": 3})
+    # skl2onnx names the graph with a random UUID; a fixed name keeps the export
+    # byte-for-byte reproducible.
+    onx.graph.name = "hudgins_lda"
+    path.write_bytes(onx.SerializeToString())
+    return path

@@ -1,0 +1,154 @@
+"""Write a model folder: fp32 + int8 CRNN, baseline, torch checkpoint, manifest.
+
+Shared by ``edge-export`` (models trained on many people) and ``edge-calibrate`` (a model
+adapted to one person), so both produce the same layout and manifest schema.
+"""
+
+from __future__ import annotations
+
+import platform
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from sklearn.pipeline import Pipeline
+
+from edge.errors import ModelError
+from edge.inference import Classifier, sha256_file
+from edge.manifest import SCHEMA_VERSION, write_manifest
+from edge.preprocess import PreprocessConfig
+from export.model import CRNN
+from export.onnx_export import (
+    BASELINE_INPUT,
+    BASELINE_OUTPUT,
+    CRNN_INPUT,
+    CRNN_OUTPUTS,
+    QUANT_SETTINGS,
+    export_baseline,
+    export_crnn,
+    initializer_bytes,
+    quantize_crnn,
+    replace_dense,
+)
+
+FILES = {"fp32": "crnn_fp32.onnx", "int8": "crnn_int8.onnx", "baseline": "baseline_lda.onnx"}
+CHECKPOINT = "crnn.pt"
+#: int8 is unfit when it loses more than this many accuracy points against fp32 on
+#: held-out people: beyond that the smaller model is not worth its errors.
+INT8_MAX_LOSS_POINTS = 1.0
+
+
+def library_versions() -> dict[str, str]:
+    import onnx
+    import onnxruntime
+    import onnxscript
+    import skl2onnx
+    import sklearn
+
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "torch": torch.__version__, "onnx": onnx.__version__,
+            "onnxscript": onnxscript.__version__, "onnxruntime": onnxruntime.__version__,
+            "scikit-learn": sklearn.__version__, "skl2onnx": skl2onnx.__version__}
+
+
+def save_checkpoint(model: CRNN, path: Path) -> Path:
+    """Weights plus architecture, so ``edge-calibrate`` can rebuild and fine-tune the CRNN."""
+    torch.save({"state_dict": model.state_dict(), "architecture": {
+        "n_classes": model.n_classes, "window": model.window, "channels": model.channels,
+        "hidden": model.gru.hidden_size, "embedding": model.embed[0].out_features,
+        "dropout": float(model.drop.p), "feature_skip": model.feature_skip}}, path)
+    return path
+
+
+def load_checkpoint(path: Path) -> CRNN:
+    if not path.is_file():
+        raise ModelError(f"{path}: CRNN checkpoint missing; re-export the model with edge-export")
+    blob = torch.load(path, weights_only=True)
+    model = CRNN(**blob["architecture"])
+    model.load_state_dict(blob["state_dict"])
+    model.eval()
+    return model
+
+
+def file_record(path: Path) -> dict[str, Any]:
+    return {"file": path.name, "sha256": sha256_file(path), "size_bytes": path.stat().st_size}
+
+
+@dataclass
+class ModelFolder:
+    """A folder being written; ``manifest`` is completed by the caller, then ``finish``."""
+
+    out: Path
+    manifest: dict[str, Any]
+
+    def classifier(self, variant: str, threads: int = 2) -> Classifier:
+        return Classifier.from_manifest(self.out, variant, threads=threads, force=True)
+
+    def apply_int8_gate(self, fp32_acc: float, int8_acc: float, agreement: float,
+                        where: str, max_loss_points: float = INT8_MAX_LOSS_POINTS) -> bool:
+        """Mark int8 fit or unfit from accuracies (fractions) measured on ``where``."""
+        loss = (fp32_acc - int8_acc) * 100.0
+        fit = loss <= max_loss_points
+        entry = self.manifest["models"]["int8"]
+        entry["fit"] = fit
+        entry["gate"] = {"max_loss_points": max_loss_points, "loss_points": round(loss, 3),
+                         "fp32_accuracy": round(fp32_acc, 4), "int8_accuracy": round(int8_acc, 4),
+                         "agreement": round(agreement, 4), "measured_on": where}
+        return fit
+
+    def finish(self) -> Path:
+        return write_manifest(self.manifest, self.out)
+
+
+def write_models(out: Path, model: CRNN, baseline: Pipeline, cfg: PreprocessConfig,
+                 classes: tuple[str, ...], calibration: np.ndarray, created_by: str,
+                 extra: dict[str, Any], dense_from: Path | None = None) -> ModelFolder:
+    """Export every file into ``out`` and write a provisional manifest (int8 not yet gated).
+
+    ``calibration`` holds network-input windows for the int8 calibration (real data).
+    ``extra`` is merged into the manifest (training, evaluation records). ``dense_from``
+    names an fp32 ONNX of the same network that differs from ``model`` only in its dense
+    layers: it is patched instead of exported again (fast per-user calibration).
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    if model.n_classes != len(classes):
+        raise ModelError(f"model has {model.n_classes} outputs but {len(classes)} class names")
+    if dense_from is not None:
+        fp32 = replace_dense(dense_from, out / FILES["fp32"], model)
+    else:
+        fp32 = export_crnn(model, out / FILES["fp32"])
+    int8 = quantize_crnn(fp32, out / FILES["int8"], calibration)
+    base = export_baseline(baseline, 4 * cfg.channels, out / FILES["baseline"])
+    ckpt = save_checkpoint(model, out / CHECKPOINT)
+    crnn_input = {"name": CRNN_INPUT, "shape": ["batch", cfg.window, cfg.channels],
+                  "dtype": "float32"}
+    models: dict[str, Any] = {
+        "fp32": {**file_record(fp32), "input": crnn_input, "output": CRNN_OUTPUTS[0],
+                 "kind": "crnn", "accuracy": {}},
+        "int8": {**file_record(int8), "input": crnn_input, "output": CRNN_OUTPUTS[0],
+                 "kind": "crnn", "accuracy": {}, "fit": True,
+                 "quantisation": QUANT_SETTINGS},
+        "baseline": {**file_record(base), "kind": "hudgins-lda", "accuracy": {},
+                     "input": {"name": BASELINE_INPUT, "shape": ["batch", 4 * cfg.channels],
+                               "dtype": "float32"}, "output": BASELINE_OUTPUT,
+                     "features": "hudgins (mav, zc, ssc, wl per channel), then StandardScaler "
+                                 "+ LDA (lsqr, auto shrinkage)"},
+    }
+    manifest: dict[str, Any] = {
+        "schema_version": SCHEMA_VERSION, "kind": "emg-gesture", "created_by": created_by,
+        "created_from": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "classes": list(classes), "preprocessing": cfg.to_dict(), "models": models,
+        "checkpoint": {**file_record(ckpt), "architecture": "CRNN (export/model.py)"},
+        "sizes": {"int8_over_fp32": round(int8.stat().st_size / fp32.stat().st_size, 3),
+                  # Weights alone, without the graph structure (the QDQ graph has ~80 nodes
+                  # and their tensor names, which int8 cannot shrink).
+                  "int8_over_fp32_weights": round(initializer_bytes(int8)
+                                                  / initializer_bytes(fp32), 3)},
+        "versions": library_versions(), **extra,
+    }
+    folder = ModelFolder(out, manifest)
+    folder.finish()
+    return folder
