@@ -1,0 +1,275 @@
+"""Gesture-to-command maps (defaults and profile tables) and the diff-drive rate limiter.
+
+A map is a plain ``dict[str, Command]``: gesture name to the command its firing sends. A
+``BaseVelocity`` in a map is a *target*; ``GestureMapper`` passes it through ``DriveLimiter`` so
+the base never exceeds its velocity or acceleration limits whatever the recogniser does.
+
+Profiles write actions as small TOML tables (see ``parse_action``)::
+
+    hand_close = { kind = "gripper", position = 1.0 }
+    wrist_flexion = { kind = "joint", joint = "shoulder_pan", delta_deg = 5.0 }
+    ulnar_deviation = { kind = "cartesian", axis = "z", metres = -0.05 }
+    radial_deviation = { kind = "drive", v = 0.15, w = 0.0 }
+    fist = { kind = "stop" }
+    neutral = { kind = "none" }
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from edge.commands import (
+    UR3_JOINTS,
+    BaseVelocity,
+    CartesianStep,
+    Command,
+    GripperCommand,
+    JointJog,
+    Stop,
+)
+from edge.decision import NS_PER_S
+from edge.errors import ConfigError
+
+#: The shared dataset's seven gestures in model output order (file ``classe_<i>.dat`` is i % 7).
+SHARED7_LABELS: tuple[str, ...] = (
+    "neutral", "radial_deviation", "wrist_flexion", "ulnar_deviation",
+    "wrist_extension", "hand_close", "hand_open",
+)
+#: The Myo paper's ten gestures (rest first).
+MYO10_LABELS: tuple[str, ...] = (
+    "rest", "close", "open", "fist", "right", "left",
+    "thumb_up", "thumb_down", "supination", "pronation",
+)
+
+# One jog is 5 degrees: small enough that a misrecognition moves the arm little, large enough
+# that a held gesture (repeating every 0.5 s) moves at a usable 10 deg/s.
+JOG_DEG = 5.0
+# The motion-history paper's Cartesian step.
+STEP_M = 0.05
+# Largest single jog / step a profile may ask for: a wrong firing must never swing the arm far.
+MAX_JOG_DEG = 15.0
+MAX_STEP_M = 0.10
+JOG = math.radians(JOG_DEG)
+
+# UR3 convention: positive shoulder_pan is counter-clockwise seen from above (z up); negative
+# shoulder_lift raises the upper arm.
+DEFAULT_MAPS: dict[str, dict[str, Command | None]] = {
+    "myo10": {
+        "rest": None,
+        "close": GripperCommand(1.0),
+        "open": GripperCommand(0.0),
+        "fist": GripperCommand(0.5),
+        "right": JointJog("shoulder_pan_joint", -JOG),  # clockwise
+        "left": JointJog("shoulder_pan_joint", +JOG),  # counter-clockwise
+        "thumb_up": JointJog("shoulder_lift_joint", -JOG),  # up
+        "thumb_down": JointJog("shoulder_lift_joint", +JOG),  # down
+        "supination": JointJog("wrist_3_joint", +JOG),
+        "pronation": JointJog("wrist_3_joint", -JOG),
+    },
+    "shared7": {
+        "neutral": None,
+        "hand_close": GripperCommand(1.0),
+        "hand_open": GripperCommand(0.0),
+        "wrist_flexion": JointJog("shoulder_pan_joint", +JOG),  # counter-clockwise
+        "wrist_extension": JointJog("shoulder_pan_joint", -JOG),  # clockwise
+        "radial_deviation": JointJog("shoulder_lift_joint", -JOG),  # up
+        "ulnar_deviation": JointJog("shoulder_lift_joint", +JOG),  # down
+    },
+    # The end effector in Cartesian steps (motion-history paper): deviations move up/down,
+    # flexion/extension left/right (base y), hands the gripper.
+    "shared7_cartesian": {
+        "neutral": None,
+        "hand_close": GripperCommand(1.0),
+        "hand_open": GripperCommand(0.0),
+        "radial_deviation": CartesianStep("z", +STEP_M),
+        "ulnar_deviation": CartesianStep("z", -STEP_M),
+        "wrist_flexion": CartesianStep("y", +STEP_M),
+        "wrist_extension": CartesianStep("y", -STEP_M),
+    },
+    # The diff-drive base: deviations drive, flexion/extension turn, a closed hand stops.
+    "shared7_base": {
+        "neutral": None,
+        "radial_deviation": BaseVelocity(0.15, 0.0),
+        "ulnar_deviation": BaseVelocity(-0.10, 0.0),
+        "wrist_flexion": BaseVelocity(0.0, 0.5),  # left (REP-103)
+        "wrist_extension": BaseVelocity(0.0, -0.5),  # right
+        "hand_close": Stop(),
+        "hand_open": None,
+    },
+}
+PRESET_LABELS: dict[str, tuple[str, ...]] = {
+    "myo10": MYO10_LABELS,
+    "shared7": SHARED7_LABELS,
+    "shared7_cartesian": SHARED7_LABELS,
+    "shared7_base": SHARED7_LABELS,
+}
+
+_ACTION_FIELDS: dict[str, tuple[str, ...]] = {
+    "none": (),
+    "stop": (),
+    "gripper": ("position", "max_effort"),
+    "joint": ("joint", "delta_deg"),
+    "cartesian": ("axis", "metres"),
+    "drive": ("v", "w"),
+}
+
+
+def _number(where: str, table: Mapping[str, Any], key: str, default: float | None = None) -> float:
+    if key not in table:
+        if default is None:
+            raise ConfigError(f"{where}: missing field {key!r}")
+        return default
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}.{key} = {value!r}; allowed: a finite number")
+    return float(value)
+
+
+def parse_action(where: str, table: Mapping[str, Any]) -> Command | None:
+    """One action table (see the module docstring) as a command; None for ``kind = "none"``.
+
+    ``where`` names the table in errors (e.g. ``map.gestures.hand_close``).
+    """
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where} = {table!r}; allowed: a table such as {{ kind = \"stop\" }}")
+    kind = table.get("kind")
+    if kind not in _ACTION_FIELDS:
+        raise ConfigError(f"{where}.kind = {kind!r}; allowed: {sorted(_ACTION_FIELDS)}")
+    allowed = ("kind", *_ACTION_FIELDS[kind])
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown field {unknown[0]!r} for kind {kind!r}; allowed: {list(allowed)}"
+        )
+    if kind == "none":
+        return None
+    if kind == "stop":
+        return Stop()
+    if kind == "gripper":
+        pos = _number(where, table, "position")
+        if not 0.0 <= pos <= 1.0:
+            raise ConfigError(f"{where}.position = {pos}; allowed: 0.0 (open) .. 1.0 (closed)")
+        effort = _number(where, table, "max_effort", 0.0)
+        if effort < 0.0:
+            raise ConfigError(f"{where}.max_effort = {effort}; allowed: >= 0 (0: driver default)")
+        return GripperCommand(pos, effort)
+    if kind == "joint":
+        joint = table.get("joint")
+        name = joint if joint in UR3_JOINTS else f"{joint}_joint"
+        if name not in UR3_JOINTS:
+            raise ConfigError(f"{where}.joint = {joint!r}; allowed: {list(UR3_JOINTS)}")
+        delta = _number(where, table, "delta_deg")
+        if not 0.0 < abs(delta) <= MAX_JOG_DEG:
+            raise ConfigError(
+                f"{where}.delta_deg = {delta}; allowed: non-zero, at most {MAX_JOG_DEG} deg"
+                " per firing (a wrong firing must not swing the arm far)"
+            )
+        return JointJog(name, math.radians(delta))
+    if kind == "cartesian":
+        axis = table.get("axis")
+        if axis not in ("x", "y", "z"):
+            raise ConfigError(f"{where}.axis = {axis!r}; allowed: ['x', 'y', 'z']")
+        metres = _number(where, table, "metres", STEP_M)
+        if not 0.0 < abs(metres) <= MAX_STEP_M:
+            raise ConfigError(
+                f"{where}.metres = {metres}; allowed: non-zero, at most {MAX_STEP_M} m per step"
+            )
+        return CartesianStep(axis, metres)
+    v = _number(where, table, "v", 0.0)
+    w = _number(where, table, "w", 0.0)
+    return BaseVelocity(v, w)
+
+
+@dataclass(frozen=True)
+class DriveLimits:
+    """Limits of the diff-drive base; every default says why."""
+
+    # Walking pace indoors: a misrecognised gesture must not drive the base into someone.
+    max_v: float = 0.3
+    # 45 deg/s: fast enough to turn on the spot, slow enough to follow by eye.
+    max_w: float = math.radians(45.0)
+    # 0.5 m/s^2 keeps a small base from tipping or slipping when a command jumps.
+    max_acc: float = 0.5
+    max_alpha: float = 2.0
+    # The diff-drive controller brakes to zero after 0.5 s without commands (cmd_vel_timeout),
+    # so a command older than this starts again from standstill.
+    idle_s: float = 0.5
+    # Time credited for the first command after standstill (one decision repeat period).
+    first_dt_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("max_v", "max_w", "max_acc", "max_alpha", "idle_s", "first_dt_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"drive.{name} = {value}; allowed: a number > 0")
+
+
+class DriveLimiter:
+    """Clamps (v, w) targets to velocity limits and their change to acceleration limits.
+
+    Driven by the timestamps passed in; pure apart from its remembered last output.
+    """
+
+    def __init__(self, limits: DriveLimits) -> None:
+        self.limits = limits
+        self._v = 0.0
+        self._w = 0.0
+        self._t: int | None = None
+
+    def reset(self, t_ns: int | None = None) -> None:
+        """Forget the previous output: the base is (or is being brought) at standstill."""
+        self._v, self._w, self._t = 0.0, 0.0, t_ns
+
+    def step(self, target: BaseVelocity, t_ns: int) -> BaseVelocity:
+        """The command to send at ``t_ns`` on the way to ``target``."""
+        lim = self.limits
+        if self._t is None or (t_ns - self._t) / NS_PER_S > lim.idle_s:
+            self._v = self._w = 0.0
+            dt = lim.first_dt_s
+        else:
+            dt = max(0.0, (t_ns - self._t) / NS_PER_S)
+        v = _clamp(target.v, -lim.max_v, lim.max_v)
+        w = _clamp(target.w, -lim.max_w, lim.max_w)
+        v = _clamp(v, self._v - lim.max_acc * dt, self._v + lim.max_acc * dt)
+        w = _clamp(w, self._w - lim.max_alpha * dt, self._w + lim.max_alpha * dt)
+        self._v, self._w, self._t = v, w, t_ns
+        return BaseVelocity(v, w)
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+class GestureMapper:
+    """Gesture name to the command to send, with drive targets rate limited.
+
+    ``command`` never blocks; unknown or unmapped gestures give None.
+    """
+
+    def __init__(self, actions: Mapping[str, Command | None], drive: DriveLimits) -> None:
+        self.actions = dict(actions)
+        self.limiter = DriveLimiter(drive)
+
+    @property
+    def stop_gestures(self) -> tuple[str, ...]:
+        """Gestures whose command is ``Stop``."""
+        return tuple(g for g, c in self.actions.items() if isinstance(c, Stop))
+
+    def command(self, gesture: str, t_ns: int, *, repeat: bool = False) -> Command | None:
+        """The command for a firing of ``gesture`` at ``t_ns``.
+
+        ``repeat`` marks a firing of a held gesture: relative commands (jogs, steps,
+        velocities, stop) repeat, an absolute gripper position does not (the goal is already
+        on its way; re-sending it only pre-empts the running action goal).
+        """
+        action = self.actions.get(gesture)
+        if repeat and isinstance(action, GripperCommand):
+            return None
+        if isinstance(action, BaseVelocity):
+            return self.limiter.step(action, t_ns)
+        if isinstance(action, Stop):
+            self.limiter.reset(t_ns)
+        return action

@@ -1,0 +1,362 @@
+"""The four-stage runtime: acquisition, recognition, decision, transmission, one thread each.
+
+Stages are connected by bounded ``DropOldestQueue``s: when a stage falls behind, the oldest
+waiting item is dropped and counted (a robot wants the newest gesture, not a backlog), and
+acquisition never blocks on a slow consumer. Every item carries the ``time.monotonic_ns`` stamp
+of each stage it passed, starting with the arrival stamp of the window's newest sample as the
+ring recorded it (``sample``), then ``acquired``, ``recognised``, ``decided`` and ``sent``.
+
+``Pipeline`` knows nothing of BLE, ONNX or ROS: it reads a ``SampleRing``, calls a
+``Recogniser`` (``edge.inference.Classifier`` is one), the decision layer and a
+``GestureMapper``, and hands each ``Decision`` to a ``CommandSink`` (the ROS node implements it;
+tests inject a recording sink).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Generic, Protocol, TypeVar
+
+import numpy as np
+
+from edge.decision import Decision, DecisionLayer
+from edge.errors import ConfigError, DataOverwrittenError, SafetyError
+from edge.mapping import GestureMapper
+from edge.ringbuffer import SampleRing
+
+T = TypeVar("T")
+STAGES = ("sample", "acquired", "recognised", "decided", "sent")
+# Consecutive windows further apart than this (one 260 ms window) mean the sensor went quiet;
+# the decision layer then forgets what it saw before.
+RESET_AFTER_NS = 260_000_000
+
+
+class Recogniser(Protocol):
+    """Anything that turns one raw window into class probabilities."""
+
+    def predict(self, window: np.ndarray) -> np.ndarray:
+        """Probabilities (n_classes,) for a (W, C) window of raw samples; blocks for one
+        inference (about a millisecond on the target CPUs)."""
+        ...
+
+
+class CommandSink(Protocol):
+    """Where decisions go: the ROS node, or a recording sink in tests.
+
+    ``send`` is called from the transmission thread for every decision, with or without a
+    command (a decision without a command still proves the recogniser is alive, which is what
+    the node's watchdog needs). It should return within a few milliseconds: a slow sink makes
+    the transmission queue drop its oldest decisions. Raising ``SafetyError`` refuses that one
+    command (counted, the pipeline goes on); any other exception stops the pipeline.
+    """
+
+    def send(self, decision: Decision) -> None: ...
+
+
+class DropOldestQueue(Generic[T]):
+    """A bounded FIFO whose ``put`` never blocks: when full it drops (and counts) the oldest."""
+
+    def __init__(self, maxsize: int) -> None:
+        if maxsize < 1:
+            raise ConfigError(f"queue size must be at least 1, got {maxsize}")
+        self._items: deque[T] = deque()
+        self._maxsize = maxsize
+        self._cond = threading.Condition(threading.Lock())
+        self.dropped = 0
+
+    def put(self, item: T) -> bool:
+        """Append ``item``; returns False when the oldest item had to be dropped for it."""
+        with self._cond:
+            dropped = len(self._items) >= self._maxsize
+            if dropped:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self._cond.notify()
+            return not dropped
+
+    def get(self, timeout_s: float) -> T | None:
+        """The oldest item, waiting at most ``timeout_s`` seconds; None if none came."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: bool(self._items), timeout=timeout_s):
+                return None
+            return self._items.popleft()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+@dataclass
+class _Item:
+    first_index: int
+    window: np.ndarray
+    stage_ns: dict[str, int]
+    gap: bool = False
+    probabilities: np.ndarray | None = None
+    decision: Decision | None = None
+
+
+class _End:
+    """Sentinel that drains the stages in order on a graceful stop."""
+
+
+_END = _End()
+
+
+@dataclass
+class PipelineStats:
+    """Counters of one run (each written by one thread only; read them after ``stop``)."""
+
+    windows: int = 0
+    skipped_windows: int = 0
+    gap_windows: int = 0
+    recognised: int = 0
+    decisions: int = 0
+    commands: int = 0
+    refused: int = 0
+    decision_resets: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "windows": self.windows, "skipped_windows": self.skipped_windows,
+            "gap_windows": self.gap_windows, "recognised": self.recognised,
+            "decisions": self.decisions, "commands": self.commands, "refused": self.refused,
+            "decision_resets": self.decision_resets,
+            "dropped": dict(self.dropped),
+        }
+
+
+class Pipeline:
+    """Acquisition -> recognition -> decision -> transmission, each on its own thread.
+
+    ``window`` and ``stride`` are in samples. ``on_decision`` (optional) is called from the
+    transmission thread after each ``sink.send``; ``on_refused(decision, error)`` when the sink
+    refused a command. ``clock`` is injectable for tests (default ``time.monotonic_ns``).
+    """
+
+    def __init__(
+        self,
+        ring: SampleRing,
+        recogniser: Recogniser,
+        decision: DecisionLayer,
+        mapper: GestureMapper,
+        sink: CommandSink,
+        *,
+        window: int,
+        stride: int,
+        queue_depth: int = 4,
+        join_timeout_s: float = 2.0,
+        poll_s: float = 0.05,
+        on_decision: Callable[[Decision], None] | None = None,
+        on_refused: Callable[[Decision, SafetyError], None] | None = None,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        if window < 1 or window > ring.capacity:
+            raise ConfigError(f"window = {window} samples; allowed: 1 .. ring capacity"
+                              f" {ring.capacity}")
+        if stride < 1:
+            raise ConfigError(f"stride = {stride} samples; allowed: >= 1")
+        self.ring = ring
+        self.recogniser = recogniser
+        self.decision = decision
+        self.mapper = mapper
+        self.sink = sink
+        self.window = window
+        self.stride = stride
+        self.join_timeout_s = join_timeout_s
+        self.poll_s = poll_s
+        self.on_decision = on_decision
+        self.on_refused = on_refused
+        self.clock = clock
+        self.queues: dict[str, DropOldestQueue[_Item | _End]] = {
+            "recognition": DropOldestQueue(queue_depth),
+            "decision": DropOldestQueue(queue_depth),
+            "transmission": DropOldestQueue(queue_depth),
+        }
+        self.stats = PipelineStats()
+        self.failure: BaseException | None = None
+        self._acq_stop = threading.Event()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    # ---- lifecycle ----------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the four threads; returns at once."""
+        if self._threads:
+            raise RuntimeError("Pipeline.start called twice; make a new Pipeline")
+        targets = (
+            ("acquisition", self._acquisition),
+            ("recognition", self._recognition),
+            ("decision", self._decision),
+            ("transmission", self._transmission),
+        )
+        for name, target in targets:
+            t = threading.Thread(target=self._guard, args=(target,), name=f"edge-{name}",
+                                 daemon=True)
+            self._threads.append(t)
+            t.start()
+
+    @property
+    def running(self) -> bool:
+        return any(t.is_alive() for t in self._threads)
+
+    def stop(self, *, drain: bool = True) -> list[str]:
+        """Stop all stages; returns the names of threads that did not end in time.
+
+        With ``drain`` the windows already acquired pass through every stage first. Blocks at
+        most about ``join_timeout_s`` per thread.
+        """
+        self._acq_stop.set()
+        alive: list[str] = []
+        acq = self._threads[0] if self._threads else None
+        if acq is not None:
+            acq.join(self.join_timeout_s)
+        if drain and acq is not None and not acq.is_alive():
+            self.queues["recognition"].put(_END)
+        else:
+            self._stop.set()
+        for t in self._threads:
+            t.join(self.join_timeout_s)
+            if t.is_alive():
+                alive.append(t.name)
+        self._stop.set()
+        self.stats.dropped = {k: q.dropped for k, q in self.queues.items()}
+        return alive
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until the pipeline failed or stopped, at most ``timeout_s``; True if it did."""
+        return self._stop.wait(timeout_s)
+
+    def _guard(self, target: Callable[[], None]) -> None:
+        try:
+            target()
+        except BaseException as exc:  # recorded and re-raised by the owner (edge-run)
+            if self.failure is None:
+                self.failure = exc
+            self._acq_stop.set()
+            self._stop.set()
+
+    # ---- stages -------------------------------------------------------------------------
+
+    def _acquisition(self) -> None:
+        ring, w, s = self.ring, self.window, self.stride
+        out = self.queues["recognition"]
+        next_end = max(w, ring.head)  # start with the newest data, not a backlog
+        while not self._acq_stop.is_set():
+            if not ring.wait_for(next_end - 1, timeout_s=self.poll_s):
+                continue
+            behind = ring.head - next_end
+            if behind >= s:
+                # This thread was starved: jump to the newest window on the stride grid.
+                skip = behind // s
+                next_end += skip * s
+                self.stats.skipped_windows += skip
+            start = next_end - w
+            try:
+                win = ring.read(start, w)
+            except DataOverwrittenError:
+                self.stats.skipped_windows += 1
+                next_end = max(w, ring.head)
+                continue
+            stamps = {"sample": int(win.t_ns[-1]), "acquired": self.clock()}
+            gap = any(start < g.index < next_end for g in ring.gaps(since=start + 1))
+            self.stats.gap_windows += gap
+            out.put(_Item(start, win.data, stamps, gap))
+            self.stats.windows += 1
+            next_end += s
+
+    def _next(self, name: str) -> _Item | _End | None:
+        return self.queues[name].get(self.poll_s)
+
+    def _recognition(self) -> None:
+        out = self.queues["decision"]
+        while not self._stop.is_set():
+            item = self._next("recognition")
+            if item is None:
+                continue
+            if isinstance(item, _End):
+                out.put(item)
+                return
+            item.probabilities = np.asarray(self.recogniser.predict(item.window))
+            item.stage_ns["recognised"] = self.clock()
+            self.stats.recognised += 1
+            out.put(item)
+
+    def _decision(self) -> None:
+        out = self.queues["transmission"]
+        last_t: int | None = None
+        while not self._stop.is_set():
+            item = self._next("decision")
+            if item is None:
+                continue
+            if isinstance(item, _End):
+                out.put(item)
+                return
+            assert item.probabilities is not None
+            t = item.stage_ns["sample"]
+            if last_t is not None and t - last_t > RESET_AFTER_NS:
+                # The sensor stalled or reconnected: the votes, counter and hold describe
+                # the arm before the silence, not now. Start afresh.
+                self.decision.reset()
+                self.stats.decision_resets += 1
+            last_t = t
+            verdict = self.decision.update(t, item.probabilities)
+            command = (self.mapper.command(verdict.fire, t, repeat=verdict.reason == "repeat")
+                       if verdict.fire else None)
+            item.stage_ns["decided"] = self.clock()
+            item.decision = Decision(t, verdict.label, verdict.confidence, command,
+                                     item.stage_ns, verdict.reason)
+            out.put(item)
+
+    def _transmission(self) -> None:
+        while not self._stop.is_set():
+            item = self._next("transmission")
+            if item is None:
+                continue
+            if isinstance(item, _End):
+                return
+            dec = item.decision
+            assert dec is not None
+            try:
+                self.sink.send(dec)
+            except SafetyError as exc:
+                self.stats.refused += 1
+                if self.on_refused is not None:
+                    self.on_refused(dec, exc)
+            else:
+                self.stats.commands += dec.command is not None
+            dec.stage_ns["sent"] = self.clock()
+            self.stats.decisions += 1
+            if self.on_decision is not None:
+                self.on_decision(dec)
+
+
+class NullSink:
+    """A sink that drops every decision (``edge-run --no-robots``: they are only printed)."""
+
+    def send(self, decision: Decision) -> None:
+        return None
+
+
+class RecordingSink:
+    """A sink that keeps every decision it was sent (for tests and dry runs). Never blocks."""
+
+    def __init__(self) -> None:
+        self.decisions: list[Decision] = []
+        self._lock = threading.Lock()
+
+    def send(self, decision: Decision) -> None:
+        with self._lock:
+            self.decisions.append(decision)
+
+    @property
+    def commands(self) -> list[object]:
+        with self._lock:
+            return [d.command for d in self.decisions if d.command is not None]

@@ -1,0 +1,89 @@
+"""``edge-profile``: the variant choice rule, and a short real run writing a report."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from fake_models import write_model_folder
+
+from edge.profile import Latency, VariantResult, choose, main
+
+
+def result(variant: str, p90: float, threads: int = 1, fit: bool = True,
+           accuracy: float | None = None, worst: float | None = None,
+           p99: float | None = None) -> VariantResult:
+    lat = Latency(p50=p90 * 0.9, p90=p90, p99=p99 or p90 * 1.2, max=p90 * 2, mean=p90 * 0.9,
+                  count=1024)
+    return VariantResult(variant, threads, "crnn", fit, accuracy, lat, lat, worst)
+
+
+def test_the_faster_of_equally_accurate_variants_wins() -> None:
+    best, reasons = choose([result("fp32", 400, accuracy=87.0), result("int8", 600,
+                                                                       accuracy=86.5)])
+    assert best.variant == "fp32"
+    assert any("600" in r for r in reasons)
+
+
+def test_accuracy_comes_before_speed() -> None:
+    best, _ = choose([result("fp32", 400, accuracy=87.0), result("baseline", 80,
+                                                                 accuracy=70.0)])
+    assert best.variant == "fp32"
+
+
+def test_the_worst_person_breaks_a_tie_of_means() -> None:
+    best, reasons = choose([result("baseline", 150, accuracy=69.8, worst=43.9),
+                            result("fp32", 210, accuracy=69.5, worst=49.3)])
+    assert best.variant == "fp32"
+    assert any("worst person" in r for r in reasons)
+
+
+def test_too_slow_for_the_period_is_not_a_candidate() -> None:
+    best, reasons = choose([result("fp32", 4000, accuracy=90.0, p99=9000),
+                            result("baseline", 100, accuracy=80.0)], period_us=25_000)
+    assert best.variant == "baseline"
+    assert any("p99 above 5.0 ms" in r for r in reasons)
+
+
+def test_unfit_int8_is_never_chosen() -> None:
+    best, reasons = choose([result("fp32", 400), result("int8", 100, fit=False)])
+    assert best.variant == "fp32"
+    assert any("unfit" in r for r in reasons)
+
+
+def test_speed_ties_go_to_the_profile_variant_then_fewer_threads() -> None:
+    rs = [result("fp32", 400, accuracy=87.0), result("int8", 405, accuracy=87.0),
+          result("int8", 401, threads=2, accuracy=87.0)]
+    best, _ = choose(rs, preferred="int8")
+    assert (best.variant, best.threads) == ("int8", 1)
+
+
+def test_latency_percentiles_from_the_histogram() -> None:
+    lat = Latency.from_ns([1000 * i for i in range(1, 1001)])  # 1 .. 1000 us
+    assert lat.count == 1000
+    assert lat.p50 == pytest.approx(500, abs=1) and lat.p99 == pytest.approx(990, abs=1)
+
+
+def test_short_profile_run_writes_an_actionable_report(tmp_path: Path) -> None:
+    manifest = write_model_folder(tmp_path / "m")
+    profile = tmp_path / "p.toml"
+    demo = Path(__file__).resolve().parents[1] / "profiles" / "demo-script.toml"
+    profile.write_text(f'[device]\nname = "test"\ncores = 2\n[model]\nmanifest = "{manifest}"\n'
+                       f'[sensor]\nreplay = "{demo}"\n')
+    out = tmp_path / "report.md"
+    before = os.sched_getaffinity(0)
+    try:
+        assert main(["--profile", str(profile), "--out", str(out), "--queries", "1024",
+                     "--warmup", "50", "--e2e-seconds", "1.5"]) == 0
+    finally:
+        os.sched_setaffinity(0, before)  # the profiler pins the process; undo for other tests
+    text = out.read_text()
+    for fragment in ("# Latency report: test", "| fp32 |", "| int8 |", "| baseline |",
+                     "sample -> sent", "## Recommendation", "intra_threads"):
+        assert fragment in text, fragment
+
+
+def test_too_few_queries_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--profile", str(tmp_path / "x.toml"), "--queries", "100"]) == 2
+    assert "1024" in capsys.readouterr().err
