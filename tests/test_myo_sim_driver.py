@@ -270,6 +270,7 @@ def test_driver_streams_again_within_2_s_of_a_forced_disconnect_with_the_gap_rec
         runs: dict[str, Future[Any]], myo_root: Path) -> None:
     run: Run = runs["disconnect"].result()
     assert run.sim_end["disconnections_forced"] == 1
+    assert 0.0 < run.sim_end["max_jitter_ms"] <= 1.0  # the jitter fault was applied
     downs = [t for t, old, new in run.states if old == "streaming" and new == "disconnected"]
     assert len(downs) == 1
     back = [t for t, _, new in run.states if new == "streaming" and t > downs[0]]
@@ -444,6 +445,8 @@ def test_sim_config_rejects_impossible_faults() -> None:
         SimConfig(drop=1.5)
     with pytest.raises(ConfigError, match="disconnect_after_s"):
         SimConfig(disconnect_after_s=0)
+    with pytest.raises(ConfigError, match="'Myo Right' is 9 bytes.*shorter name"):
+        SimConfig(name="Myo Right")
 
 
 def test_edge_record_errors_say_what_to_fix(tmp_path: Path) -> None:
@@ -538,3 +541,223 @@ def test_filtered_mode_is_the_documented_high_pass_of_the_raw_signal(myo_root: P
     expected = FilteredEmg()(raw[:200])
     assert np.array_equal(got, expected)
     assert got.min() < 0  # not rectified
+
+
+def test_jitter_fault_spreads_arrivals_without_reordering_or_false_losses(
+        myo_root: Path) -> None:
+    """--jitter-ms delays notifications by up to that much: arrival spacing spreads, the data
+    stays bit-exact and in order, and the driver does not take the jitter for loss."""
+    ref = read_dat(myo_root / PERSON / "classe_0.dat")
+    config = SimConfig(replay=str(myo_root / PERSON / "classe_0.dat"), jitter_ms=8.0, seed=5)
+    with SimulatorThread(config) as sim:
+        driver = MyoDriver(make_transport("bumble", hci=sim.hci), imu=False)
+        driver.start(timeout_s=10)
+        try:
+            assert driver.emg_ring.wait_for(2 * 300 - 1, 10.0)  # 300 notifications, 3 s
+            window = driver.emg_ring.read(0, 600)
+            stats = driver.stats()
+        finally:
+            driver.stop()
+        sim_stats = sim.stats()
+    assert np.array_equal(window.data, ref[:600])
+    assert stats["lost_notifications"] == 0
+    assert 0.0 < sim_stats["max_jitter_ms"] <= 8.0
+    arrivals = window.t_ns[1::2]  # the newer sample of each pair carries its arrival time
+    spacing_ms = np.diff(arrivals) / 1e6
+    off = float(np.mean(np.abs(spacing_ms - 10.0) > 2.0))
+    print(f"\njitter 8 ms: {off:.0%} of arrival intervals off 10 ms by more than 2 ms; "
+          f"max jitter applied {sim_stats['max_jitter_ms']:.2f} ms")
+    # Uniform 0..8 ms delays move most intervals by more than 2 ms; an unjittered stream on
+    # an idle host moves almost none (a loaded host only adds spread, so this cannot flake).
+    assert off > 0.25
+
+
+def test_unlock_and_vibrate_behave_as_on_the_armband(myo_root: Path) -> None:
+    """unlock: hold stays unlocked, timed locks again by itself, lock locks; each change is
+    indicated on the classifier characteristic. vibrate buzzes (counted); bad types refused."""
+    config = SimConfig(replay=str(myo_root / PERSON / "classe_0.dat"), loop=True,
+                       unlock_timed_s=0.5)
+
+    def wait_event(driver: MyoDriver, kind: p.ClassifierEventType, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            event = driver.last_classifier_event
+            if event is not None and event.type == kind:
+                return True
+            time.sleep(0.01)
+        return False
+
+    with SimulatorThread(config) as sim:
+        driver = MyoDriver(make_transport("bumble", hci=sim.hci), classifier=True, imu=False)
+        driver.start(timeout_s=10)
+        try:
+            assert sim.stats()["locked"]  # an armband starts locked
+            driver.send_command(p.encode_unlock(p.UnlockType.HOLD))
+            assert wait_event(driver, p.ClassifierEventType.UNLOCKED, 2.0)
+            time.sleep(0.8)  # longer than a timed unlock: hold stays unlocked
+            assert not sim.stats()["locked"]
+            driver.send_command(p.encode_unlock(p.UnlockType.LOCK))
+            assert wait_event(driver, p.ClassifierEventType.LOCKED, 2.0)
+            assert sim.stats()["locked"]
+            driver.send_command(p.encode_unlock(p.UnlockType.TIMED))
+            assert wait_event(driver, p.ClassifierEventType.UNLOCKED, 2.0)
+            assert wait_event(driver, p.ClassifierEventType.LOCKED, 3.0)  # by itself
+            assert sim.stats()["locked"]
+            driver.vibrate(p.VibrationType.LONG)
+            driver.send_command(p.encode_vibrate(p.VibrationType.NONE))
+            bad_before = sim.stats()["bad_commands"]
+            driver.send_command(p.encode_unlock(7))
+            stats = sim.stats()
+        finally:
+            driver.stop()
+    assert stats["lock_events"] == ["unlocked", "locked", "unlocked", "locked"]
+    assert stats["vibrations"] == 1  # vibrate "none" does not buzz
+    assert stats["bad_commands"] == bad_before + 1 and stats["locked"]
+
+
+def test_one_armband_among_several_is_chosen_by_name_or_address() -> None:
+    """Two simulated armbands in range of one central (one LocalLink): the bumble transport
+    connects to the one named or addressed, and says which ones it saw when none matches."""
+    from bumble.link import LocalLink
+
+    from edge.errors import DeviceNotFoundError
+
+    left = SimConfig(name="Myo Left", address="C4:EF:50:4D:79:01")
+    right = SimConfig(name="MyoRight", address="C4:EF:50:4D:79:02")
+    specs: list[str] = []
+    ready = threading.Event()
+    loop_box: list[asyncio.AbstractEventLoop] = []
+    stop_box: list[asyncio.Event] = []
+
+    async def serve() -> None:
+        loop_box.append(asyncio.get_running_loop())
+        stop_box.append(asyncio.Event())
+        link = LocalLink()
+        sims = [MyoSimulator(left, link=link), MyoSimulator(right, link=link)]
+        for sim in sims:
+            await sim.power_on()
+        for _ in range(3):  # one HCI server per central below
+            specs.append((await sims[0].serve_hci("tcp-server:127.0.0.1:0"))
+                         .replace("tcp-server:", "tcp-client:", 1))
+        ready.set()
+        await stop_box[0].wait()
+        for sim in sims:
+            await sim.close()
+
+    server = threading.Thread(target=lambda: asyncio.run(serve()), daemon=True)
+    server.start()
+    assert ready.wait(10)
+
+    async def pick(spec: str, timeout_s: float = 5.0, **choice: str
+                   ) -> tuple[str | None, bytes]:
+        transport = make_transport("bumble", hci=spec, **choice)
+        try:
+            await transport.connect(timeout_s)
+            return transport.address, await transport.read(p.DEVICE_NAME)
+        finally:
+            await transport.close()
+
+    try:
+        assert asyncio.run(pick(specs[0], name="MyoRight")) == (right.address, b"MyoRight")
+        assert asyncio.run(pick(specs[1], address=left.address)) == (left.address, b"Myo Left")
+        with pytest.raises(DeviceNotFoundError, match="Myo Middle.*Myo Left.*MyoRight"):
+            asyncio.run(pick(specs[2], 1.0, name="Myo Middle"))
+    finally:
+        loop_box[0].call_soon_threadsafe(stop_box[0].set)
+        server.join(5)
+
+
+def test_pacing_runs_on_absolute_deadlines_so_late_wake_ups_do_not_drift(
+        myo_root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every wake-up 4 ms late: a stream paced by relative sleeps would fall to ~140 ticks a
+    second; on absolute deadlines it still streams 200 samples a second."""
+    config = SimConfig(replay=str(myo_root / PERSON / "classe_0.dat"), loop=True)
+    real_sleep = asyncio.sleep
+
+    async def late_sleep(delay: float, *args: Any) -> Any:
+        return await real_sleep(delay + 0.004, *args)
+
+    async def scenario() -> tuple[int, float]:
+        sim = MyoSimulator(config)  # never powered on: no central, ticks run, nothing is sent
+        sim.stats.emg_mode = p.EmgMode.RAW
+        monkeypatch.setattr(asyncio, "sleep", late_sleep)
+        try:
+            loop = asyncio.get_running_loop()
+            task = loop.create_task(sim._stream())
+            t0 = loop.time()
+            await real_sleep(2.0)
+            task.cancel()
+            elapsed = loop.time() - t0
+        finally:
+            monkeypatch.undo()
+        return sim.stats.samples_streamed, elapsed
+
+    streamed, elapsed = asyncio.run(scenario())
+    print(f"\n{streamed} samples in {elapsed:.3f} s with every wake-up 4 ms late")
+    assert abs(streamed - 200 * elapsed) <= 4  # within two ticks of the clock
+
+
+def test_edge_record_plays_a_replay_once_to_its_end_or_loops_it(
+        myo_root: Path, tmp_path: Path) -> None:
+    """A replayed file streams once from its first sample and stops at its end, however long
+    --seconds is; --loop repeats it from its first sample."""
+    rec_file = myo_root / PERSON / "classe_6.dat"  # 1000 samples, 5 s
+    ref = read_dat(rec_file)
+    exe = str(Path(sys.executable).parent / "edge-record")
+    base = [exe, "--source", "sim", "--replay", str(rec_file), "--no-imu"]
+    t0 = time.monotonic()
+    once = subprocess.Popen([*base, "--seconds", "60", "--out", str(tmp_path / "once.npz")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    looped = subprocess.Popen([*base, "--loop", "--seconds", "6.5",
+                               "--out", str(tmp_path / "loop.npz")],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    _, once_err = once.communicate(timeout=60)
+    once_s = time.monotonic() - t0
+    _, loop_err = looped.communicate(timeout=60)
+    assert once.returncode == 0, once_err
+    assert looped.returncode == 0, loop_err
+    assert once_s < 30, f"the recorder ran {once_s:.0f} s; it should stop at the replay's end"
+    rec = np.load(tmp_path / "once.npz")
+    assert np.array_equal(rec["emg"], ref[: len(ref) // 2 * 2])  # every complete pair, once
+    assert int(rec["dropped"]) == 0 and str(rec["mode"]) == "raw"
+    rec = np.load(tmp_path / "loop.npz")
+    emg = rec["emg"]
+    assert len(emg) > len(ref) + 100  # went on past the end ...
+    assert np.array_equal(emg[: len(ref)], ref)
+    assert np.array_equal(emg[len(ref):], ref[: len(emg) - len(ref)])  # ... from the start
+
+
+def test_gesture_recording_prompts_name_countdown_and_progress(tmp_path: Path) -> None:
+    """What the person sees: the gesture's name, a countdown, then progress while it records."""
+    import argparse
+    import io
+    from types import SimpleNamespace
+
+    from drivers.myo.record import record_gestures
+    from edge.ringbuffer import SampleRing
+
+    ring = SampleRing(2000, 8)
+    driver = SimpleNamespace(emg_ring=ring, rate_hz=200, emg_mode=p.EmgMode.RAW,
+                             state="streaming")
+    done = threading.Event()
+
+    def armband() -> None:  # 200 Hz in pairs, like the driver's callback
+        pair = np.ones((2, 8), np.int16)
+        while not done.wait(0.01):
+            ring.write(pair, np.full(2, time.monotonic_ns(), np.int64))
+
+    writer = threading.Thread(target=armband, daemon=True)
+    writer.start()
+    args = argparse.Namespace(gesture="fist", cycles=1, seconds=0.6, countdown=2.0, rest=0.0,
+                              out=tmp_path, person="Me", session="s0")
+    out = io.StringIO()
+    try:
+        folder = record_gestures(driver, args, out)  # type: ignore[arg-type]
+    finally:
+        done.set()
+        writer.join(2)
+    text = out.getvalue()
+    assert "gesture 'fist' (repetition 1/1)" in text
+    assert text.index("get ready: 2") < text.index("get ready: 1") < text.index("GO: hold 'fist'")
+    assert "recording 'fist'" in text and "[#" in text  # progress bar while it records
+    assert read_dat(folder / "classe_0.dat").shape == (120, 8)

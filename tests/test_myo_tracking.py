@@ -257,3 +257,94 @@ def test_stop_after_the_driver_loop_has_ended_is_harmless() -> None:
     driver.request_stop()
     driver.stop()
     assert driver.state == "disconnected"
+
+
+class FlakyTransport(FakeTransport):
+    """Fails the first ``failures`` connection attempts, noting when each attempt came."""
+
+    def __init__(self, failures: int) -> None:
+        super().__init__()
+        self.failures = failures
+        self.attempts: list[float] = []
+
+    async def connect(self, timeout_s: float = 10.0) -> None:
+        self.attempts.append(asyncio.get_running_loop().time())
+        if len(self.attempts) <= self.failures:
+            from edge.errors import DeviceNotFoundError
+
+            raise DeviceNotFoundError("no armband advertising the Myo service (test)")
+        await super().connect(timeout_s)
+
+
+def test_reconnect_backs_off_doubling_to_its_cap_and_reports_every_state() -> None:
+    fake = FlakyTransport(failures=5)
+    driver = MyoDriver(fake, emg_mode="raw", imu=False, backoff_initial_s=0.05,
+                       backoff_max_s=0.1)
+    states: list[tuple[str, str]] = []
+    driver.add_state_listener(lambda old, new: states.append((old, new)))
+    pair = p.encode_emg([1] * 8, [2] * 8)
+
+    async def scenario() -> None:
+        task = asyncio.create_task(driver.run())
+        try:
+            while p.EMG_DATA[0] not in fake.subscriptions or not driver._configured:
+                await asyncio.sleep(0.005)
+            fake.subscriptions[p.EMG_DATA[0]](pair)
+            assert driver.state == "streaming"
+            await fake.disconnect()  # the link drops: the driver comes back by itself
+            while len(fake.attempts) < 7 or not driver._configured:
+                await asyncio.sleep(0.005)
+            fake.subscriptions[p.EMG_DATA[1]](pair)
+        finally:
+            driver.request_stop()
+            await task
+
+    asyncio.run(scenario())
+    gaps = np.diff(fake.attempts)
+    print("\nattempt spacing (s):", np.round(gaps, 3).tolist())
+    # 0.05, 0.1, then capped at 0.1 (doubling on would be 0.2, 0.4, 0.8 s)
+    assert gaps[0] >= 0.05 - 1e-3 and gaps[1] >= 0.1 - 1e-3
+    assert sum(gaps[2:5]) >= 0.3 - 3e-3 and sum(gaps[2:5]) < 0.7
+    stats = driver.stats()
+    assert stats["connect_failures"] == 5 and "no armband advertising" in stats["last_error"]
+    assert stats["reconnects"] == 1 and stats["samples"] == 4
+    assert states[:2] == [("disconnected", "connecting"), ("connecting", "disconnected")]
+    assert states.count(("connecting", "disconnected")) == 5
+    assert ("connecting", "streaming") in states and ("streaming", "disconnected") in states
+    assert states[-1][1] == "disconnected" and states[-2] == ("connecting", "streaming")
+
+
+def test_bleak_backend_chooses_one_armband_among_several(monkeypatch: pytest.MonkeyPatch
+                                                         ) -> None:
+    """Scan results as BlueZ reports them (no radio): by name, by address, or a clear error."""
+    from bleak.backends.device import BLEDevice
+    from bleak.backends.scanner import AdvertisementData
+
+    from drivers.myo import bleak_backend
+    from edge.errors import DeviceNotFoundError
+
+    def seen(address: str, name: str, uuids: list[str]) -> tuple[BLEDevice, AdvertisementData]:
+        adv = AdvertisementData(local_name=name, manufacturer_data={}, service_data={},
+                                service_uuids=uuids, tx_power=None, rssi=-60, platform_data=())
+        return BLEDevice(address, name, None), adv
+
+    found = dict((d.address, (d, a)) for d, a in (
+        seen("C4:EF:50:4D:79:01", "Myo Left", [p.CONTROL_SERVICE]),
+        seen("C4:EF:50:4D:79:02", "Myo Right", [p.CONTROL_SERVICE.upper()]),
+        seen("AA:BB:CC:DD:EE:FF", "Myo Right", []),  # same name, not an armband
+    ))
+
+    async def discover(**_kw: object) -> dict[str, tuple[BLEDevice, AdvertisementData]]:
+        return found
+
+    monkeypatch.setattr(bleak_backend.BleakScanner, "discover", staticmethod(discover))
+
+    def pick(**choice: str) -> str:
+        return asyncio.run(bleak_backend.BleakTransport(**choice)._find(1.0)).address
+
+    assert pick(name="Myo Right") == "C4:EF:50:4D:79:02"
+    assert pick(address="c4:ef:50:4d:79:01") == "C4:EF:50:4D:79:01"
+    with pytest.raises(DeviceNotFoundError, match="2 armbands in range.*--address or --name"):
+        pick()
+    with pytest.raises(DeviceNotFoundError, match="named 'Myo Middle'.*Myo Left"):
+        pick(name="Myo Middle")

@@ -83,3 +83,26 @@ def test_wrong_shape_and_bad_capacity_are_clear_errors():
         ring.write(np.zeros((2, 7)), 0)
     with pytest.raises(ConfigError, match="capacity"):
         SampleRing(capacity=0, channels=8)
+
+
+def test_writes_allocate_nothing_that_stays_and_a_held_window_costs_nothing() -> None:
+    """Preallocated: a day of writing does not grow memory, whatever readers hold."""
+    import tracemalloc
+
+    ring = SampleRing(400, 8)
+    pair = np.zeros((2, 8), dtype=np.int16)
+    t = np.zeros(2, dtype=np.int64)
+    for _ in range(500):  # warm up (numpy caches, the condition variable's internals)
+        ring.write(pair, t)
+    held = ring.latest(52)  # a reader holds a window while the writer goes on
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        for i in range(20_000):  # 200 s of 200 Hz pairs, wrapping the ring 100 times
+            pair[0, 0] = i % 100
+            ring.write(pair, t)
+        after, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert after - before < 4096, f"memory grew by {after - before} bytes over 40 000 samples"
+    assert held.data.shape == (52, 8) and ring.head == 500 * 2 + 40_000

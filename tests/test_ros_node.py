@@ -113,6 +113,11 @@ def test_random_command_streams_stay_inside_limits(
         if pause:
             time.sleep(pause)
     time.sleep(0.06)  # let the base timer and the watchdog run
+    assert_sent_within_limits(node, capture)
+
+
+def assert_sent_within_limits(node: EdgeRosNode, capture: Capture) -> None:
+    """Every trajectory and twist captured stayed inside the arm's and the base's limits."""
     lim = node.config.base_limits
     arm = node.config.arm_limits
     with capture.lock:
@@ -134,6 +139,56 @@ def test_random_command_streams_stay_inside_limits(
         assert abs(v) - abs(prev_v) <= lim.max_linear_accel * dt + 1e-6
         assert abs(w) - abs(prev_w) <= lim.max_angular_accel * dt + 1e-6
         prev_t, prev_v, prev_w = t, v, w
+
+
+# (class index, its probability, how many 25 ms windows in a row) of a 7-class recogniser
+decision_streams = st.lists(
+    st.tuples(st.integers(0, 6), st.floats(0.0, 1.0), st.integers(1, 30)),
+    min_size=1, max_size=30,
+)
+
+
+@given(preset=st.sampled_from(["shared7", "shared7_cartesian", "shared7_base"]),
+       stream=decision_streams)
+@settings(max_examples=40, deadline=None)
+def test_random_decision_streams_never_command_beyond_a_limit(
+    edge_node: tuple[EdgeRosNode, Capture], preset: str, stream: list[tuple[int, float, int]]
+) -> None:
+    """Issue 4's property: recogniser output -> decision layer -> gesture map -> (kinematics)
+    -> node, as edge-run wires them; whatever the stream, nothing sent exceeds a limit."""
+    import numpy as np
+
+    from edge.config import profile_from_dict
+    from edge.decision import Decision, DecisionLayer
+    from edge.errors import SafetyError
+    from edge.run import RosSink
+
+    node, capture = edge_node
+    profile = profile_from_dict({"model": {"manifest": "m.json"}, "map": {"preset": preset}})
+    layer = DecisionLayer(profile.decision_config())
+    mapper = profile.mapper()
+    sink = RosSink(node, profile.arm.step_limits())
+    node.stop("reset")
+    feed_joint_state(node, HOME)
+    capture.clear()
+    t = time.monotonic_ns()
+    commands = 0
+    for cls, prob, windows in stream:
+        probs = np.full(7, (1.0 - prob) / 6)
+        probs[cls] = prob
+        for _ in range(windows):
+            t += 25_000_000
+            verdict = layer.update(t, probs)
+            command = (mapper.command(verdict.fire, t, repeat=verdict.reason == "repeat")
+                       if verdict.fire else None)
+            commands += command is not None
+            try:
+                sink.send(Decision(t, verdict.label, verdict.confidence, command,
+                                   {"sample": t}, verdict.reason))
+            except SafetyError:
+                continue  # a refusal (workspace edge, joint limit) is the node doing its job
+    time.sleep(0.06)  # let the base timer and the watchdog run
+    assert_sent_within_limits(node, capture)
 
 
 def test_refusals_say_why(edge_node: tuple[EdgeRosNode, Capture]) -> None:
@@ -183,15 +238,18 @@ def test_watchdog_stops_base_in_process(edge_node: tuple[EdgeRosNode, Capture]) 
     node, capture = edge_node
     feed_joint_state(node, HOME)
     capture.clear()
+    t_before = time.monotonic()  # the command's deadline counts from inside publish()
     node.publish(BaseVelocity(0.3, 0.0))
     t_last = time.monotonic()
-    time.sleep(node.config.motion_timeout_s + 0.1)
+    time.sleep(node.config.motion_timeout_s + 0.15)
     with capture.lock:
         zeros = [t for t, v, w in capture.twists if v == 0.0 and w == 0.0]
         moving = [t for t, v, _ in capture.twists if v > 0]
     assert moving and zeros
-    latency = zeros[0] - t_last
-    assert node.config.motion_timeout_s <= latency <= node.config.motion_timeout_s + 0.05
+    # Never before the watchdog time; after it, within the 100 ms issue 4 allows (a tighter
+    # bound only measures how loaded the CI machine is).
+    assert zeros[0] - t_before >= node.config.motion_timeout_s
+    assert zeros[0] - t_last <= node.config.motion_timeout_s + 0.1
 
 
 def test_config_errors_name_the_field() -> None:
@@ -274,3 +332,51 @@ def test_events_and_diagnostics_are_published(edge_node: tuple[EdgeRosNode, Capt
     pipeline = {kv.key: kv.value for kv in diags[0].status[1].values}
     assert pipeline["drops.recognition"] == "2"
     node.stop("test done")
+
+
+def test_every_topic_is_configurable_and_commands_are_reliable_volatile_keep_last_1() -> None:
+    """What the ROS graph shows of a node whose every name is changed from its default."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+
+    names = {
+        "trajectory_topic": "/cfg_test/traj",
+        "joint_states_topic": "/cfg_test/js",
+        "program_running_topic": "/cfg_test/running",
+        "gripper_action": "/cfg_test/gripper",
+        "base_topic": "/cfg_test/twist",
+        "events_topic": "/cfg_test/events",
+        "diagnostics_topic": "/cfg_test/diag",
+    }
+    defaults = RosNodeConfig()
+    for field_name, value in names.items():
+        assert getattr(defaults, field_name) != value
+    with EdgeRosNode(RosNodeConfig(node_name="cfg_test", **names)) as edge:
+        node = edge.node
+        deadline = time.monotonic() + 5.0
+        while True:
+            pubs = {t: node.get_publishers_info_by_topic(t) for t in (
+                names["trajectory_topic"], names["base_topic"], names["events_topic"],
+                names["diagnostics_topic"])}
+            subs = {t: node.get_subscriptions_info_by_topic(t) for t in (
+                names["joint_states_topic"], names["program_running_topic"],
+                names["gripper_action"] + "/_action/status")}
+            if all(pubs.values()) and all(subs.values()) or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        assert all(pubs.values()), {t: len(v) for t, v in pubs.items()}
+        assert all(subs.values()), {t: len(v) for t, v in subs.items()}
+        # The defaults are not used anywhere.
+        own = {t for t, _ in node.get_publisher_names_and_types_by_node("cfg_test", "/")}
+        own |= {t for t, _ in node.get_subscriber_names_and_types_by_node("cfg_test", "/")}
+        default_names = [getattr(defaults, f) for f in names if f != "base_topic"]
+        for default in [*default_names, defaults.resolved_base_topic]:
+            assert not any(t.startswith(default) for t in own), (default, own)
+        # Robot commands: RELIABLE, VOLATILE on the wire, KEEP_LAST depth 1 in the writer.
+        for topic, pub in ((names["trajectory_topic"], edge._traj_pub),
+                           (names["base_topic"], edge._twist_pub)):
+            (info,) = pubs[topic]
+            assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE, topic
+            assert info.qos_profile.durability == DurabilityPolicy.VOLATILE, topic
+            assert pub.topic_name == topic
+            assert pub.qos_profile.history == HistoryPolicy.KEEP_LAST, topic
+            assert pub.qos_profile.depth == 1, topic

@@ -70,7 +70,7 @@ from edge.commands import (
     JointTarget,
     Stop,
 )
-from edge.errors import ConfigError, DeviceTimeoutError, SafetyError
+from edge.errors import ConfigError, DeviceError, DeviceTimeoutError, SafetyError
 
 GripperInterface = Literal["gripper_command", "parallel_gripper_command"]
 BaseTwist = Literal["stamped", "plain"]
@@ -336,7 +336,8 @@ class EdgeRosNode:
     @property
     def node(self) -> Node:
         if self._node is None:
-            raise DeviceTimeoutError("EdgeRosNode is not started; call start() first")
+            raise DeviceError("EdgeRosNode is not started (or already closed); call start()"
+                              " first, or use it as a context manager")
         return self._node
 
     def wait_for_robots(self, timeout_s: float = 10.0) -> None:
@@ -748,8 +749,13 @@ class EdgeRosNode:
         latency_ms: Mapping[str, float],
         model: str,
         extra: Mapping[str, object] | None = None,
+        sensor: Mapping[str, object] | None = None,
     ) -> None:
-        """Publish a DiagnosticArray: sensor link, pipeline drops and latency, model, robots."""
+        """Publish a DiagnosticArray: sensor link, pipeline drops and latency, model, robots.
+
+        ``sensor`` adds the armband's counters (lost notifications, reconnects, ...) to the
+        sensor status. Any thread; does not block.
+        """
         ok, warn, error = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
         def status(name: str, level: bytes, message: str, values: Mapping[str, object]) -> Any:
@@ -776,7 +782,7 @@ class EdgeRosNode:
         msg = DiagnosticArray()
         msg.header.stamp = self.node.get_clock().now().to_msg()
         msg.status = [
-            status("sensor", link_level, sensor_link, {"state": sensor_link}),
+            status("sensor", link_level, sensor_link, {"state": sensor_link, **(sensor or {})}),
             status("pipeline", warn if any(drops.values()) else ok, "drops and latency",
                    {**{f"drops.{k}": v for k, v in drops.items()},
                     **{f"latency_ms.{k}": v for k, v in latency_ms.items()}}),

@@ -15,7 +15,8 @@ the first or after the last notification of their stream that was sent, which no
 see), ``samples_streamed``, ``connections``, ``disconnections_forced``, ``commands`` (every
 command received, as ``name:payloadhex``), ``emg_mode``, ``imu_mode``, ``sleep_mode``,
 ``asleep``, ``stalled``, ``stream_ended``, ``max_lateness_ms`` (how late the pacing loop ever
-woke). ``--stats FILE`` writes the same JSON to FILE at exit.
+woke), ``max_jitter_ms`` (the largest delay the ``--jitter-ms`` fault added to a tick).
+``--stats FILE`` writes the same JSON to FILE at exit.
 """
 
 from __future__ import annotations

@@ -54,6 +54,9 @@ from firmware_sim.myo.sources import FilteredEmg, SmoothedEmg, Source, StillImu,
 logger = logging.getLogger(__name__)
 
 TICK_S = 0.010  # one EMG notification (two 200 Hz samples) per tick
+# Legacy advertising data is 31 bytes: flags (3) and the 128-bit control service (18) leave 10,
+# 2 of them the name's header.
+MAX_NAME_BYTES = 8
 SERVICE_CHANGED = "00002a05-0000-1000-8000-00805f9b34fb"
 
 # Pose ids a classifier event reports for script labels (the dataset's gesture names).
@@ -74,7 +77,8 @@ class SimConfig:
     ``jitter_ms`` delays each tick by a uniform 0..jitter ms (order is kept);
     ``stall_after_s`` stops all notifications and command handling that long after streaming
     started, with the link left up ("stops responding"); ``sleep_after_s`` is how long the
-    armband stays awake without motion unless told never-sleep (a real one: about 30 s).
+    armband stays awake without motion unless told never-sleep (a real one: about 30 s);
+    ``unlock_timed_s`` how long an ``unlock`` of type timed lasts before it locks again.
     """
 
     replay: str | None = None
@@ -85,6 +89,9 @@ class SimConfig:
     jitter_ms: float = 0.0
     stall_after_s: float | None = None
     sleep_after_s: float = 30.0
+    # How long an unlock(timed) lasts before the armband locks again. The protocol leaves it to
+    # the firmware; Thalmic's SDK describes it as a short fixed period, taken here as 2 s.
+    unlock_timed_s: float = 2.0
     name: str = "Myo"
     address: str = "C4:EF:50:4D:79:6F"
     battery: int = 87
@@ -95,10 +102,19 @@ class SimConfig:
             raise ConfigError(f"drop is a fraction of notifications in [0, 1), got {self.drop}")
         if self.jitter_ms < 0:
             raise ConfigError(f"jitter_ms must be >= 0, got {self.jitter_ms}")
+        if self.unlock_timed_s <= 0:
+            raise ConfigError(f"unlock_timed_s must be a positive number of seconds, got"
+                              f" {self.unlock_timed_s}")
         for name in ("disconnect_after_s", "stall_after_s"):
             value = getattr(self, name)
             if value is not None and value <= 0:
                 raise ConfigError(f"{name} must be a positive number of seconds, got {value}")
+        if not 0 < len(self.name.encode()) <= MAX_NAME_BYTES:
+            raise ConfigError(
+                f"name {self.name!r} is {len(self.name.encode())} bytes; the simulated armband"
+                f" advertises its name beside the control service in 31 bytes, which leaves"
+                f" 1..{MAX_NAME_BYTES}: choose a shorter name"
+            )
         if not 0 <= self.battery <= 100:
             raise ConfigError(f"battery must be 0..100 %, got {self.battery}")
 
@@ -125,22 +141,31 @@ class SimStats:
     emg_mode: int = 0
     imu_mode: int = 0
     sleep_mode: int = 0
+    locked: bool = True  # an armband starts locked; unlock/lock commands change it
+    lock_events: list[str] = field(default_factory=list)  # "locked"/"unlocked", in order
+    vibrations: int = 0  # vibrate and vibrate2 commands carried out
     asleep: bool = False
     stalled: bool = False
     stream_ended: bool = False
     max_lateness_ms: float = 0.0
+    max_jitter_ms: float = 0.0  # the largest delay the jitter fault added to a tick
 
 
 class MyoSimulator:
-    """One simulated armband on its own ``LocalLink``. All methods run on one event loop."""
+    """One simulated armband on its own ``LocalLink``. All methods run on one event loop.
 
-    def __init__(self, config: SimConfig, source: Source | None = None) -> None:
+    ``link`` puts it on another armband's link instead (several armbands in range of one
+    central, as a test of choosing one by name or address needs).
+    """
+
+    def __init__(self, config: SimConfig, source: Source | None = None,
+                 link: LocalLink | None = None) -> None:
         self.config = config
         self.source = source if source is not None else load_source(
             config.replay, loop=config.loop, seed=config.seed
         )
         self.stats = SimStats()
-        self.link = LocalLink()
+        self.link = link if link is not None else LocalLink()
         self._rng = random.Random(config.seed)
         self._jitter_rng = random.Random(config.seed + 1)
         self._controller = Controller("myo", link=self.link, public_address=config.address)
@@ -174,6 +199,7 @@ class MyoSimulator:
         self.on_stream_end: Callable[[SimStats], None] | None = None
         self._advertising = False
         self._last_activity = time.monotonic()  # for the sleep-after-stillness timer
+        self._relock: asyncio.TimerHandle | None = None  # pending end of a timed unlock
 
     # ----------------------------------------------------------------- GATT table
 
@@ -255,6 +281,10 @@ class MyoSimulator:
             (AdvertisingData.FLAGS, bytes([0x06])),
             (AdvertisingData.COMPLETE_LIST_OF_128_BIT_SERVICE_CLASS_UUIDS,
              UUID(p.CONTROL_SERVICE).to_bytes()),
+            # A real armband sends its name in the scan response only; bumble's virtual
+            # controller answers a scan with the advertising data again, so without the name
+            # here no central could choose this armband by name.
+            (AdvertisingData.COMPLETE_LOCAL_NAME, self.config.name.encode()),
         ]))
         scan_response = bytes(AdvertisingData([
             (AdvertisingData.COMPLETE_LOCAL_NAME, self.config.name.encode()),
@@ -304,6 +334,8 @@ class MyoSimulator:
         for task in (self._stream_task, self._sleep_task):
             if task is not None:
                 task.cancel()
+        if self._relock is not None:
+            self._relock.cancel()
         if self._pending:
             await asyncio.wait(set(self._pending), timeout=1.0)
         for transport in self._transports:
@@ -339,6 +371,7 @@ class MyoSimulator:
         # a central sets them again after connecting (the timeline itself keeps running).
         self.stats.emg_mode = self.stats.imu_mode = self._classifier = 0
         self.stats.sleep_mode = p.SleepMode.NORMAL
+        self._set_lock(p.UnlockType.LOCK, announce=False)
         # A real armband goes back to advertising unless it went to sleep.
         self._background(self._advertise())
 
@@ -371,8 +404,40 @@ class MyoSimulator:
             self.stats.sleep_mode = cmd.payload[0]
         elif cmd.command == p.Command.DEEP_SLEEP:
             self._background(self._sleep("deep_sleep command"))
-        # vibrate, LED, vibrate2, unlock and user_action have no visible effect here beyond
-        # being recorded in stats.commands.
+        elif cmd.command == p.Command.UNLOCK:
+            if cmd.payload[0] not in tuple(p.UnlockType):
+                self.stats.bad_commands += 1
+                logger.warning("ignored unlock type %d; the armband knows 0 lock, 1 timed,"
+                               " 2 hold", cmd.payload[0])
+                return
+            self._set_lock(cmd.payload[0])
+        elif cmd.command in (p.Command.VIBRATE, p.Command.VIBRATE2):
+            # The motor buzzes; nothing of it reaches a client, so it is counted.
+            if cmd.command == p.Command.VIBRATE2 or cmd.payload[0] != p.VibrationType.NONE:
+                self.stats.vibrations += 1
+        # LED and user_action have no visible effect here beyond stats.commands.
+
+    def _set_lock(self, kind: int, *, announce: bool = True) -> None:
+        """unlock command: 0 lock now; 1 unlock, locking again after ``unlock_timed_s``;
+        2 unlock until told otherwise. Each change is indicated on the classifier event
+        characteristic (``unlocked``/``locked``) to a subscribed central with the classifier on.
+        """
+        if self._relock is not None:
+            self._relock.cancel()
+            self._relock = None
+        locked = kind == p.UnlockType.LOCK
+        if kind == p.UnlockType.TIMED:
+            self._relock = asyncio.get_running_loop().call_later(
+                self.config.unlock_timed_s, self._set_lock, p.UnlockType.LOCK)
+        if locked == self.stats.locked:
+            return
+        self.stats.locked = locked
+        if not announce:
+            return
+        self.stats.lock_events.append("locked" if locked else "unlocked")
+        if self._classifier:
+            self._indicate(p.CLASSIFIER_EVENT, p.encode_classifier_event(
+                p.ClassifierEventType.LOCKED if locked else p.ClassifierEventType.UNLOCKED))
 
     def _background(self, coro: Coroutine[Any, Any, None]) -> None:
         """Run ``coro`` as a task that close() lets finish (HCI commands must not be cut off:
@@ -443,6 +508,8 @@ class MyoSimulator:
                 # jitter delays a tick, never reorders: a tick waits at least for the previous
                 jitter_floor = max(jitter_floor,
                                    deadline + self._jitter_rng.uniform(0, cfg.jitter_ms) / 1e3)
+                self.stats.max_jitter_ms = max(self.stats.max_jitter_ms,
+                                               (jitter_floor - deadline) * 1e3)
                 deadline = jitter_floor
             delay = deadline - loop.time()
             if delay > 0:
