@@ -28,7 +28,8 @@ class CRNN(nn.Module):
     """
 
     def __init__(self, n_classes: int, window: int = 52, channels: int = 8, hidden: int = 64,
-                 embedding: int = 64, dropout: float = 0.3, feature_skip: bool = False) -> None:
+                 embedding: int = 64, dropout: float = 0.3, feature_skip: bool = False,
+                 window_norm: bool = False) -> None:
         super().__init__()
         if window < 8 or channels < 8:
             raise ValueError(f"CRNN needs windows of at least 8x8 for three 2x2 poolings, "
@@ -44,6 +45,7 @@ class CRNN(nn.Module):
         self.freq = channels // 8
         self.gru = nn.GRU(64 * self.freq, hidden, batch_first=True)
         self.feature_skip = feature_skip
+        self.window_norm = window_norm
         extra = 2 * channels if feature_skip else 0
         self.embed = nn.Sequential(nn.Linear(hidden + extra, embedding), nn.ReLU())
         self.drop = nn.Dropout(dropout)
@@ -57,7 +59,13 @@ class CRNN(nn.Module):
         return torch.softmax(self.head(self.drop(emb)), dim=-1), emb
 
     def embedding(self, x: torch.Tensor) -> torch.Tensor:
-        f = self.features(x.unsqueeze(1))                 # (N, 64, W/8, C/8)
+        xin = x
+        if self.window_norm:
+            # Divide the window by its own mean absolute value (over time and electrodes):
+            # removes a person's overall amplitude level before the convolutions; the
+            # absolute level still reaches the dense layers through the feature skip.
+            xin = x / (x.abs().mean(dim=(1, 2), keepdim=True) + 1e-2)
+        f = self.features(xin.unsqueeze(1))               # (N, 64, W/8, C/8)
         seq = f.permute(0, 2, 1, 3).flatten(2)            # (N, W/8, 64*C/8): time steps
         _, h = self.gru(seq)                              # h: (1, N, hidden)
         z = h[0]

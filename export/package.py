@@ -59,7 +59,8 @@ def save_checkpoint(model: CRNN, path: Path) -> Path:
     torch.save({"state_dict": model.state_dict(), "architecture": {
         "n_classes": model.n_classes, "window": model.window, "channels": model.channels,
         "hidden": model.gru.hidden_size, "embedding": model.embed[0].out_features,
-        "dropout": float(model.drop.p), "feature_skip": model.feature_skip}}, path)
+        "dropout": float(model.drop.p), "feature_skip": model.feature_skip,
+        "window_norm": model.window_norm}}, path)
     return path
 
 

@@ -46,8 +46,19 @@ class TrainConfig:
     #: Random circular shift of the electrodes by up to this many positions: the armband sits
     #: at a slightly different angle on every forearm. Off: in an early trial a one-electrode
     #: shift (45 deg) lowered held-out accuracy (that trial was scored on the test people;
-    #: the export report discloses it).
+    #: the export report discloses it). Re-evaluated properly, with a per-window shift, by
+    #: leave-persons-out cross-validation on the non-test persons (``python -m export.cv``):
+    #: 75.5 % against 80.2 % without, so it stays off.
     rotate_augment: int = 0
+    #: Random per-window, per-electrode gain in [1/g, g] on top of ``gain_augment``:
+    #: skin contact differs electrode by electrode (1 disables). Chosen by leave-persons-out
+    #: cross-validation on the non-test persons (``python -m export.cv``): 80.7 / 80.8 %
+    #: against 80.2 / 77.8 % without, training seeds 0 / 1.
+    channel_gain_augment: float = 1.3
+    #: Divide each window by its own mean absolute value inside the network (see
+    #: ``export.model.CRNN``). Off: 77.2 % in cross-validation against 80.2 % without
+    #: (72.4 % together with rotation).
+    window_norm: bool = False
     #: Standard deviation of additive noise, in normalised units.
     noise_augment: float = 0.0
     #: Exponential moving average of the weights (0 disables). Meant to steady the epoch-to-
@@ -93,12 +104,15 @@ def _ema_update(ema_model: nn.Module, model: nn.Module, decay: float) -> None:
 
 def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
                n_classes: int, cfg: TrainConfig, log: Log = print,
-               fixed_epochs: int | None = None) -> tuple[CRNN, dict[str, object]]:
+               fixed_epochs: int | None = None,
+               on_epoch: Callable[[int, CRNN], None] | None = None,
+               ) -> tuple[CRNN, dict[str, object]]:
     """Train on ``(x_train, y_train)`` with early stopping on validation accuracy.
 
     With ``fixed_epochs`` it runs exactly that many epochs of the same schedule and keeps
     the last weights (the refit on training + validation people once early stopping has
-    chosen the epoch count); ``x_val`` may then be empty.
+    chosen the epoch count); ``x_val`` may then be empty. ``on_epoch(epoch, model)`` is called
+    after every epoch (``export.cv`` scores its held-out fold there).
 
     Inputs are ``edge.preprocess.network_input`` arrays ``(k, W, C)`` float32. Returns the
     model with the weights of the best validation epoch, and a history for the manifest.
@@ -107,7 +121,7 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
     set_determinism(cfg.seed, cfg.threads)
     model = CRNN(n_classes, window=x_train.shape[1], channels=x_train.shape[2],
                  hidden=cfg.hidden, embedding=cfg.embedding, dropout=cfg.dropout,
-                 feature_skip=cfg.feature_skip)
+                 feature_skip=cfg.feature_skip, window_norm=cfg.window_norm)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
     loss_fn = nn.CrossEntropyLoss(label_smoothing=cfg.label_smoothing)
@@ -131,9 +145,18 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
                 g = np.exp(rng.uniform(-np.log(cfg.gain_augment), np.log(cfg.gain_augment),
                                        size=(len(idx), 1, 1))).astype(np.float32)
                 xb = xb * torch.from_numpy(g)
+            if cfg.channel_gain_augment > 1.0:
+                lg = np.log(cfg.channel_gain_augment)
+                g = np.exp(rng.uniform(-lg, lg, size=(len(idx), 1, xb.shape[2])))
+                xb = xb * torch.from_numpy(g.astype(np.float32))
             if cfg.rotate_augment > 0:
-                shift = int(rng.integers(-cfg.rotate_augment, cfg.rotate_augment + 1))
-                xb = torch.roll(xb, shifts=shift, dims=2)
+                # One shift per window: out[..., c] = in[..., c - shift] (circular).
+                shift = rng.integers(-cfg.rotate_augment, cfg.rotate_augment + 1,
+                                     size=len(idx))
+                ch = xb.shape[2]
+                cols = (np.arange(ch)[None, :] - shift[:, None]) % ch
+                xb = torch.gather(xb, 2, torch.from_numpy(cols)[:, None, :]
+                                  .expand(-1, xb.shape[1], -1))
             if cfg.noise_augment > 0:
                 xb = xb + cfg.noise_augment * torch.from_numpy(
                     rng.standard_normal(xb.shape).astype(np.float32))
@@ -147,6 +170,8 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
             seen += len(idx)
         sched.step()
         scored = ema_model if ema_model is not None else model
+        if on_epoch is not None:
+            on_epoch(epoch, scored)
         if fixed_epochs is not None:
             secs = time.monotonic() - te
             epochs_log.append({"epoch": epoch, "loss": total / seen, "seconds": secs})
