@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from drivers.ros import topics
 from edge.commands import Command, Stop
 from edge.decision import DecisionConfig
 from edge.errors import ConfigError
@@ -212,14 +213,14 @@ class RobotsConfig:
 
 @dataclass(frozen=True)
 class TopicsConfig:
-    trajectory: str = "/scaled_joint_trajectory_controller/joint_trajectory"
-    joint_states: str = "/joint_states"
-    program_running: str = "/io_and_status_controller/robot_program_running"
-    gripper_action: str = "/robotiq_gripper_controller/gripper_cmd"
-    base_cmd: str = "/diff_drive_controller/cmd_vel"
-    odom: str = "/diff_drive_controller/odom"
-    events: str = "/gesture_edge/events"
-    diagnostics: str = "/diagnostics"
+    trajectory: str = topics.TRAJECTORY
+    joint_states: str = topics.JOINT_STATES
+    program_running: str = topics.PROGRAM_RUNNING
+    gripper_action: str = topics.GRIPPER_ACTION
+    base_cmd: str = topics.BASE_CMD_STAMPED
+    odom: str = topics.ODOM
+    events: str = topics.EVENTS
+    diagnostics: str = topics.DIAGNOSTICS
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

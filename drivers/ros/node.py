@@ -48,7 +48,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from drivers.ros import qos
+from drivers.ros import qos, topics
 from drivers.ros.limits import (
     ArmLimits,
     BaseLimits,
@@ -90,11 +90,11 @@ class RosNodeConfig:
     gripper: bool = True
     base: bool = True
     # UR3 (ur_robot_driver)
-    trajectory_topic: str = "/scaled_joint_trajectory_controller/joint_trajectory"
-    joint_states_topic: str = "/joint_states"
-    program_running_topic: str = "/io_and_status_controller/robot_program_running"
+    trajectory_topic: str = topics.TRAJECTORY
+    joint_states_topic: str = topics.JOINT_STATES
+    program_running_topic: str = topics.PROGRAM_RUNNING
     # Robotiq (ros2_robotiq_gripper): GripperCommand (older) or ParallelGripperCommand (newer)
-    gripper_action: str = "/robotiq_gripper_controller/gripper_cmd"
+    gripper_action: str = topics.GRIPPER_ACTION
     gripper_interface: GripperInterface = "gripper_command"
     gripper_joint_name: str = "robotiq_85_left_knuckle_joint"
     # Diff-drive: TwistStamped for ros2_control's diff_drive_controller (Jazzy), Twist for Nav2
@@ -102,8 +102,8 @@ class RosNodeConfig:
     base_twist: BaseTwist = "stamped"
     base_topic: str = ""
     # What the node tells people and loggers
-    events_topic: str = "/gesture_edge/events"
-    diagnostics_topic: str = "/diagnostics"
+    events_topic: str = topics.EVENTS
+    diagnostics_topic: str = topics.DIAGNOSTICS
     # Watchdog time: a base velocity not repeated within it, or an arm motion with no decision
     # within it, is stopped. 300 ms stops a base at walking pace within 15 cm and spans the
     # decision layer's repeat period of a held gesture.
@@ -157,7 +157,7 @@ class RosNodeConfig:
     def resolved_base_topic(self) -> str:
         if self.base_topic:
             return self.base_topic
-        return "/diff_drive_controller/cmd_vel" if self.base_twist == "stamped" else "/cmd_vel"
+        return topics.BASE_CMD_STAMPED if self.base_twist == "stamped" else topics.BASE_CMD_PLAIN
 
 
 @dataclass(frozen=True)
