@@ -12,11 +12,16 @@ replay also runs with it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import subprocess
 import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import tomllib
@@ -36,6 +41,67 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 def demo_person() -> str:
     table = tomllib.loads(DEMO.read_text())
     return str(table["segment"][0]["file"]).split("/")[0]
+
+
+def drive_base_profile(tmp_path: Path, myo_root: Path, manifest: Path, seconds: float,
+                       watchdog_ms: int) -> Path:
+    """A profile that drives only the base forward while the replay of radial deviation lasts."""
+    script = tmp_path / "drive.toml"
+    script.write_text(f'root = "{myo_root}"\n[[segment]]\nfile = "{demo_person()}/training0/'
+                      f'classe_1.dat"\nseconds = {seconds}\nlabel = "radial_deviation"\n')
+    profile = tmp_path / "base.toml"
+    profile.write_text(
+        f'[model]\nmanifest = "{manifest}"\nvariant = "int8"\n'
+        f'[sensor]\nsource = "sim"\nreplay = "{script}"\n'
+        '[decision]\nrepeat_s = 0.1\nrefractory_s = 0.1\nmin_hold_s = 0.2\n'
+        '[map]\npreset = "shared7_base"\n'  # radial deviation drives forward
+        '[robots]\ntargets = ["base"]\nbase_topic_type = "TwistStamped"\n'
+        f"watchdog_ms = {watchdog_ms}\n"
+    )
+    return profile
+
+
+@contextlib.contextmanager
+def ros_probe(name: str, subscribe: Callable[[Any], None]) -> Iterator[None]:
+    """A node of this test process spun in a thread; ``subscribe(node)`` runs before spinning."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(name, context=ctx)
+    subscribe(node)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    done = threading.Event()
+
+    def spin() -> None:
+        while not done.is_set():
+            executor.spin_once(timeout_sec=0.05)
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+    try:
+        yield
+    finally:
+        done.set()
+        spinner.join(2.0)
+        executor.shutdown()
+        node.destroy_node()
+        ctx.try_shutdown()
+
+
+def subscribe_odometry(node: Any, samples: list[tuple[int, float]]) -> None:
+    """Record (arrival time, forward velocity) of every base odometry message."""
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import qos_profile_sensor_data
+
+    node.create_subscription(
+        Odometry, "/diff_drive_controller/odom",
+        lambda m: samples.append((time.monotonic_ns(), m.twist.twist.linear.x)),
+        qos_profile_sensor_data,
+    )
 
 
 def make_profile(tmp_path: Path, manifest: Path, variant: str = "int8") -> Path:
@@ -166,71 +232,31 @@ def test_armband_disconnect_stops_the_driving_base_within_the_watchdog_time(
     tmp_path: Path, myo_root: Path, centroid_manifest: Path
 ) -> None:
     import re
-    import threading
-    import time
 
-    import rclpy
-    from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import qos_profile_sensor_data
-
-    person = demo_person()
-    script = tmp_path / "drive.toml"
-    script.write_text(f'root = "{myo_root}"\n[[segment]]\nfile = "{person}/training0/'
-                      'classe_1.dat"\nseconds = 4.5\nlabel = "radial_deviation"\n')
-    profile = tmp_path / "base.toml"
-    watchdog_ms = 300
-    profile.write_text(
-        f'[model]\nmanifest = "{centroid_manifest}"\nvariant = "int8"\n'
-        f'[sensor]\nsource = "sim"\nreplay = "{script}"\n'
-        '[decision]\nrepeat_s = 0.1\nrefractory_s = 0.1\nmin_hold_s = 0.2\n'
-        '[map]\npreset = "shared7_base"\n'  # radial deviation drives forward
-        f'[robots]\ntargets = ["base"]\nbase_topic_type = "TwistStamped"\n'
-        f"watchdog_ms = {watchdog_ms}\n"
-    )
     from diagnostic_msgs.msg import DiagnosticArray
     from std_msgs.msg import String
 
     from drivers.ros import qos
 
+    watchdog_ms = 300
+    profile = drive_base_profile(tmp_path, myo_root, centroid_manifest, 4.5, watchdog_ms)
     samples: list[tuple[int, float]] = []
     diagnostics: list[tuple[int, dict[str, dict[str, str]]]] = []
     ros_events: list[dict] = []
-    ctx = Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("e2e_odom_probe", context=ctx)
-    node.create_subscription(
-        Odometry, "/diff_drive_controller/odom",
-        lambda m: samples.append((time.monotonic_ns(), m.twist.twist.linear.x)),
-        qos_profile_sensor_data,
-    )
-    node.create_subscription(
-        DiagnosticArray, "/diagnostics",
-        lambda m: diagnostics.append((time.monotonic_ns(), {
-            s.name: {kv.key: kv.value for kv in s.values} for s in m.status})),
-        qos.EVENTS,
-    )
-    node.create_subscription(String, "/gesture_edge/events",
-                             lambda m: ros_events.append(json.loads(m.data)), qos.EVENTS)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(node)
-    spinning = threading.Event()
 
-    def spin() -> None:
-        while not spinning.is_set():
-            executor.spin_once(timeout_sec=0.05)
+    def subscribe(node: Any) -> None:
+        subscribe_odometry(node, samples)
+        node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda m: diagnostics.append((time.monotonic_ns(), {
+                s.name: {kv.key: kv.value for kv in s.values} for s in m.status})),
+            qos.EVENTS,
+        )
+        node.create_subscription(String, "/gesture_edge/events",
+                                 lambda m: ros_events.append(json.loads(m.data)), qos.EVENTS)
 
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
-    try:
+    with ros_probe("e2e_odom_probe", subscribe):
         proc, records, robots = edge_run(tmp_path, profile, "--sim-myo-arg=--disconnect-after=2.5")
-    finally:
-        spinning.set()
-        spinner.join(2.0)
-        executor.shutdown()
-        node.destroy_node()
-        ctx.try_shutdown()
     found = re.search(r"sensor link streaming -> disconnected \(t_ns (\d+)\)", proc.stdout)
     assert found, proc.stdout[-2000:]
     t_down = int(found.group(1))
@@ -262,90 +288,49 @@ def test_sigterm_stops_the_driving_base_before_edge_run_exits(
     tmp_path: Path, myo_root: Path, centroid_manifest: Path
 ) -> None:
     import signal
-    import threading
-    import time
 
-    import rclpy
-    from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import qos_profile_sensor_data
-
-    person = demo_person()
-    script = tmp_path / "drive.toml"
-    script.write_text(f'root = "{myo_root}"\n[[segment]]\nfile = "{person}/training0/'
-                      'classe_1.dat"\nseconds = 20.0\nlabel = "radial_deviation"\n')
-    profile = tmp_path / "base.toml"
     # The longest watchdog a profile allows, so that only the signal can stop the base within
     # the time asserted below (the watchdog and the base's own brake both take 0.5 s).
-    profile.write_text(
-        f'[model]\nmanifest = "{centroid_manifest}"\nvariant = "int8"\n'
-        f'[sensor]\nsource = "sim"\nreplay = "{script}"\n'
-        '[decision]\nrepeat_s = 0.1\nrefractory_s = 0.1\nmin_hold_s = 0.2\n'
-        '[map]\npreset = "shared7_base"\n'
-        '[robots]\ntargets = ["base"]\nbase_topic_type = "TwistStamped"\nwatchdog_ms = 500\n'
-    )
+    profile = drive_base_profile(tmp_path, myo_root, centroid_manifest, 20.0, watchdog_ms=500)
     samples: list[tuple[int, float]] = []
-    ctx = Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("e2e_sigterm_probe", context=ctx)
-    node.create_subscription(
-        Odometry, "/diff_drive_controller/odom",
-        lambda m: samples.append((time.monotonic_ns(), m.twist.twist.linear.x)),
-        qos_profile_sensor_data,
-    )
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(node)
-    done = threading.Event()
-
-    def spin() -> None:
-        while not done.is_set():
-            executor.spin_once(timeout_sec=0.05)
-
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
-    stats = tmp_path / "robots.json"
-    argv = [sys.executable, "-m", "edge.run", "--profile", str(profile), "--quiet",
-            "--sim-robot-stats", str(stats)]
-    err_log = (tmp_path / "stderr.txt").open("w")
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_log, text=True, cwd=REPO)
-    try:
-        assert proc.stdout is not None
-        out: list[str] = []
-
-        def pump() -> None:
+    with ros_probe("e2e_sigterm_probe", lambda node: subscribe_odometry(node, samples)):
+        stats = tmp_path / "robots.json"
+        argv = [sys.executable, "-m", "edge.run", "--profile", str(profile), "--quiet",
+                "--sim-robot-stats", str(stats)]
+        err_log = (tmp_path / "stderr.txt").open("w")
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_log, text=True, cwd=REPO)
+        try:
             assert proc.stdout is not None
-            for line in proc.stdout:
-                out.append(line)
+            out: list[str] = []
 
-        pumper = threading.Thread(target=pump, daemon=True)
-        pumper.start()
-        deadline = time.monotonic() + 90
-        while True:  # wait until edge-run commands the base and the base drives
-            if time.monotonic() > deadline or proc.poll() is not None:
-                pytest.fail("the base never drove:\n" + "".join(out)[-2000:]
-                            + (tmp_path / "stderr.txt").read_text()[-2000:])
-            if any(v > 0.05 for _, v in samples[-20:]):
-                break
-            time.sleep(0.05)
-        time.sleep(0.3)  # driving steadily
-        t_sig = time.monotonic_ns()
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=30)
-        t_exit = time.monotonic_ns()
-        pumper.join(5.0)  # the rest of stdout (the summary)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-        if proc.stdout is not None:
-            proc.stdout.close()
-        err_log.close()
-        done.set()
-        spinner.join(2.0)
-        executor.shutdown()
-        node.destroy_node()
-        ctx.try_shutdown()
+            def pump() -> None:
+                assert proc.stdout is not None
+                for line in proc.stdout:
+                    out.append(line)
+
+            pumper = threading.Thread(target=pump, daemon=True)
+            pumper.start()
+            deadline = time.monotonic() + 90
+            while True:  # wait until edge-run commands the base and the base drives
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    pytest.fail("the base never drove:\n" + "".join(out)[-2000:]
+                                + (tmp_path / "stderr.txt").read_text()[-2000:])
+                if any(v > 0.05 for _, v in samples[-20:]):
+                    break
+                time.sleep(0.05)
+            time.sleep(0.3)  # driving steadily
+            t_sig = time.monotonic_ns()
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=30)
+            t_exit = time.monotonic_ns()
+            pumper.join(5.0)  # the rest of stdout (the summary)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+            if proc.stdout is not None:
+                proc.stdout.close()
+            err_log.close()
     stderr = (tmp_path / "stderr.txt").read_text()
     assert code == 130, stderr[-3000:]
     assert "stopped by SIGTERM" in stderr and "Traceback" not in stderr, stderr[-3000:]
