@@ -6,7 +6,9 @@ validation persons into ``--folds`` person-disjoint folds. For every candidate c
 and fold it trains on the other folds for ``--epochs`` epochs (training stride 10) and scores
 the held-out fold's persons after every epoch (fp32, torch, windows at ``--eval-stride``).
 The figure of merit is the mean over folds of the per-person mean accuracy, averaged over
-epochs 2..E (epoch-to-epoch swings of cross-subject accuracy are several points).
+epochs 2..E (epoch-to-epoch swings of cross-subject accuracy are several points); for a
+candidate that sets ``epochs`` (a learning rate annealed to zero over that many epochs) it is
+the last epoch's, the model that schedule ships.
 """
 
 from __future__ import annotations
@@ -18,13 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.preprocess import PreprocessConfig, fit_normalisation, network_input
-from export.cli import FULL_TRAINING, TRAIN_STRIDE, resolve_root, split_sizes
+from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation, network_input
+from export.cli import FULL_TRAINING, TRAIN_STRIDE, norm_of, resolve_root, split_sizes
 from export.data import load_dataset, split_persons, windows_of
-from export.train import TrainConfig, predict_torch, train_crnn
+from export.train import TrainConfig, predict_torch, train_baseline, train_crnn
 
-#: Candidates as overrides of ``FULL_TRAINING``; "current" is the configuration before this
-#: comparison (no per-electrode gain), the others change one or two things from it.
+#: What the candidates override: the configuration of the time of these comparisons (a
+#: 30-epoch schedule, one network, no Hudgins skip), so every row stays reproducible after
+#: ``FULL_TRAINING`` adopted the winners.
+BASE = {**FULL_TRAINING.to_dict(), "epochs": 30, "hudgins_skip": False, "members": 1}
+#: Candidates as overrides of ``BASE``. First comparison: "current" was the
+#: configuration before it (no per-electrode gain), the others change one or two things.
 _START = {"channel_gain_augment": 1.0}
 CANDIDATES: dict[str, dict[str, object]] = {
     "current": {**_START},
@@ -33,6 +39,23 @@ CANDIDATES: dict[str, dict[str, object]] = {
     "rot1+wnorm": {**_START, "rotate_augment": 1, "window_norm": True},
     "chgain1.3": {"channel_gain_augment": 1.3},
 }
+#: Second comparison: schedules that anneal the learning rate to zero over a fixed number of
+#: epochs (``epochs`` set: the run lasts that many epochs and its figure of merit is the last
+#: epoch, the model such a schedule ships) instead of early stopping on a still-high rate.
+_ANNEALED: dict[str, dict[str, object]] = {
+    "anneal6": {"epochs": 6},
+    "anneal10": {"epochs": 10},
+    "anneal6+ls0.1": {"epochs": 6, "label_smoothing": 0.1},
+    "anneal6+wd0.05": {"epochs": 6, "weight_decay": 0.05},
+    "anneal6+drop0.5": {"epochs": 6, "dropout": 0.5},
+    "anneal6+noise0.1": {"epochs": 6, "noise_augment": 0.1},
+    # ``members``: that many networks with training seeds seed, seed+1, ...; their
+    # probabilities are averaged (a seed ensemble).
+    "anneal6x3": {"epochs": 6, "members": 3},
+    "anneal6+hudgins": {"epochs": 6, "hudgins_skip": True},
+    "anneal6+hudgins x3": {"epochs": 6, "hudgins_skip": True, "members": 3},
+}
+CANDIDATES.update(_ANNEALED)
 
 
 def folds_of(persons: list[str], k: int, seed: int) -> list[list[str]]:
@@ -63,38 +86,67 @@ def main() -> None:
     names = args.only.split(",") if args.only else list(CANDIDATES)
     results: dict[str, object] = {}
     for name in names:
-        cfg = TrainConfig(**{**FULL_TRAINING.to_dict(), **CANDIDATES[name],
-                             "seed": args.seed if args.train_seed is None else args.train_seed})
-        curves = []
+        over = CANDIDATES[name]
+        seed0 = args.seed if args.train_seed is None else args.train_seed
+        cfg = TrainConfig(**{**BASE, **over, "seed": seed0})  # type: ignore[arg-type]
+        annealed = "epochs" in over
+        members = cfg.members
+        epochs = cfg.epochs if annealed else args.epochs
+        curves, finals, with_lda = [], [], []
         t0 = time.monotonic()
         for fold in folds:
             fit_p = [p for p in pool if p not in fold]
             xtr, ytr, _ = windows_of(ds.select(fit_p), pre0, stride=TRAIN_STRIDE)
             pre = fit_normalisation(xtr, pre0)
             ntr = network_input(xtr, pre)
+            lda = train_baseline(feature_input(xtr, pre), ytr)
             held = []
             for p in fold:
                 x, y, _ = windows_of(ds.select([p]), pre0, stride=args.eval_stride)
-                held.append((network_input(x, pre), y))
+                held.append((network_input(x, pre), y,
+                             lda.predict_proba(feature_input(x, pre).astype(np.float64))))
             curve: list[list[float]] = []
+            probs: list[list[np.ndarray]] = [[] for _ in held]
 
-            def score(epoch: int, model, held=held, curve=curve) -> None:
-                accs = [float((predict_torch(model, x)[0].argmax(1) == y).mean())
-                        for x, y in held]
+            def score(epoch: int, model, held=held, curve=curve, probs=probs,
+                      member: int = 0, last: int = epochs) -> None:
+                out = [predict_torch(model, x)[0] for x, _, _ in held]
                 model.train()
-                curve.append(accs)
+                if member == 0:
+                    curve.append([float((o.argmax(1) == y).mean())
+                                  for o, (_, y, _) in zip(out, held, strict=True)])
+                if epoch == last:
+                    for i, o in enumerate(out):
+                        probs[i].append(o)
 
-            train_crnn(ntr, ytr, ntr[:0], ytr[:0], len(ds.classes), cfg, log=lambda s: None,
-                       fixed_epochs=args.epochs, on_epoch=score)
+            for k in range(members):
+                mcfg = TrainConfig(**{**cfg.to_dict(), "seed": seed0 + k})
+                train_crnn(ntr, ytr, ntr[:0], ytr[:0], len(ds.classes), mcfg,
+                           log=lambda s: None, fixed_epochs=epochs,
+                           norm=norm_of(pre),
+                           on_epoch=lambda e, m, k=k, score=score: score(e, m, member=k))
+            mean_p = [np.mean(ps, axis=0) for ps in probs]
+            finals.append([float((m.argmax(1) == y).mean())
+                           for m, (_, y, _) in zip(mean_p, held, strict=True)])
+            with_lda.append([float(((m + q) .argmax(1) == y).mean())
+                             for m, (_, y, q) in zip(mean_p, held, strict=True)])
             curves.append(curve)
             print(f"  {name:12s} fold {fold}: per-epoch mean "
-                  f"{[round(100 * np.mean(a), 1) for a in curve]}", flush=True)
-        per_epoch = [float(np.mean([np.mean(c[e]) for c in curves])) for e in range(args.epochs)]
-        merit = float(np.mean(per_epoch[1:]))
+                  f"{[round(100 * float(np.mean(a)), 1) for a in curve]}"
+                  + (f", {members}-member ensemble {100 * np.mean(finals[-1]):.1f}"
+                     if members > 1 else "")
+                  + f", with LDA {100 * np.mean(with_lda[-1]):.1f}", flush=True)
+        per_epoch = [float(np.mean([np.mean(c[e]) for c in curves])) for e in range(epochs)]
+        final = float(np.mean([np.mean(f) for f in finals]))
+        merit = final if annealed else float(np.mean(per_epoch[1:]))
+        lda_merit = float(np.mean([np.mean(f) for f in with_lda]))
         results[name] = {"config": CANDIDATES[name], "per_epoch": per_epoch, "merit": merit,
-                         "folds": folds, "curves": curves}
+                         "with_lda": lda_merit, "folds": folds, "curves": curves,
+                         "final_per_person": finals}
         print(f"{name:12s} per-epoch {[round(100 * a, 1) for a in per_epoch]}  "
-              f"merit (epochs 2..{args.epochs}) {100 * merit:5.1f} %  "
+              f"merit ({'last epoch' if annealed else f'epochs 2..{epochs}'}"
+              f"{f', {members} members' if members > 1 else ''}) {100 * merit:5.1f} %  "
+              f"averaged with LDA {100 * lda_merit:5.1f} %  "
               f"{time.monotonic() - t0:.0f} s", flush=True)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
