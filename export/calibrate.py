@@ -34,7 +34,7 @@ from edge.errors import ConfigError, DatasetError, GestureEdgeError, ModelError
 from edge.manifest import Manifest, load_manifest
 from edge.preprocess import feature_input, network_input
 from export.data import Recording, find_classes, load_dataset, windows_of
-from export.model import CRNN
+from export.model import CRNN, CRNNEnsemble, members_of
 from export.package import CHECKPOINT, ModelFolder, load_checkpoint, write_models
 from export.train import Log, predict_torch, set_determinism, train_baseline
 
@@ -61,9 +61,18 @@ class CalibrationConfig:
                               f"{list(METHODS)}")
 
 
-def adapt_crnn(model: CRNN, x: np.ndarray, y: np.ndarray, n_classes: int,
+def adapt_crnn(model: CRNN | CRNNEnsemble, x: np.ndarray, y: np.ndarray, n_classes: int,
+               cfg: CalibrationConfig) -> CRNN | CRNNEnsemble:
+    """A copy of ``model`` fine-tuned on network input ``x`` and labels ``y`` (an ensemble:
+    every member adapted on its own, the same way)."""
+    if isinstance(model, CRNNEnsemble):
+        return CRNNEnsemble([_adapt_one(m, x, y, n_classes, cfg)
+                             for m in members_of(model)]).eval()
+    return _adapt_one(model, x, y, n_classes, cfg)
+
+
+def _adapt_one(model: CRNN, x: np.ndarray, y: np.ndarray, n_classes: int,
                cfg: CalibrationConfig) -> CRNN:
-    """A copy of ``model`` fine-tuned on network input ``x`` and labels ``y``."""
     set_determinism(cfg.seed, cfg.threads)
     m = copy.deepcopy(model)
     if cfg.method == "lda":

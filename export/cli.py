@@ -25,6 +25,7 @@ from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation, 
 from export.data import Dataset, load_dataset, split_persons, windows_of
 from export.evaluate import evaluate_cross_subject, evaluate_per_user
 from export.metrics import summary
+from export.model import CRNNEnsemble
 from export.package import INT8_MAX_LOSS_POINTS, write_models
 from export.report import write_report
 from export.train import TrainConfig, train_baseline, train_crnn
@@ -34,9 +35,17 @@ MYO_SUBDIR = Path("myo-armband-dataset/PreTrainingDataset")
 #: Training takes every 10th sample's window: neighbouring windows at stride 5 overlap by 90 %
 #: and add time, not information. Evaluation always uses the manifest's stride.
 TRAIN_STRIDE = 10
-#: Chosen on the validation people (never on the test people).
+#: Chosen on the validation people, then by leave-persons-out cross-validation inside the
+#: non-test people (``python -m export.cv``); never on the test people.
 FULL_TRAINING = TrainConfig()
-QUICK_TRAINING = TrainConfig(epochs=2, patience=1)
+#: Short, but the same kind of model (a two-member ensemble with the Hudgins skip), so the
+#: tests' quick round trip goes through every path the release export takes.
+QUICK_TRAINING = TrainConfig(epochs=2, patience=1, members=2)
+
+
+def norm_of(pre: PreprocessConfig) -> tuple[list[float], list[float], float]:
+    """What ``train_crnn`` needs of the preprocessing for a Hudgins feature skip."""
+    return list(pre.offset), list(pre.scale), pre.feature_threshold
 
 
 def resolve_root(data: Path) -> Path:
@@ -91,21 +100,35 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
     log(f"training CRNN on {len(ntr)} windows ({len(nva)} validation), up to {tcfg.epochs} "
         f"epochs, {tcfg.threads} threads")
     t0 = time.monotonic()
-    model, history = train_crnn(ntr, ytr, nva, yva, len(ds.classes), tcfg, log=log)
+    model0, history = train_crnn(ntr, ytr, nva, yva, len(ds.classes), tcfg, log=log,
+                                 norm=norm_of(pre))
+    best = int(history["best_epoch"])
     fit_p = list(train_p)
     if refit:
         # Early stopping chose the epoch count on the validation people; now train again,
-        # same schedule and seed, on training + validation people for that many epochs:
-        # more people is what cross-subject accuracy needs most. The test people stay out.
+        # same seed, on training + validation people for that many epochs: more people is
+        # what cross-subject accuracy needs most. The test people stay out.
         fit_p = sorted(train_p + val_p)
         xtr = np.concatenate([xtr, xva])
         ytr = np.concatenate([ytr, yva])
         pre = fit_normalisation(xtr, pre0)
         ntr = network_input(xtr, pre)
-        log(f"refit on training + validation people ({len(ntr)} windows) for "
-            f"{history['best_epoch']} epoch(s)")
-        model, _ = train_crnn(ntr, ytr, ntr[:0], ytr[:0], len(ds.classes), tcfg, log=log,
-                              fixed_epochs=int(history["best_epoch"]))
+    members = []
+    for k in range(tcfg.members):
+        if k == 0 and not refit:
+            members.append(model0)
+            continue
+        log(f"{'refit' if refit else 'training'} member {k + 1}/{tcfg.members} (seed "
+            f"{seed + k}) on {'training + validation' if refit else 'training'} people "
+            f"({len(ntr)} windows) for {best} epoch(s), learning rate annealed to zero")
+        # The schedule is the chosen length's own, cosine to zero over ``best`` epochs, so
+        # the shipped weights are those of an annealed rate, not a snapshot of a still-noisy
+        # trajectory (leave-persons-out cross-validation: 82.2 % against 80.7 %).
+        kcfg = TrainConfig(**{**tcfg.to_dict(), "epochs": best, "seed": seed + k})
+        m, _ = train_crnn(ntr, ytr, ntr[:0], ytr[:0], len(ds.classes), kcfg, log=log,
+                          fixed_epochs=best, norm=norm_of(pre))
+        members.append(m)
+    model = members[0] if len(members) == 1 else CRNNEnsemble(members).eval()
     t_train = time.monotonic() - t0
     baseline = train_baseline(feature_input(xtr, pre), ytr)
     rng = np.random.default_rng(seed)

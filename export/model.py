@@ -11,6 +11,11 @@ waveform length of every channel (two of Hudgins' features, computed inside the 
 concatenated to the GRU state before the dense layers. On the validation people it made
 the per-user embedding linearly separable enough for an LDA head to match the Hudgins LDA,
 which the plain CRNN's embedding did not.
+
+A second addition, ``hudgins_skip``: all four of Hudgins' features (MAV, ZC, SSC, WL per
+channel, as the baseline computes them, standardised with training statistics) join the GRU
+state. The release model is a ``CRNNEnsemble`` of three such networks trained with different
+seeds; both choices were made by leave-persons-out cross-validation (``export.cv``).
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ class CRNN(nn.Module):
 
     def __init__(self, n_classes: int, window: int = 52, channels: int = 8, hidden: int = 64,
                  embedding: int = 64, dropout: float = 0.3, feature_skip: bool = False,
-                 window_norm: bool = False) -> None:
+                 window_norm: bool = False, hudgins_skip: bool = False) -> None:
         super().__init__()
         if window < 8 or channels < 8:
             raise ValueError(f"CRNN needs windows of at least 8x8 for three 2x2 poolings, "
@@ -46,7 +51,17 @@ class CRNN(nn.Module):
         self.gru = nn.GRU(64 * self.freq, hidden, batch_first=True)
         self.feature_skip = feature_skip
         self.window_norm = window_norm
-        extra = 2 * channels if feature_skip else 0
+        self.hudgins_skip = hudgins_skip
+        extra = (2 * channels if feature_skip else 0) + (4 * channels if hudgins_skip else 0)
+        if hudgins_skip:
+            # Constants of set_hudgins_constants (identity until then): the network input's
+            # normalisation, to undo it, the amplitude threshold of ZC/SSC, and the
+            # training mean/std of the features, to standardise them.
+            self.register_buffer("in_offset", torch.zeros(channels))
+            self.register_buffer("in_scale", torch.ones(channels))
+            self.register_buffer("threshold", torch.ones(()))
+            self.register_buffer("feat_mean", torch.zeros(4 * channels))
+            self.register_buffer("feat_std", torch.ones(4 * channels))
         self.embed = nn.Sequential(nn.Linear(hidden + extra, embedding), nn.ReLU())
         self.drop = nn.Dropout(dropout)
         self.head = nn.Linear(embedding, n_classes)
@@ -76,7 +91,75 @@ class CRNN(nn.Module):
             mav = x.abs().mean(dim=1)
             wl = (x[:, 1:] - x[:, :-1]).abs().mean(dim=1)
             z = torch.cat([z, torch.log(torch.cat([mav, wl], dim=1) + 1e-2)], dim=1)
+        if self.hudgins_skip:
+            z = torch.cat([z, (self.hudgins(x) - self.feat_mean) / self.feat_std], dim=1)
         return self.embed(z)
+
+    def hudgins(self, x: torch.Tensor) -> torch.Tensor:
+        """Hudgins' four features of the high-passed window, as ``edge.preprocess.
+        hudgins_features`` computes them (MAV, ZC, SSC, WL per channel, counts per sample),
+        from the normalised input ``x``. ZC and SSC are counts: no gradient flows through
+        them, none is needed (they depend on the input only)."""
+        xf = x * self.in_scale + self.in_offset
+        d = xf[:, 1:] - xf[:, :-1]
+        big = d.abs() >= self.threshold
+        zc = ((xf[:, :-1] * xf[:, 1:] < 0) & big).float().sum(dim=1)
+        ssc = ((d[:, :-1] * d[:, 1:] < 0) & (big[:, :-1] | big[:, 1:])).float().sum(dim=1)
+        w = float(x.shape[1])
+        return torch.cat([xf.abs().mean(dim=1), zc / w, ssc / w, d.abs().sum(dim=1) / w],
+                         dim=1)
+
+    def set_hudgins_constants(self, offset: torch.Tensor, scale: torch.Tensor,
+                              threshold: float, feat_mean: torch.Tensor,
+                              feat_std: torch.Tensor) -> None:
+        with torch.no_grad():
+            self.in_offset.copy_(offset)
+            self.in_scale.copy_(scale)
+            self.threshold.fill_(threshold)
+            self.feat_mean.copy_(feat_mean)
+            self.feat_std.copy_(torch.clamp(feat_std, min=1e-6))
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.drop(self.embedding(x)))
+
+
+class CRNNEnsemble(nn.Module):
+    """Several CRNNs trained with different seeds; the output is their mean probability.
+
+    Members see the same input and differ only in initialisation and data order. Averaging
+    them lowers the variance of cross-subject accuracy (several points from one seed or one
+    epoch to the next), which is what held-out people suffer from most. The embedding is the
+    members' embeddings side by side. ``edge-calibrate`` adapts every member on its own.
+    """
+
+    def __init__(self, members: list[CRNN]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        shapes = {(m.n_classes, m.window, m.channels) for m in members}
+        if len(shapes) != 1:
+            raise ValueError(f"ensemble members differ in (classes, window, channels): "
+                             f"{sorted(shapes)}")
+        self.members = nn.ModuleList(members)
+
+    @property
+    def n_classes(self) -> int:
+        return int(self.members[0].n_classes)
+
+    @property
+    def window(self) -> int:
+        return int(self.members[0].window)
+
+    @property
+    def channels(self) -> int:
+        return int(self.members[0].channels)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        outs = [m(x) for m in self.members]
+        probs = torch.stack([p for p, _ in outs]).mean(dim=0)
+        return probs, torch.cat([e for _, e in outs], dim=1)
+
+
+def members_of(model: CRNN | CRNNEnsemble) -> list[CRNN]:
+    """The CRNNs of ``model``: itself, or an ensemble's members."""
+    return list(model.members) if isinstance(model, CRNNEnsemble) else [model]  # type: ignore[arg-type]

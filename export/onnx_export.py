@@ -33,18 +33,25 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from sklearn.pipeline import Pipeline
 
 from edge.errors import ModelError
-from export.model import CRNN
+from export.model import CRNN, CRNNEnsemble, members_of
 
 CRNN_INPUT = "emg"
 CRNN_OUTPUTS = ("probs", "embedding")
 BASELINE_INPUT = "features"
 BASELINE_OUTPUT = "probabilities"
+#: The operators computed in int8: the convolutions, their poolings and the dense layers.
+#: Everything else stays fp32, in particular the in-graph Hudgins features: zero crossings
+#: and slope-sign changes compare steps of about one unit against a threshold of one,
+#: which an 8-bit copy of the input cannot resolve.
+QUANTISED_OPS = ["Conv", "MaxPool", "Gemm"]
 #: Settings of the int8 model, recorded in the manifest.
 QUANT_SETTINGS: dict[str, object] = {
     "format": "QDQ", "per_channel": True, "reduce_range": True,
     "activation_type": "QUInt8", "weight_type": "QInt8", "calibrate_method": "MinMax",
-    "fp32_ops": ["GRU", "output Gemm (head)", "Softmax"],
+    "int8_ops": QUANTISED_OPS,
+    "fp32_ops": ["GRU", "output Gemm (head)", "Softmax", "Hudgins features", "averaging"],
     "gru_weights": "int8 storage (symmetric, per gate row) + DequantizeLinear; fp32 compute",
+    "head_weights": "int8 storage (symmetric, per class) + DequantizeLinear; fp32 compute",
 }
 
 
@@ -80,7 +87,7 @@ def onnx_input_shape(path: Path) -> list[int | str]:
     return [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?") for d in dims]
 
 
-def export_crnn(model: CRNN, path: Path) -> Path:
+def export_crnn(model: CRNN | CRNNEnsemble, path: Path) -> Path:
     """Export ``model`` to ``path`` (one file, no external data) with a dynamic batch.
 
     Raises ``ModelError`` if the exported input's first dimension is not symbolic.
@@ -114,8 +121,9 @@ def export_crnn(model: CRNN, path: Path) -> Path:
 DENSE_INITIALIZERS = ("embed.0.weight", "embed.0.bias", "head.weight", "head.bias")
 
 
-def replace_dense(src: Path, dst: Path, model: CRNN) -> Path:
-    """Copy the CRNN ONNX ``src`` to ``dst`` with the dense layers of ``model``.
+def replace_dense(src: Path, dst: Path, model: CRNN | CRNNEnsemble) -> Path:
+    """Copy the CRNN ONNX ``src`` to ``dst`` with the dense layers of ``model`` (of every
+    member of an ensemble: their initializers are prefixed ``members.<i>.``).
 
     Used by calibration methods that change only the dense layers: patching four
     initializers takes milliseconds, where a fresh torch export takes seconds. The output
@@ -123,11 +131,15 @@ def replace_dense(src: Path, dst: Path, model: CRNN) -> Path:
     """
     onx = onnx.load(str(src))
     state = model.state_dict()
-    names = {n: state[n].detach().numpy().astype(np.float32) for n in DENSE_INITIALIZERS}
+    prefixes = [""] if isinstance(model, CRNN) else [
+        f"members.{i}." for i in range(len(members_of(model)))]
+    names = {p + n: state[p + n].detach().numpy().astype(np.float32)
+             for p in prefixes for n in DENSE_INITIALIZERS}
     found = set()
     for init in onx.graph.initializer:
         if init.name in names:
-            if tuple(init.dims) != names[init.name].shape and not init.name.startswith("head"):
+            if (tuple(init.dims) != names[init.name].shape
+                    and not init.name.split(".")[-2] == "head"):
                 raise ModelError(f"{src}: {init.name} has shape {list(init.dims)}, the model "
                                  f"{list(names[init.name].shape)}; not the same network")
             init.CopyFrom(onnx.numpy_helper.from_array(names[init.name], init.name))
@@ -169,47 +181,57 @@ def quantize_crnn(fp32_path: Path, int8_path: Path, calibration: np.ndarray) -> 
         # cost is nothing.
         graph = onnx.load(str(pre)).graph
         keep_fp32 = [n.name for n in graph.node
-                     if "head.weight" in n.input or n.op_type == "Softmax"]
+                     if any(i.endswith("head.weight") for i in n.input)
+                     or n.op_type == "Softmax"]
         quantize_static(
             str(pre), str(int8_path), WindowReader(calibration),
             quant_format=QuantFormat.QDQ, per_channel=True, reduce_range=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep_fp32)
+            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep_fp32,
+            op_types_to_quantize=QUANTISED_OPS)
     return strip_debug_info(int8_gru_weights(int8_path))
 
 
 def int8_gru_weights(path: Path) -> Path:
-    """Store the GRU's weight matrices as int8 with a DequantizeLinear in front (in place).
+    """Store the fp32-computed weight matrices as int8 with a DequantizeLinear in front
+    (in place): the GRU's W and R, and the output layers' weights.
 
     onnxruntime has no quantised GRU, so static quantisation leaves its weights fp32 and they
-    are most of the int8 file. Weight-only storage keeps the arithmetic fp32 (the
-    DequantizeLinear of a constant runs once per call, or is folded at load) and cuts the
-    file: symmetric int8, one scale per gate row (axis 1 of ``[dirs, 3*hidden, in]``).
+    are most of the int8 file; the output layer is kept out of static quantisation because
+    its activations need fp32 range (see ``quantize_crnn``), not its weights. Weight-only
+    storage keeps the arithmetic fp32 (the DequantizeLinear of a constant runs once per call,
+    or is folded at load) and cuts the file: symmetric int8, one scale per GRU gate row
+    (axis 1 of ``[dirs, 3*hidden, in]``) and per output class (axis 0 of ``[classes, in]``).
     """
     model = onnx.load(str(path))
     inits = {i.name: i for i in model.graph.initializer}
-    new_nodes = []
+    targets: list[tuple[str, int]] = []
     for node in model.graph.node:
-        if node.op_type != "GRU":
+        if node.op_type == "GRU":
+            targets += [(node.input[pos], 1) for pos in (1, 2)]  # the bias stays fp32: tiny
+        elif node.op_type == "Gemm" and node.input[1].endswith("head.weight"):
+            targets.append((node.input[1], 0))
+    new_nodes = []
+    for name, axis in targets:
+        if name not in inits:
             continue
-        for pos in (1, 2):  # W and R; the bias (input 3) stays fp32, it is tiny
-            name = node.input[pos]
-            if name not in inits:
-                continue
-            w = onnx.numpy_helper.to_array(inits[name]).astype(np.float32)
-            scale = np.abs(w).max(axis=(0, 2)) / 127.0
-            scale = np.where(scale > 0, scale, 1.0).astype(np.float32)
-            q = np.clip(np.round(w / scale[None, :, None]), -127, 127).astype(np.int8)
-            model.graph.initializer.remove(inits[name])
-            model.graph.initializer.extend([
-                onnx.numpy_helper.from_array(q, f"{name}_int8"),
-                onnx.numpy_helper.from_array(scale, f"{name}_int8_scale"),
-                onnx.numpy_helper.from_array(np.zeros_like(scale, dtype=np.int8),
-                                             f"{name}_int8_zero_point")])
-            new_nodes.append(onnx.helper.make_node(
-                "DequantizeLinear", [f"{name}_int8", f"{name}_int8_scale",
-                                     f"{name}_int8_zero_point"], [name], axis=1,
-                name=f"{name}_dequantize"))
+        w = onnx.numpy_helper.to_array(inits[name]).astype(np.float32)
+        other = tuple(a for a in range(w.ndim) if a != axis)
+        scale = np.abs(w).max(axis=other) / 127.0
+        scale = np.where(scale > 0, scale, 1.0).astype(np.float32)
+        shape = [1] * w.ndim
+        shape[axis] = -1
+        q = np.clip(np.round(w / scale.reshape(shape)), -127, 127).astype(np.int8)
+        model.graph.initializer.remove(inits[name])
+        model.graph.initializer.extend([
+            onnx.numpy_helper.from_array(q, f"{name}_int8"),
+            onnx.numpy_helper.from_array(scale, f"{name}_int8_scale"),
+            onnx.numpy_helper.from_array(np.zeros_like(scale, dtype=np.int8),
+                                         f"{name}_int8_zero_point")])
+        new_nodes.append(onnx.helper.make_node(
+            "DequantizeLinear", [f"{name}_int8", f"{name}_int8_scale",
+                                 f"{name}_int8_zero_point"], [name], axis=axis,
+            name=f"{name}_dequantize"))
     # Dequantize nodes go first so the graph stays topologically sorted.
     nodes = list(model.graph.node)
     del model.graph.node[:]

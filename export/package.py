@@ -20,7 +20,7 @@ from edge.errors import ModelError
 from edge.inference import Classifier, sha256_file
 from edge.manifest import SCHEMA_VERSION, write_manifest
 from edge.preprocess import PreprocessConfig
-from export.model import CRNN
+from export.model import CRNN, CRNNEnsemble, members_of
 from export.onnx_export import (
     BASELINE_INPUT,
     BASELINE_OUTPUT,
@@ -54,24 +54,33 @@ def library_versions() -> dict[str, str]:
             "scikit-learn": sklearn.__version__, "skl2onnx": skl2onnx.__version__}
 
 
-def save_checkpoint(model: CRNN, path: Path) -> Path:
-    """Weights plus architecture, so ``edge-calibrate`` can rebuild and fine-tune the CRNN."""
-    torch.save({"state_dict": model.state_dict(), "architecture": {
-        "n_classes": model.n_classes, "window": model.window, "channels": model.channels,
-        "hidden": model.gru.hidden_size, "embedding": model.embed[0].out_features,
-        "dropout": float(model.drop.p), "feature_skip": model.feature_skip,
-        "window_norm": model.window_norm}}, path)
+def _architecture(model: CRNN) -> dict[str, Any]:
+    return {"n_classes": model.n_classes, "window": model.window, "channels": model.channels,
+            "hidden": model.gru.hidden_size, "embedding": model.embed[0].out_features,
+            "dropout": float(model.drop.p), "feature_skip": model.feature_skip,
+            "window_norm": model.window_norm, "hudgins_skip": model.hudgins_skip}
+
+
+def save_checkpoint(model: CRNN | CRNNEnsemble, path: Path) -> Path:
+    """Weights plus architecture, so ``edge-calibrate`` can rebuild and fine-tune the CRNN
+    (an ensemble: every member's)."""
+    torch.save({"members": [{"state_dict": m.state_dict(), "architecture": _architecture(m)}
+                            for m in members_of(model)]}, path)
     return path
 
 
-def load_checkpoint(path: Path) -> CRNN:
+def load_checkpoint(path: Path) -> CRNN | CRNNEnsemble:
     if not path.is_file():
         raise ModelError(f"{path}: CRNN checkpoint missing; re-export the model with edge-export")
     blob = torch.load(path, weights_only=True)
-    model = CRNN(**blob["architecture"])
-    model.load_state_dict(blob["state_dict"])
-    model.eval()
-    return model
+    members = []
+    # A checkpoint of one network written before ensembles existed has no "members".
+    for part in blob.get("members", [blob]):
+        model = CRNN(**part["architecture"])
+        model.load_state_dict(part["state_dict"])
+        model.eval()
+        members.append(model)
+    return members[0] if len(members) == 1 else CRNNEnsemble(members).eval()
 
 
 def file_record(path: Path) -> dict[str, Any]:
@@ -104,7 +113,7 @@ class ModelFolder:
         return write_manifest(self.manifest, self.out)
 
 
-def write_models(out: Path, model: CRNN, baseline: Pipeline, cfg: PreprocessConfig,
+def write_models(out: Path, model: CRNN | CRNNEnsemble, baseline: Pipeline, cfg: PreprocessConfig,
                  classes: tuple[str, ...], calibration: np.ndarray, created_by: str,
                  extra: dict[str, Any], dense_from: Path | None = None) -> ModelFolder:
     """Export every file into ``out`` and write a provisional manifest (int8 not yet gated).
@@ -142,7 +151,9 @@ def write_models(out: Path, model: CRNN, baseline: Pipeline, cfg: PreprocessConf
         "schema_version": SCHEMA_VERSION, "kind": "emg-gesture", "created_by": created_by,
         "created_from": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "classes": list(classes), "preprocessing": cfg.to_dict(), "models": models,
-        "checkpoint": {**file_record(ckpt), "architecture": "CRNN (export/model.py)"},
+        "checkpoint": {**file_record(ckpt), "architecture": "CRNN (export/model.py)"
+                       if isinstance(model, CRNN) else
+                       f"ensemble of {len(members_of(model))} CRNNs (export/model.py)"},
         "sizes": {"int8_over_fp32": round(int8.stat().st_size / fp32.stat().st_size, 3),
                   # Weights alone, without the graph structure (the QDQ graph has ~80 nodes
                   # and their tensor names, which int8 cannot shrink).

@@ -19,7 +19,7 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
 from torch import nn
 
-from export.model import CRNN
+from export.model import CRNN, CRNNEnsemble
 
 Log = Callable[[str], None]
 
@@ -28,7 +28,12 @@ Log = Callable[[str], None]
 class TrainConfig:
     """Hyper-parameters of the CRNN; chosen on validation people only, never on test people."""
 
-    epochs: int = 30
+    #: Length of the cosine schedule (the rate reaches zero at its end); early stopping on the
+    #: validation people may shorten it, and the refit then anneals over the chosen length.
+    #: 6, not 30: by leave-persons-out cross-validation (``python -m export.cv``) six epochs
+    #: annealed to zero reached 82.2 %, the non-annealed schedule 80.7 % (mean of epochs
+    #: 2-3), ten epochs 82.2 % in twice the time.
+    epochs: int = 6
     patience: int = 5
     batch_size: int = 256
     lr: float = 2e-3
@@ -66,6 +71,16 @@ class TrainConfig:
     #: before an average has formed.
     ema: float = 0.0
     label_smoothing: float = 0.0
+    #: Hudgins' four features (MAV, ZC, SSC, WL per channel, standardised) concatenated to
+    #: the GRU state, computed in the graph (``export.model.CRNN.hudgins``): the counts the
+    #: baseline uses, which the convolutions only approximate. Cross-validation
+    #: (``python -m export.cv``): 83.0 % against 82.2 % without (6 annealed epochs).
+    hudgins_skip: bool = True
+    #: Networks trained with seeds seed, seed+1, ... and averaged (``CRNNEnsemble``).
+    #: Cross-validation: 3 members 83.2 % against 82.2 % for one; with the Hudgins skip
+    #: 83.9 %. Costs three times the training and inference time (about 0.6 ms per window
+    #: on this machine, against a 25 ms stride).
+    members: int = 3
     seed: int = 0
     threads: int = 2
 
@@ -81,7 +96,8 @@ def set_determinism(seed: int, threads: int) -> None:
     torch.use_deterministic_algorithms(True)
 
 
-def predict_torch(model: CRNN, x: np.ndarray, batch: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+def predict_torch(model: CRNN | CRNNEnsemble, x: np.ndarray, batch: int = 2048
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Probabilities and embeddings of ``x`` (already network input) in eval mode."""
     model.eval()
     probs, embs = [], []
@@ -106,13 +122,15 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
                n_classes: int, cfg: TrainConfig, log: Log = print,
                fixed_epochs: int | None = None,
                on_epoch: Callable[[int, CRNN], None] | None = None,
+               norm: tuple[list[float], list[float], float] | None = None,
                ) -> tuple[CRNN, dict[str, object]]:
     """Train on ``(x_train, y_train)`` with early stopping on validation accuracy.
 
     With ``fixed_epochs`` it runs exactly that many epochs of the same schedule and keeps
     the last weights (the refit on training + validation people once early stopping has
     chosen the epoch count); ``x_val`` may then be empty. ``on_epoch(epoch, model)`` is called
-    after every epoch (``export.cv`` scores its held-out fold there).
+    after every epoch (``export.cv`` scores its held-out fold there). ``norm`` is
+    ``(offset, scale, feature_threshold)`` of the preprocessing, needed by ``hudgins_skip``.
 
     Inputs are ``edge.preprocess.network_input`` arrays ``(k, W, C)`` float32. Returns the
     model with the weights of the best validation epoch, and a history for the manifest.
@@ -121,7 +139,17 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
     set_determinism(cfg.seed, cfg.threads)
     model = CRNN(n_classes, window=x_train.shape[1], channels=x_train.shape[2],
                  hidden=cfg.hidden, embedding=cfg.embedding, dropout=cfg.dropout,
-                 feature_skip=cfg.feature_skip, window_norm=cfg.window_norm)
+                 feature_skip=cfg.feature_skip, window_norm=cfg.window_norm,
+                 hudgins_skip=cfg.hudgins_skip)
+    if cfg.hudgins_skip:
+        if norm is None:
+            raise ValueError("hudgins_skip needs the input normalisation (norm=...)")
+        off = torch.tensor(norm[0], dtype=torch.float32)
+        scl = torch.tensor(norm[1], dtype=torch.float32)
+        n_feat = 4 * x_train.shape[2]
+        model.set_hudgins_constants(off, scl, norm[2], torch.zeros(n_feat), torch.ones(n_feat))
+        f = model.hudgins(torch.from_numpy(x_train[::7]))
+        model.set_hudgins_constants(off, scl, norm[2], f.mean(dim=0), f.std(dim=0))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
     loss_fn = nn.CrossEntropyLoss(label_smoothing=cfg.label_smoothing)

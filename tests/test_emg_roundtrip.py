@@ -26,9 +26,9 @@ from export import evaluate as evaluate_cli
 from export.cli import main as export_main
 from export.data import load_dataset, windows_of
 from export.evaluate import evaluate_cross_subject
-from export.model import CRNN
+from export.model import CRNN, CRNNEnsemble
 from export.onnx_export import onnx_input_shape
-from export.package import ModelFolder
+from export.package import CHECKPOINT, ModelFolder, load_checkpoint
 from export.train import TrainConfig, train_crnn
 
 PEOPLE = ["Female0", "Female1", "Male0", "Male1"]
@@ -81,6 +81,32 @@ def test_runtime_path_equals_training_path(exported: Path, myo_root: Path) -> No
     np.testing.assert_allclose(probs.sum(1), 1.0, atol=1e-5)
     base = Classifier.from_manifest(exported, "baseline")
     assert base.predict(x[0]).shape == (7,)
+
+
+def test_ensemble_graph_is_the_mean_of_its_members(exported: Path, myo_root: Path) -> None:
+    """The quick export ships a two-member ensemble, as the release export does (three):
+    one ONNX graph whose output is the members' mean probability, int8 convolutions and
+    dense layers, and the Hudgins features computed in fp32."""
+    m = load_manifest(exported)
+    model = load_checkpoint(exported / CHECKPOINT)
+    assert isinstance(model, CRNNEnsemble) and len(model.members) == 2
+    assert all(member.hudgins_skip for member in model.members)
+    ds = load_dataset(myo_root, persons=["Male0"])
+    x = network_input(windows_of(ds.recordings[:2], m.preprocessing)[0], m.preprocessing)
+    with torch.inference_mode():
+        members = [member(torch.from_numpy(x))[0].numpy() for member in model.members]
+    clf = Classifier.from_manifest(exported, "fp32")
+    np.testing.assert_allclose(clf.run_prepared(x), np.mean(members, axis=0), atol=1e-5)
+    # The members are not copies of each other (different seeds).
+    assert (members[0].argmax(1) != members[1].argmax(1)).any() or \
+        not np.allclose(members[0], members[1], atol=1e-3)
+    int8 = onnx.load(str(exported / m.entry("int8").file)).graph
+    assert [n.op_type for n in int8.node].count("GRU") == 2
+    produced_by = {o: n.op_type for n in int8.node for o in n.output}
+    quantised = {n.op_type for n in int8.node
+                 if any(produced_by.get(i) == "DequantizeLinear" for i in n.input)}
+    assert {"Conv", "Gemm"} <= quantised
+    assert not quantised & {"Less", "Sub", "Mul", "Abs"}, quantised
 
 
 def test_int8_gate_marks_a_damaged_model_unfit(exported: Path, tmp_path: Path,
@@ -181,8 +207,9 @@ def test_training_is_reproducible() -> None:
     x = rng.standard_normal((96, 52, 8)).astype(np.float32)
     y = rng.integers(0, 3, 96)
     cfg = TrainConfig(epochs=1, batch_size=32)
-    a, _ = train_crnn(x, y, x[:16], y[:16], 3, cfg, log=lambda s: None)
-    b, _ = train_crnn(x, y, x[:16], y[:16], 3, cfg, log=lambda s: None)
+    norm = ([0.0] * 8, [1.0] * 8, 1.0)
+    a, _ = train_crnn(x, y, x[:16], y[:16], 3, cfg, log=lambda s: None, norm=norm)
+    b, _ = train_crnn(x, y, x[:16], y[:16], 3, cfg, log=lambda s: None, norm=norm)
     for k, v in a.state_dict().items():
         assert torch.equal(v, b.state_dict()[k]), k
 
@@ -193,3 +220,39 @@ def test_crnn_sized_for_both_window_shapes() -> None:
         probs, emb = model(torch.zeros(3, window, 8))
         assert probs.shape == (3, 10) and emb.shape == (3, 64)
         assert model.steps == 6
+
+
+def test_in_graph_hudgins_features_match_the_baseline_features(myo_root: Path,
+                                                               tmp_path: Path) -> None:
+    """The CRNN's Hudgins skip computes, from the normalised input, what the baseline's
+    numpy features compute from the high-passed window; the exported ONNX graph too."""
+    from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation
+    from export.cli import norm_of
+    from export.onnx_export import export_crnn
+
+    ds = load_dataset(myo_root, persons=["Female0"])
+    pre0 = PreprocessConfig.for_mode("raw")
+    xr, y, _ = windows_of(ds.recordings, pre0, stride=40)
+    pre = fit_normalisation(xr, pre0)
+    x = network_input(xr, pre)
+    cfg = TrainConfig(epochs=1, batch_size=64, hudgins_skip=True)
+    model, _ = train_crnn(x, y, x[:0], y[:0], 7, cfg, log=lambda s: None, fixed_epochs=1,
+                          norm=norm_of(pre))
+    ours = model.hudgins(torch.from_numpy(x)).numpy()
+    ref = feature_input(xr, pre)
+    # MAV and WL to float rounding. A count may differ by one where a step sits on the
+    # threshold: the Myo's samples are integers, so after the high-pass many steps are
+    # within float rounding of 1.0, the threshold (1 / 52 per count; about 3 % of entries).
+    c = xr.shape[2]
+    assert np.allclose(ours[:, :c], ref[:, :c], rtol=1e-4, atol=1e-3)
+    assert np.allclose(ours[:, 3 * c:], ref[:, 3 * c:], rtol=1e-4, atol=1e-3)
+    counts = np.abs(ours[:, c:3 * c] - ref[:, c:3 * c]) * 52
+    assert counts.max() <= 1.0 + 1e-4 and (counts > 0.5).mean() < 0.05
+    # The features are standardised with training statistics before the dense layers.
+    assert np.allclose(model.feat_mean.numpy(), ours.mean(axis=0), rtol=0.2, atol=0.05)
+    path = export_crnn(model, tmp_path / "h.onnx")
+    import onnxruntime as ort
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    probs = sess.run(["probs"], {"emg": x[:64]})[0]
+    ref_p = model(torch.from_numpy(x[:64]))[0].detach().numpy()
+    assert np.allclose(probs, ref_p, atol=1e-4)
