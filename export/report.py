@@ -79,6 +79,25 @@ def _targets(cross: dict[str, Any], per_user: dict[str, Any] | None,
     return [*rows, ""]
 
 
+#: Leave-persons-out cross-validation figure of the shipped configuration
+#: (``python -m export.cv --data ../shared/data --only "anneal6+hudgins x3"``).
+ENSEMBLE_HUDGINS_CV = "83.9 % (83.8, 84.5, 83.4 on the three folds)"
+
+
+def _node_count(path: Path) -> int:
+    import onnx
+
+    return len(onnx.load(str(path)).graph.node)
+
+
+def _members(tr: dict[str, Any]) -> str:
+    n = int(tr["config"].get("members", 1))
+    where = "training + validation persons" if tr.get("refit_on_validation") else \
+        "training persons"
+    return (f"{n} networks (seeds {tr['seed']}..{tr['seed'] + n - 1}, probabilities averaged) "
+            f"trained on the {where}" if n > 1 else f"one network trained on the {where}")
+
+
 def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
                  per_user: dict[str, Any] | None, latency: dict[str, Any],
                  command: str) -> Path:
@@ -110,10 +129,12 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
         f"{pre['highpass_hz']} Hz (first order, causal, per window); normalisation "
         f"{pre['normalisation']} with training-set constants. Training windows were taken every "
         f"{tr['train_stride']} samples; all figures use every window at stride {pre['stride']}.",
-        f"- CRNN training: {tr['history']['epochs_run']} epochs (best validation epoch "
-        f"{tr['history']['best_epoch']}, validation accuracy "
-        f"{tr['history']['best_val_accuracy'] * 100:.1f} %), {tr['seconds_train']:.0f} s on "
-        f"{tr['threads']} threads; whole export {tr['seconds_total']:.0f} s.",
+        f"- CRNN training: {tr['history']['epochs_run']} epochs on the training persons "
+        f"(best validation epoch {tr['history']['best_epoch']}, validation accuracy "
+        f"{tr['history']['best_val_accuracy'] * 100:.1f} %), then "
+        f"{_members(tr)} for that many epochs with the learning rate annealed to zero; "
+        f"{tr['seconds_train']:.0f} s on {tr['threads']} threads; whole export "
+        f"{tr['seconds_total']:.0f} s.",
         "",
         "## Cross-subject, no calibration (test persons, model as shipped)", "",
         *_table(cross, variants), "",
@@ -152,8 +173,20 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
         "72.4 %, per-electrode gain augmentation in [1/1.3, 1.3] 80.7 %; repeated with "
         "training seed 1: starting configuration 77.8 %, per-electrode gain 80.8 % (higher "
         "on all three folds). The per-electrode gain augmentation was adopted; rotation "
-        "augmentation and window normalisation stay off. Only then was this export run and "
-        "its test figures read, once.",
+        "augmentation and window normalisation stay off.",
+        "- A second comparison, same folds and protocol, scored the last epoch of schedules "
+        "that anneal the learning rate to zero (the model such a schedule ships): 6 epochs "
+        "82.2 %, 10 epochs 82.2 %, 6 with label smoothing 0.1 82.6 %, weight decay 0.05 "
+        "82.5 %, dropout 0.5 82.3 %, input noise 0.1 83.1 %, Hudgins' four features (MAV, "
+        "ZC, SSC, WL, computed inside the graph and standardised) concatenated to the GRU "
+        "state 83.0 %: single-network changes all within the seed-to-seed noise of about "
+        "1.5 points. A 3-member seed ensemble reached 83.2 %, and averaging a network with "
+        "the LDA baseline raised two folds of three, a sign that the baseline's counts carry "
+        "something the convolutions miss; so the ensemble was tried with the Hudgins "
+        f"features: {ENSEMBLE_HUDGINS_CV}. That configuration was adopted (`FULL_TRAINING` "
+        "in export/cli.py: annealed schedule of 6 epochs that early stopping may shorten, "
+        "the Hudgins features, 3 members); noise augmentation was not tried in combination. "
+        "Only then was this export run and its test figures read, once.",
         "- Disclosure: the first exploratory runs, before the validation-only protocol was "
         "adopted, also printed test-person accuracy: four cross-subject trials (electrode-"
         "rotation augmentation, dropout + noise, weight averaging), after which rotation "
@@ -173,11 +206,13 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
         "",
         f"int8 / fp32 size: {manifest['sizes']['int8_over_fp32']:.2f} for the files, "
         f"{manifest['sizes'].get('int8_over_fp32_weights', float('nan')):.2f} for the stored "
-        "weights alone (the rest is the QDQ graph's ~80 nodes and tensor names). onnxruntime "
-        "has no "
+        f"weights alone (the rest is the QDQ graph: {_node_count(out / m['int8']['file'])} "
+        "nodes and their tensor names, which quantisation cannot shrink). onnxruntime has no "
         "quantised GRU, so the GRU computes in fp32; its weight matrices are stored as int8 "
         "(per gate row) behind a DequantizeLinear, convolutions and the embedding layer are "
-        "static QDQ int8, the output layer and softmax stay fp32.", "",
+        "static QDQ int8; the output layers' weights are stored as int8 (per class) the same "
+        "way and compute in fp32, as do softmax, the in-graph Hudgins features and the "
+        "ensemble's averaging.", "",
         "## Latency (this build machine, batch 1, onnxruntime, 1 thread, spinning off)", "",
         "| variant | p50 (us) | p90 (us) | p99 (us) |", "|---|---:|---:|---:|",
         *[f"| {v} | {latency[v]['p50_us']:.0f} | {latency[v]['p90_us']:.0f} | "
