@@ -32,6 +32,13 @@ class CRNN(nn.Module):
     layer) is what ``edge-calibrate`` fits a per-user head on.
     """
 
+    # Buffers of the Hudgins skip (registered only when it is on).
+    in_offset: torch.Tensor
+    in_scale: torch.Tensor
+    threshold: torch.Tensor
+    feat_mean: torch.Tensor
+    feat_std: torch.Tensor
+
     def __init__(self, n_classes: int, window: int = 52, channels: int = 8, hidden: int = 64,
                  embedding: int = 64, dropout: float = 0.3, feature_skip: bool = False,
                  window_norm: bool = False, hudgins_skip: bool = False) -> None:
@@ -142,17 +149,22 @@ class CRNNEnsemble(nn.Module):
                              f"{sorted(shapes)}")
         self.members = nn.ModuleList(members)
 
+    def _first(self) -> CRNN:
+        first = self.members[0]
+        assert isinstance(first, CRNN)
+        return first
+
     @property
     def n_classes(self) -> int:
-        return int(self.members[0].n_classes)
+        return self._first().n_classes
 
     @property
     def window(self) -> int:
-        return int(self.members[0].window)
+        return self._first().window
 
     @property
     def channels(self) -> int:
-        return int(self.members[0].channels)
+        return self._first().channels
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         outs = [m(x) for m in self.members]
