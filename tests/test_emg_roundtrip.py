@@ -202,6 +202,30 @@ def test_edge_calibrate_new_gesture_names(exported: Path, tmp_path: Path,
     assert clf.predict(np.zeros((52, 8), np.int16)).shape == (7,)
 
 
+@pytest.mark.parametrize("method", ["head", "all"])
+def test_edge_calibrate_gradient_methods_adapt_every_member(
+        exported: Path, tmp_path: Path, myo_root: Path, method: str) -> None:
+    """``head`` (dense layers, graph patched) and ``all`` (every layer, graph re-exported)
+    on the shipped ensemble: every member changes, the graph still computes their mean."""
+    rec = tmp_path / "rec" / "me"
+    rec.mkdir(parents=True)
+    (rec / "session1").symlink_to(myo_root / "Male1" / "training0")
+    out = tmp_path / method
+    assert calibrate_cli.main(["--model", str(exported), "--recordings", str(rec),
+                               "--out", str(out), "--method", method, "--epochs", "2"]) == 0
+    before, after = load_checkpoint(exported / CHECKPOINT), load_checkpoint(out / CHECKPOINT)
+    assert isinstance(after, CRNNEnsemble) and len(after.members) == 2
+    changed = "features.0.weight" if method == "all" else "head.weight"
+    for i in range(2):
+        assert not torch.equal(before.state_dict()[f"members.{i}.{changed}"],
+                               after.state_dict()[f"members.{i}.{changed}"])
+        if method == "head":  # the trunk stays as shipped
+            assert torch.equal(before.state_dict()[f"members.{i}.features.0.weight"],
+                               after.state_dict()[f"members.{i}.features.0.weight"])
+    m = load_manifest(out)
+    assert m.entry("fp32").accuracy["calibration_data"] > 0.9
+
+
 def test_training_is_reproducible() -> None:
     rng = np.random.default_rng(0)
     x = rng.standard_normal((96, 52, 8)).astype(np.float32)
