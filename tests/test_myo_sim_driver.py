@@ -510,6 +510,32 @@ def test_in_process_simulator_sleeps_unless_never_sleep_and_paces_on_deadlines(
         sleepy.stop()
 
 
+def test_sleeping_armband_wakes_on_motion_and_the_driver_reconnects(myo_root: Path) -> None:
+    """Asleep from stillness, the armband wakes when the arm moves and advertises again; the
+    driver, still retrying, connects and streams. Deep sleep does not wake on motion."""
+    config = SimConfig(replay=str(myo_root / PERSON / "classe_0.dat"), loop=True,
+                       sleep_after_s=1.0, move_after_s=3.0)
+    with SimulatorThread(config) as sim:
+        driver = MyoDriver(make_transport("bumble", hci=sim.hci), never_sleep=False,
+                           backoff_max_s=0.5, connect_timeout_s=0.5)
+        driver.start(timeout_s=10)
+        assert driver.wait_for_state("disconnected", 5.0)  # fell asleep: the arm is still
+        assert sim.stats()["asleep"] and sim.stats()["wakes"] == 0
+        assert driver.wait_for_state("streaming", 10.0)  # the arm moved: awake, reconnected
+        stats = sim.stats()
+        assert not stats["asleep"] and stats["wakes"] == 1 and stats["connections"] >= 2
+        head = driver.emg_ring.head
+        time.sleep(1.5)  # moving now, so it stays awake past its sleep timeout
+        assert driver.state == "streaming" and driver.emg_ring.head > head + 200
+        driver.send_command(p.encode_deep_sleep())
+        assert driver.wait_for_state("disconnected", 5.0)
+        time.sleep(1.0)  # the arm keeps moving, but deep sleep ignores motion
+        stats = sim.stats()
+        assert stats["asleep"] and stats["deep_sleep"] and stats["wakes"] == 1
+        assert driver.state != "streaming"
+        driver.stop()
+
+
 def test_classifier_events_follow_the_script_labels(myo_root: Path, tmp_path: Path) -> None:
     script = tmp_path / "poses.toml"
     script.write_text(f'root = "{myo_root}"\n'

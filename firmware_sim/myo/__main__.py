@@ -14,7 +14,8 @@ The JSON holds the simulator's counters: ``sent`` (also ``sent_emg``/``sent_fv``
 the first or after the last notification of their stream that was sent, which no client can
 see), ``samples_streamed``, ``connections``, ``disconnections_forced``, ``commands`` (every
 command received, as ``name:payloadhex``), ``emg_mode``, ``imu_mode``, ``sleep_mode``,
-``asleep``, ``stalled``, ``stream_ended``, ``max_lateness_ms`` (how late the pacing loop ever
+``asleep``, ``deep_sleep`` (asleep by the deep_sleep command), ``wakes`` (woke on motion),
+``stalled``, ``stream_ended``, ``max_lateness_ms`` (how late the pacing loop ever
 woke), ``max_jitter_ms`` (the largest delay the ``--jitter-ms`` fault added to a tick).
 ``--stats FILE`` writes the same JSON to FILE at exit.
 """
@@ -52,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="stop responding S seconds after streaming started")
     ap.add_argument("--sleep-after", type=float, default=30.0, metavar="S",
                     help="sleep after S seconds without motion unless never-sleep (default 30)")
+    ap.add_argument("--move-after", type=float, default=None, metavar="S",
+                    help="the still arm starts moving S seconds after power-on: a sleeping "
+                         "armband wakes and advertises again (default: never moves)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--name", default="Myo", help="advertised name (default Myo)")
     ap.add_argument("--address", default="C4:EF:50:4D:79:6F", help="device address")
@@ -67,6 +71,7 @@ async def _serve(args: argparse.Namespace) -> dict[str, Any]:
         replay=args.replay, loop=args.loop, seed=args.seed, drop=args.drop,
         disconnect_after_s=args.disconnect_after, jitter_ms=args.jitter_ms,
         stall_after_s=args.stall_after, sleep_after_s=args.sleep_after,
+        move_after_s=args.move_after,
         name=args.name, address=args.address,
     )
     sim = MyoSimulator(config)

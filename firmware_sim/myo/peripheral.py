@@ -78,6 +78,8 @@ class SimConfig:
     ``stall_after_s`` stops all notifications and command handling that long after streaming
     started, with the link left up ("stops responding"); ``sleep_after_s`` is how long the
     armband stays awake without motion unless told never-sleep (a real one: about 30 s);
+    ``move_after_s`` makes the still arm start moving that long after power-on: an armband
+    asleep from stillness wakes on it and advertises again (not one sent to deep sleep);
     ``unlock_timed_s`` how long an ``unlock`` of type timed lasts before it locks again.
     """
 
@@ -89,6 +91,7 @@ class SimConfig:
     jitter_ms: float = 0.0
     stall_after_s: float | None = None
     sleep_after_s: float = 30.0
+    move_after_s: float | None = None
     # How long an unlock(timed) lasts before the armband locks again. The protocol leaves it to
     # the firmware; Thalmic's SDK describes it as a short fixed period, taken here as 2 s.
     unlock_timed_s: float = 2.0
@@ -105,7 +108,7 @@ class SimConfig:
         if self.unlock_timed_s <= 0:
             raise ConfigError(f"unlock_timed_s must be a positive number of seconds, got"
                               f" {self.unlock_timed_s}")
-        for name in ("disconnect_after_s", "stall_after_s"):
+        for name in ("disconnect_after_s", "stall_after_s", "move_after_s"):
             value = getattr(self, name)
             if value is not None and value <= 0:
                 raise ConfigError(f"{name} must be a positive number of seconds, got {value}")
@@ -145,6 +148,8 @@ class SimStats:
     lock_events: list[str] = field(default_factory=list)  # "locked"/"unlocked", in order
     vibrations: int = 0  # vibrate and vibrate2 commands carried out
     asleep: bool = False
+    deep_sleep: bool = False  # asleep by the deep_sleep command: only a charger wakes it
+    wakes: int = 0  # times it woke from sleep on motion
     stalled: bool = False
     stream_ended: bool = False
     max_lateness_ms: float = 0.0
@@ -191,7 +196,8 @@ class MyoSimulator:
         self._classifier = 0
         self._smoother = SmoothedEmg()
         self._filter = FilteredEmg()
-        self._imu = StillImu()
+        self._imu = StillImu(None if config.move_after_s is None
+                             else time.monotonic() + config.move_after_s)
         self._last_label: str | None = None
         self._pending: set[asyncio.Task[None]] = set()
         self._sent_kinds: set[str] = set()
@@ -403,6 +409,7 @@ class MyoSimulator:
         elif cmd.command == p.Command.SET_SLEEP_MODE:
             self.stats.sleep_mode = cmd.payload[0]
         elif cmd.command == p.Command.DEEP_SLEEP:
+            self.stats.deep_sleep = True
             self._background(self._sleep("deep_sleep command"))
         elif cmd.command == p.Command.UNLOCK:
             if cmd.payload[0] not in tuple(p.UnlockType):
@@ -461,12 +468,22 @@ class MyoSimulator:
             await self._connection.disconnect()
 
     async def _sleep_watch(self) -> None:
-        """Sleep after ``sleep_after_s`` without motion unless never-sleep was set."""
+        """Sleep after ``sleep_after_s`` without motion unless never-sleep was set; wake on
+        motion again (advertising), unless deep sleep was commanded."""
         self._last_activity = time.monotonic()
-        while not self.stats.asleep:
+        while True:
             await asyncio.sleep(0.25)
+            if self.stats.deep_sleep:
+                return  # only a charger would wake it
             still = not self._imu.moving
-            if self.stats.sleep_mode == p.SleepMode.NEVER_SLEEP or not still:
+            if self.stats.asleep:
+                if not still:
+                    logger.info("armband woke up on motion")
+                    self.stats.asleep = False
+                    self.stats.wakes += 1
+                    self._last_activity = time.monotonic()
+                    await self._advertise()
+            elif self.stats.sleep_mode == p.SleepMode.NEVER_SLEEP or not still:
                 self._last_activity = time.monotonic()
             elif time.monotonic() - self._last_activity > self.config.sleep_after_s:
                 await self._sleep(f"{self.config.sleep_after_s:g} s without motion")

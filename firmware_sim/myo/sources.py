@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -256,24 +257,32 @@ def smooth_reference(raw: np.ndarray) -> np.ndarray:
 class StillImu:
     """IMU of an arm at rest: a slow turn about z (2 deg/s, below the motion threshold), 1 g on z.
 
-    ``moving`` says whether the gyroscope exceeds ``MOTION_DEG_S``; this arm never does, so an
-    armband not told never-sleep falls asleep after its timeout.
+    ``moving`` says whether the gyroscope exceeds ``MOTION_DEG_S``. With ``move_at`` (a
+    ``time.monotonic()`` instant) the arm starts swinging about z at ``SWING_DEG_S`` then and
+    keeps moving; without it the arm never moves, so an armband not told never-sleep falls
+    asleep after its timeout and stays asleep.
     """
 
     RATE_DEG_S = 2.0
+    SWING_DEG_S = 60.0
     MOTION_DEG_S = 10.0
 
-    def __init__(self) -> None:
+    def __init__(self, move_at: float | None = None) -> None:
         self.index = 0
+        self.move_at = move_at
+        self._angle = 0.0
 
     def next(self) -> tuple[tuple[float, float, float, float], tuple[float, float, float],
                             tuple[float, float, float]]:
-        t = self.index / 50.0
         self.index += 1
-        half = math.radians(self.RATE_DEG_S * t) / 2.0
+        rate = self.SWING_DEG_S if self.moving else self.RATE_DEG_S
+        self._angle += rate / 50.0
+        half = math.radians(self._angle) / 2.0
         quat = (math.cos(half), 0.0, 0.0, math.sin(half))
-        return quat, (0.0, 0.0, 1.0), (0.0, 0.0, self.RATE_DEG_S)
+        return quat, (0.0, 0.0, 1.0), (0.0, 0.0, rate)
 
     @property
     def moving(self) -> bool:
+        if self.move_at is not None and time.monotonic() >= self.move_at:
+            return self.SWING_DEG_S > self.MOTION_DEG_S
         return self.RATE_DEG_S > self.MOTION_DEG_S
