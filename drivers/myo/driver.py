@@ -29,7 +29,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
@@ -42,6 +42,7 @@ logger = logging.getLogger(__name__)
 
 State = Literal["connecting", "streaming", "stalled", "disconnected"]
 StateListener = Callable[[str, str], None]
+_P = TypeVar("_P")  # what a payload parser returns
 
 _MS = 1_000_000
 EMG_PERIOD_NS = 10 * _MS  # one EMG notification every 10 ms (all four characteristics)
@@ -335,12 +336,9 @@ class MyoDriver:
         if self._resumed:
             self._resume_gap(t, SAMPLE_NS)
         self._lost_emg(self._emg_tracker.arrive(char, t), t)
-        try:
-            pair = p.parse_emg(data)
-        except ProtocolError as exc:
-            self._counters["malformed"] += 1
-            self.emg_ring.mark_gap(2, t)  # its two samples are missing from the stream
-            logger.debug("skipped malformed EMG notification: %s", exc)
+        # A malformed notification's two samples are missing from the stream.
+        pair = self._parsed(p.parse_emg, data, "EMG notification", self.emg_ring, 2, t)
+        if pair is None:
             return
         self._pair[0] = pair.sample1
         self._pair[1] = pair.sample2
@@ -358,12 +356,8 @@ class MyoDriver:
         if self._resumed:
             self._resume_gap(t, 0)
         self._lost_emg(self._emg_tracker.arrive(0, t), t)
-        try:
-            fv = p.parse_smoothed(data)
-        except ProtocolError as exc:
-            self._counters["malformed"] += 1
-            self.emg_ring.mark_gap(1, t)
-            logger.debug("skipped malformed FV notification: %s", exc)
+        fv = self._parsed(p.parse_smoothed, data, "FV notification", self.emg_ring, 1, t)
+        if fv is None:
             return
         self._fv[0] = fv.values
         self.emg_ring.write(self._fv, t)
@@ -374,30 +368,35 @@ class MyoDriver:
         t = time.monotonic_ns()
         self._arrived(t)
         self._lost_imu(self._imu_tracker.arrive(0, t), t)
-        try:
-            imu = p.parse_imu(data)
-        except ProtocolError as exc:
-            self._counters["malformed"] += 1
-            self.imu_ring.mark_gap(1, t)
-            logger.debug("skipped malformed IMU notification: %s", exc)
+        imu = self._parsed(p.parse_imu, data, "IMU notification", self.imu_ring, 1, t)
+        if imu is None:
             return
         self._imu_row[0] = imu.as_row()
         self.imu_ring.write(self._imu_row, t)
         self._counters["imu_samples"] += 1
 
     def _on_battery(self, data: bytes) -> None:
-        try:
-            self.battery = p.parse_battery(data).percent
-        except ProtocolError as exc:
-            self._counters["malformed"] += 1
-            logger.debug("skipped malformed battery notification: %s", exc)
+        battery = self._parsed(p.parse_battery, data, "battery notification")
+        if battery is not None:
+            self.battery = battery.percent
 
     def _on_classifier(self, data: bytes) -> None:
+        event = self._parsed(p.parse_classifier_event, data, "classifier event")
+        if event is not None:
+            self.last_classifier_event = event
+
+    def _parsed(self, parse: Callable[[bytes], _P], data: bytes, what: str,
+                ring: SampleRing | None = None, lost: int = 0, t_ns: int = 0) -> _P | None:
+        """``parse(data)``, or None for a malformed payload: counted, logged, and, for a
+        stream, its ``lost`` samples marked as a gap in ``ring``."""
         try:
-            self.last_classifier_event = p.parse_classifier_event(data)
+            return parse(data)
         except ProtocolError as exc:
             self._counters["malformed"] += 1
-            logger.debug("skipped malformed classifier event: %s", exc)
+            if ring is not None:
+                ring.mark_gap(lost, t_ns)
+            logger.debug("skipped malformed %s: %s", what, exc)
+            return None
 
     def _on_link_down(self) -> None:
         # An open loss suspicion is not settled here: whatever went missing before the link
