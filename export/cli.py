@@ -43,11 +43,6 @@ FULL_TRAINING = TrainConfig()
 QUICK_TRAINING = TrainConfig(epochs=2, patience=1, members=2)
 
 
-def norm_of(pre: PreprocessConfig) -> tuple[list[float], list[float], float]:
-    """What ``train_crnn`` needs of the preprocessing for a Hudgins feature skip."""
-    return list(pre.offset), list(pre.scale), pre.feature_threshold
-
-
 def resolve_root(data: Path) -> Path:
     """``--data`` may be the shared data folder (holding the Myo dataset) or a root itself."""
     return data / MYO_SUBDIR if (data / MYO_SUBDIR).is_dir() else data
@@ -101,7 +96,7 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
         f"epochs, {tcfg.threads} threads")
     t0 = time.monotonic()
     model0, history = train_crnn(ntr, ytr, nva, yva, len(ds.classes), tcfg, log=log,
-                                 norm=norm_of(pre))
+                                 pre=pre)
     best = int(history["best_epoch"])
     fit_p = list(train_p)
     if refit:
@@ -126,7 +121,7 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
         # trajectory (leave-persons-out cross-validation: 82.2 % against 80.7 %).
         kcfg = TrainConfig(**{**tcfg.to_dict(), "epochs": best, "seed": seed + k})
         m, _ = train_crnn(ntr, ytr, ntr[:0], ytr[:0], len(ds.classes), kcfg, log=log,
-                          fixed_epochs=best, norm=norm_of(pre))
+                          fixed_epochs=best, pre=pre)
         members.append(m)
     model = members[0] if len(members) == 1 else CRNNEnsemble(members).eval()
     t_train = time.monotonic() - t0

@@ -14,6 +14,7 @@ the last epoch's, the model that schedule ships.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation, network_input
-from export.cli import FULL_TRAINING, TRAIN_STRIDE, norm_of, resolve_root, split_sizes
+from export.cli import FULL_TRAINING, TRAIN_STRIDE, resolve_root, split_sizes
 from export.data import load_dataset, split_persons, windows_of
 from export.train import TrainConfig, predict_torch, train_baseline, train_crnn
 
@@ -123,12 +124,11 @@ def main() -> None:
                 mcfg = TrainConfig(**{**cfg.to_dict(), "seed": seed0 + k})
                 train_crnn(ntr, ytr, ntr[:0], ytr[:0], len(ds.classes), mcfg,
                            log=lambda s: None, fixed_epochs=epochs,
-                           norm=norm_of(pre),
-                           on_epoch=lambda e, m, k=k, score=score: score(e, m, member=k))
+                           pre=pre, on_epoch=functools.partial(score, member=k))
             mean_p = [np.mean(ps, axis=0) for ps in probs]
             finals.append([float((m.argmax(1) == y).mean())
                            for m, (_, y, _) in zip(mean_p, held, strict=True)])
-            with_lda.append([float(((m + q) .argmax(1) == y).mean())
+            with_lda.append([float(((m + q).argmax(1) == y).mean())
                              for m, (_, y, q) in zip(mean_p, held, strict=True)])
             curves.append(curve)
             print(f"  {name:12s} fold {fold}: per-epoch mean "

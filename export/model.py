@@ -20,6 +20,8 @@ seeds; both choices were made by leave-persons-out cross-validation (``export.cv
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import nn
 
@@ -61,7 +63,7 @@ class CRNN(nn.Module):
         self.hudgins_skip = hudgins_skip
         extra = (2 * channels if feature_skip else 0) + (4 * channels if hudgins_skip else 0)
         if hudgins_skip:
-            # Constants of set_hudgins_constants (identity until then): the network input's
+            # Constants of fit_hudgins_constants (identity until then): the network input's
             # normalisation, to undo it, the amplitude threshold of ZC/SSC, and the
             # training mean/std of the features, to standardise them.
             self.register_buffer("in_offset", torch.zeros(channels))
@@ -116,15 +118,18 @@ class CRNN(nn.Module):
         return torch.cat([xf.abs().mean(dim=1), zc / w, ssc / w, d.abs().sum(dim=1) / w],
                          dim=1)
 
-    def set_hudgins_constants(self, offset: torch.Tensor, scale: torch.Tensor,
-                              threshold: float, feat_mean: torch.Tensor,
-                              feat_std: torch.Tensor) -> None:
+    def fit_hudgins_constants(self, x: torch.Tensor, offset: Sequence[float],
+                              scale: Sequence[float], threshold: float) -> None:
+        """Set the Hudgins skip's constants: the input normalisation ``offset``/``scale``
+        (to undo it), the ZC/SSC ``threshold``, and the mean/std of the features over the
+        training windows ``x`` (to standardise them)."""
         with torch.no_grad():
-            self.in_offset.copy_(offset)
-            self.in_scale.copy_(scale)
+            self.in_offset.copy_(torch.tensor(offset, dtype=torch.float32))
+            self.in_scale.copy_(torch.tensor(scale, dtype=torch.float32))
             self.threshold.fill_(threshold)
-            self.feat_mean.copy_(feat_mean)
-            self.feat_std.copy_(torch.clamp(feat_std, min=1e-6))
+            f = self.hudgins(x)
+            self.feat_mean.copy_(f.mean(dim=0))
+            self.feat_std.copy_(torch.clamp(f.std(dim=0), min=1e-6))
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.drop(self.embedding(x)))

@@ -19,6 +19,7 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
 from torch import nn
 
+from edge.preprocess import PreprocessConfig
 from export.model import CRNN, CRNNEnsemble
 
 Log = Callable[[str], None]
@@ -122,15 +123,15 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
                n_classes: int, cfg: TrainConfig, log: Log = print,
                fixed_epochs: int | None = None,
                on_epoch: Callable[[int, CRNN], None] | None = None,
-               norm: tuple[list[float], list[float], float] | None = None,
+               pre: PreprocessConfig | None = None,
                ) -> tuple[CRNN, dict[str, object]]:
     """Train on ``(x_train, y_train)`` with early stopping on validation accuracy.
 
     With ``fixed_epochs`` it runs exactly that many epochs of the same schedule and keeps
     the last weights (the refit on training + validation people once early stopping has
     chosen the epoch count); ``x_val`` may then be empty. ``on_epoch(epoch, model)`` is called
-    after every epoch (``export.cv`` scores its held-out fold there). ``norm`` is
-    ``(offset, scale, feature_threshold)`` of the preprocessing, needed by ``hudgins_skip``.
+    after every epoch (``export.cv`` scores its held-out fold there). ``pre`` is the fitted
+    preprocessing that made the inputs; ``hudgins_skip`` needs it.
 
     Inputs are ``edge.preprocess.network_input`` arrays ``(k, W, C)`` float32. Returns the
     model with the weights of the best validation epoch, and a history for the manifest.
@@ -142,14 +143,10 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
                  feature_skip=cfg.feature_skip, window_norm=cfg.window_norm,
                  hudgins_skip=cfg.hudgins_skip)
     if cfg.hudgins_skip:
-        if norm is None:
-            raise ValueError("hudgins_skip needs the input normalisation (norm=...)")
-        off = torch.tensor(norm[0], dtype=torch.float32)
-        scl = torch.tensor(norm[1], dtype=torch.float32)
-        n_feat = 4 * x_train.shape[2]
-        model.set_hudgins_constants(off, scl, norm[2], torch.zeros(n_feat), torch.ones(n_feat))
-        f = model.hudgins(torch.from_numpy(x_train[::7]))
-        model.set_hudgins_constants(off, scl, norm[2], f.mean(dim=0), f.std(dim=0))
+        if pre is None or not pre.fitted:
+            raise ValueError("hudgins_skip needs the fitted preprocessing of the inputs (pre=...)")
+        model.fit_hudgins_constants(torch.from_numpy(x_train[::7]), pre.offset, pre.scale,
+                                    pre.feature_threshold)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
     loss_fn = nn.CrossEntropyLoss(label_smoothing=cfg.label_smoothing)

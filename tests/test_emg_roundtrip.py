@@ -20,7 +20,7 @@ import torch
 from edge.errors import ModelError
 from edge.inference import Classifier, sha256_file
 from edge.manifest import load_manifest
-from edge.preprocess import network_input
+from edge.preprocess import PreprocessConfig, network_input
 from export import calibrate as calibrate_cli
 from export import evaluate as evaluate_cli
 from export.cli import main as export_main
@@ -231,9 +231,9 @@ def test_training_is_reproducible() -> None:
     x = rng.standard_normal((96, 52, 8)).astype(np.float32)
     y = rng.integers(0, 3, 96)
     cfg = TrainConfig(epochs=1, batch_size=32)
-    norm = ([0.0] * 8, [1.0] * 8, 1.0)
-    a, _ = train_crnn(x, y, x[:16], y[:16], 3, cfg, log=lambda s: None, norm=norm)
-    b, _ = train_crnn(x, y, x[:16], y[:16], 3, cfg, log=lambda s: None, norm=norm)
+    pre = PreprocessConfig.for_mode("raw").with_constants([0.0] * 8, [1.0] * 8)
+    a, _ = train_crnn(x, y, x[:16], y[:16], 3, cfg, log=lambda s: None, pre=pre)
+    b, _ = train_crnn(x, y, x[:16], y[:16], 3, cfg, log=lambda s: None, pre=pre)
     for k, v in a.state_dict().items():
         assert torch.equal(v, b.state_dict()[k]), k
 
@@ -250,8 +250,7 @@ def test_in_graph_hudgins_features_match_the_baseline_features(myo_root: Path,
                                                                tmp_path: Path) -> None:
     """The CRNN's Hudgins skip computes, from the normalised input, what the baseline's
     numpy features compute from the high-passed window; the exported ONNX graph too."""
-    from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation
-    from export.cli import norm_of
+    from edge.preprocess import feature_input, fit_normalisation
     from export.onnx_export import export_crnn
 
     ds = load_dataset(myo_root, persons=["Female0"])
@@ -261,7 +260,7 @@ def test_in_graph_hudgins_features_match_the_baseline_features(myo_root: Path,
     x = network_input(xr, pre)
     cfg = TrainConfig(epochs=1, batch_size=64, hudgins_skip=True)
     model, _ = train_crnn(x, y, x[:0], y[:0], 7, cfg, log=lambda s: None, fixed_epochs=1,
-                          norm=norm_of(pre))
+                          pre=pre)
     ours = model.hudgins(torch.from_numpy(x)).numpy()
     ref = feature_input(xr, pre)
     # MAV and WL to float rounding. A count may differ by one where a step sits on the
