@@ -139,7 +139,7 @@ def replace_dense(src: Path, dst: Path, model: CRNN | CRNNEnsemble) -> Path:
     for init in onx.graph.initializer:
         if init.name in names:
             if (tuple(init.dims) != names[init.name].shape
-                    and not init.name.split(".")[-2] == "head"):
+                    and init.name.split(".")[-2] != "head"):
                 raise ModelError(f"{src}: {init.name} has shape {list(init.dims)}, the model "
                                  f"{list(names[init.name].shape)}; not the same network")
             init.CopyFrom(onnx.numpy_helper.from_array(names[init.name], init.name))
@@ -189,10 +189,10 @@ def quantize_crnn(fp32_path: Path, int8_path: Path, calibration: np.ndarray) -> 
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep_fp32,
             op_types_to_quantize=QUANTISED_OPS)
-    return strip_debug_info(int8_gru_weights(int8_path))
+    return strip_debug_info(int8_weight_storage(int8_path))
 
 
-def int8_gru_weights(path: Path) -> Path:
+def int8_weight_storage(path: Path) -> Path:
     """Store the fp32-computed weight matrices as int8 with a DequantizeLinear in front
     (in place): the GRU's W and R, and the output layers' weights.
 

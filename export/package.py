@@ -155,8 +155,8 @@ def write_models(out: Path, model: CRNN | CRNNEnsemble, baseline: Pipeline, cfg:
                        if isinstance(model, CRNN) else
                        f"ensemble of {len(members_of(model))} CRNNs (export/model.py)"},
         "sizes": {"int8_over_fp32": round(int8.stat().st_size / fp32.stat().st_size, 3),
-                  # Weights alone, without the graph structure (the QDQ graph has ~80 nodes
-                  # and their tensor names, which int8 cannot shrink).
+                  # Weights alone, without the graph structure (the QDQ graph's nodes and
+                  # their tensor names, which int8 cannot shrink).
                   "int8_over_fp32_weights": round(initializer_bytes(int8)
                                                   / initializer_bytes(fp32), 3)},
         "versions": library_versions(), **extra,
