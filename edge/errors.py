@@ -44,3 +44,7 @@ class DatasetError(GestureEdgeError, ValueError):
 
 class SafetyError(GestureEdgeError):
     """A command would exceed a robot limit and was refused."""
+
+
+class StaleDataError(GestureEdgeError):
+    """The newest data a reader was offered is older than the reader allows."""

@@ -1,0 +1,93 @@
+"""Latest-value slot for cameras: a reader thread keeps only the newest frame.
+
+A camera produces frames faster than, or as fast as, recognition takes them; a robot wants the
+newest one, never a backlog. The camera's reader thread ``put``s every frame it gets (already
+resized and colour-converted, once, in the reader); the acquisition stage ``read``s the newest
+frame it has not seen yet, waiting at most a timeout, and refuses one older than its maximum age
+with the age in the message. Frames carry the sensor's own counter, so frames lost before the
+slot (by the camera or the link) and frames overwritten in the slot (nobody read them in time)
+are both counted exactly.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.errors import StaleDataError
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image with its stamps.
+
+    ``index`` is the sensor's frame counter (0, 1, 2, ... as the sensor produced them; a jump
+    means frames were lost upstream). ``t_ns`` is the capture time on the ``time.monotonic_ns``
+    clock when the backend gives one, else the arrival time in the reader; ``arrival_ns`` is
+    always the arrival in the reader.
+    """
+
+    image: np.ndarray
+    index: int
+    t_ns: int
+    arrival_ns: int
+    label: str | None = None
+
+
+class LatestFrame:
+    """One slot holding the newest ``Frame``; one writer, any number of readers."""
+
+    def __init__(self) -> None:
+        self._frame: Frame | None = None
+        self._cond = threading.Condition(threading.Lock())
+        self.written = 0
+        self.lost_upstream = 0  # counter jumps: frames the sensor numbered but never delivered
+        self.overwritten = 0  # frames replaced in the slot before any reader took them
+        self._taken_index = -1
+
+    def put(self, frame: Frame) -> None:
+        with self._cond:
+            last = self._frame
+            if last is not None:
+                if frame.index <= last.index:
+                    raise ValueError(
+                        f"frame index went from {last.index} to {frame.index}; a sensor's "
+                        "counter only grows")
+                self.lost_upstream += frame.index - last.index - 1
+                if last.index > self._taken_index:
+                    self.overwritten += 1
+            self._frame = frame
+            self.written += 1
+            self._cond.notify_all()
+
+    def newest(self) -> Frame | None:
+        """The newest frame, seen or not, without waiting."""
+        with self._cond:
+            return self._frame
+
+    def read(self, timeout_s: float, max_age_ms: float | None = None,
+             now_ns: int | None = None) -> Frame | None:
+        """The newest frame not read before, waiting up to ``timeout_s``; None if none came.
+
+        Raises ``StaleDataError`` (the frame is still marked read) when that frame is older
+        than ``max_age_ms`` by the monotonic clock, so a frozen camera is never mistaken for a
+        still scene.
+        """
+        with self._cond:
+            if not self._cond.wait_for(
+                    lambda: self._frame is not None and self._frame.index > self._taken_index,
+                    timeout=timeout_s):
+                return None
+            frame = self._frame
+            assert frame is not None
+            self._taken_index = frame.index
+        if max_age_ms is not None:
+            age_ms = ((time.monotonic_ns() if now_ns is None else now_ns) - frame.t_ns) / 1e6
+            if age_ms > max_age_ms:
+                raise StaleDataError(
+                    f"newest camera frame {frame.index} is {age_ms:.0f} ms old, more than the "
+                    f"profile's max_age_ms = {max_age_ms:g}; is the camera still delivering?")
+        return frame
