@@ -5,8 +5,8 @@ newest one, never a backlog. The camera's reader thread ``put``s every frame it 
 resized and colour-converted, once, in the reader); the acquisition stage ``read``s the newest
 frame it has not seen yet, waiting at most a timeout, and refuses one older than its maximum age
 with the age in the message. Frames carry the sensor's own counter, so frames lost before the
-slot (by the camera or the link) and frames overwritten in the slot (nobody read them in time)
-are both counted exactly.
+slot (by the camera or the link), frames overwritten in the slot (nobody read them in time)
+and reads refused as stale are all counted exactly.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ class LatestFrame:
         self.written = 0
         self.lost_upstream = 0  # counter jumps: frames the sensor numbered but never delivered
         self.overwritten = 0  # frames replaced in the slot before any reader took them
+        self.stale_refused = 0  # reads refused because the frame was older than max_age_ms
         self._taken_index = -1
 
     def put(self, frame: Frame) -> None:
@@ -87,6 +88,8 @@ class LatestFrame:
         if max_age_ms is not None:
             age_ms = ((time.monotonic_ns() if now_ns is None else now_ns) - frame.t_ns) / 1e6
             if age_ms > max_age_ms:
+                with self._cond:
+                    self.stale_refused += 1
                 raise StaleDataError(
                     f"newest camera frame {frame.index} is {age_ms:.0f} ms old, more than the "
                     f"profile's max_age_ms = {max_age_ms:g}; is the camera still delivering?")

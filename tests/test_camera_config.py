@@ -1,0 +1,53 @@
+"""The [camera] profile section: validated on load, errors naming field, value and allowed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from drivers.camera.config import Backend, CameraConfig, ColorOrder, camera_config_from_dict
+from drivers.camera.replay import load_script
+from edge.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_defaults_and_a_full_table():
+    assert CameraConfig().backend is Backend.OPENCV and CameraConfig().size == (640, 480)
+    config = camera_config_from_dict({
+        "backend": "picamera2", "device": 0, "width": 320, "height": 240, "fps": 15,
+        "color": "bgr", "max_age_ms": 150, "reconnect": False})
+    assert config.backend is Backend.PICAMERA2 and config.device == "0"
+    assert config.color is ColorOrder.BGR and config.fps == 15.0 and not config.reconnect
+    assert config.period_ns == 66_666_667
+
+
+@pytest.mark.parametrize(("table", "match"), [
+    ({"backend": "v4l2"}, r"camera.backend = 'v4l2' is not allowed; allowed: \['picamera2', "
+                          r"'opencv', 'replay'\]"),
+    ({"color": "yuv"}, r"camera.color = 'yuv'"),
+    ({"width": 4000}, r"camera.width = 4000 is not allowed; allowed: pixels 16..1920"),
+    ({"fps": 0}, r"camera.fps = 0.0"),
+    ({"fps": "30"}, r"camera.fps = '30' is not allowed; allowed: a finite number"),
+    ({"max_age_ms": -1}, r"camera.max_age_ms"),
+    ({"loop": 1}, r"camera.loop = 1 is not allowed; allowed: true or false"),
+    ({"frame_rate": 30}, r"unknown field 'camera.frame_rate'"),
+    ({"backend": "replay"}, r"camera.replay = .. .*\(backend replay needs one\)"),
+    ({"backend": "opencv", "faults": {"drop": 0.1}}, r"only for backend replay"),
+    ({"backend": "replay", "replay": "x.toml", "faults": {"drop": 1.0}},
+     r"camera.faults.drop = 1.0 is not allowed; allowed: a fraction in \[0, 1\)"),
+    ({"backend": "replay", "replay": "x.toml", "faults": {"stall_after": 1}},
+     r"unknown field 'camera.faults.stall_after'"),
+])
+def test_bad_values_name_field_value_and_allowed(table: dict, match: str):
+    with pytest.raises(ConfigError, match=match):
+        camera_config_from_dict(table)
+
+
+def test_the_camera_demo_script_plays_real_photos(shared_data: Path):
+    script = load_script(REPO / "profiles" / "camera-demo-script.toml", default_fps=30,
+                         root=shared_data / "hand-photos")
+    labels = [s.label for s in script.segments]
+    assert all(labels) and len(set(labels)) >= 3
+    assert all(p.is_file() for s in script.segments for p in s.images)
