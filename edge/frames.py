@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,12 +71,13 @@ class LatestFrame:
             return self._frame
 
     def read(self, timeout_s: float, max_age_ms: float | None = None,
-             now_ns: int | None = None) -> Frame | None:
+             now_ns: int | None = None, clock: Callable[[], int] | None = None) -> Frame | None:
         """The newest frame not read before, waiting up to ``timeout_s``; None if none came.
 
         Raises ``StaleDataError`` (the frame is still marked read) when that frame is older
         than ``max_age_ms`` by the monotonic clock, so a frozen camera is never mistaken for a
-        still scene.
+        still scene. The age is taken at ``now_ns`` if given, else by ``clock()`` (default
+        ``time.monotonic_ns``) once the frame is in hand, after any wait.
         """
         with self._cond:
             if not self._cond.wait_for(
@@ -86,7 +88,9 @@ class LatestFrame:
             assert frame is not None
             self._taken_index = frame.index
         if max_age_ms is not None:
-            age_ms = ((time.monotonic_ns() if now_ns is None else now_ns) - frame.t_ns) / 1e6
+            if now_ns is None:
+                now_ns = (clock or time.monotonic_ns)()
+            age_ms = (now_ns - frame.t_ns) / 1e6
             if age_ms > max_age_ms:
                 with self._cond:
                     self.stale_refused += 1

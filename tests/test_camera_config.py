@@ -45,6 +45,13 @@ def test_bad_values_name_field_value_and_allowed(table: dict, match: str):
         camera_config_from_dict(table)
 
 
+def test_a_replay_override_switches_the_backend_and_keeps_the_rest():
+    live = camera_config_from_dict({"backend": "picamera2", "width": 320, "height": 240})
+    replay = live.with_replay("/tmp/x.toml")
+    assert replay.backend is Backend.REPLAY and replay.replay == "/tmp/x.toml"
+    assert replay.size == (320, 240)
+
+
 def test_the_camera_demo_script_plays_real_photos(shared_data: Path):
     script = load_script(REPO / "profiles" / "camera-demo-script.toml", default_fps=30,
                          root=shared_data / "hand-photos")

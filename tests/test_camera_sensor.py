@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -163,6 +164,21 @@ def test_stop_is_bounded_when_the_reader_is_stuck_in_the_driver():
     assert not thread.is_alive()
 
 
+def test_a_reader_waiting_in_vain_marks_a_blocked_camera_stalled():
+    clock = FakeClock()
+    backend = StuckBackend()  # blocked in its driver: the reader thread cannot notice anything
+    sensor = CameraSensor(config(max_age_ms=100), backend=backend, clock=clock)
+    sensor.start(timeout_s=WAIT_S)
+    assert sensor.read(timeout_s=0.0).index == 0
+    clock.advance(150_000_000)
+    with pytest.raises(DeviceTimeoutError, match="state stalled"):
+        sensor.read(timeout_s=0.0)
+    assert sensor.state is SensorState.STALLED and sensor.stats()["stalls"] == 1
+    backend.release.set()
+    sensor.stop(timeout_s=WAIT_S)
+    assert not sensor.stats()["reader_stuck"]
+
+
 def test_stop_ends_an_interruptible_reader_and_closes_the_camera():
     backend = ScriptedBackend([RawFrame(solid(32, 24, (0, 0, 0)), ColorOrder.BGR)],
                               then_block=True)
@@ -210,3 +226,14 @@ def test_opencv_backend_plays_a_video_file_to_its_end(tmp_path: Path):
     assert newest.index == 7 and newest.image.shape == (24, 32, 3)
     assert abs(int(np.mean(newest.image)) - 210) < 10
     sensor.stop()
+
+
+def test_the_timing_report_counts_what_a_replay_delivered(tmp_path: Path, capsys):
+    from drivers.camera.__main__ import main
+
+    script = image_script(tmp_path, 0.5, 20)
+    assert main(["--replay", str(script), "--width", "32", "--height", "24"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["ended"] and report["labels"] == {"blue": report["read"]}
+    assert report["source"]["delivered"] + report["source"]["skipped_late"] == 10
+    assert report["frames"] == report["source"]["delivered"]

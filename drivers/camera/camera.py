@@ -105,6 +105,7 @@ class CameraSensor(Sensor):
         self._count = 0  # frames numbered by the sensor for backends without a counter
         self._recent: collections.deque[int] = collections.deque(maxlen=FPS_WINDOW)
         self.stalls = 0
+        self._stall_lock = threading.Lock()
         self.disconnects = 0
         self.reader_stuck = False
 
@@ -167,11 +168,17 @@ class CameraSensor(Sensor):
         """The newest frame not read before, waiting up to ``timeout_s``.
 
         Raises ``StaleDataError`` (with the age) when it is older than ``camera.max_age_ms``,
-        and ``DeviceTimeoutError`` with the sensor's state and counts when none came.
+        and ``DeviceTimeoutError`` with the sensor's state and counts when none came (a
+        streaming sensor whose newest frame is older than ``max_age_ms`` is then ``stalled``).
         """
-        frame = self.slot.read(timeout_s, self.config.max_age_ms, now_ns=self.clock.monotonic_ns())
+        frame = self.slot.read(timeout_s, self.config.max_age_ms, clock=self.clock.monotonic_ns)
         if frame is None:
             newest = self.slot.newest()
+            if (newest is not None and self.state is SensorState.STREAMING
+                    and self.clock.monotonic_ns() - newest.t_ns > self.config.max_age_ms * 1e6):
+                # A backend blocked inside its driver (OpenCV's V4L2 read waits up to 10 s)
+                # cannot report the stall itself; the reader that waited in vain does.
+                self._stall()
             age = ("none yet" if newest is None else
                    f"the newest is {(self.clock.monotonic_ns() - newest.t_ns) / 1e6:.0f} ms old")
             raise DeviceTimeoutError(
@@ -268,10 +275,8 @@ class CameraSensor(Sensor):
             raw = backend.grab(wait_s)
             arrival_ns = self.clock.monotonic_ns()  # before any processing (STYLE 5)
             if raw is None:
-                if (arrival_ns - last_ns > max_age_ns
-                        and self.state is SensorState.STREAMING):
-                    self.stalls += 1
-                    self._set_state(SensorState.STALLED)
+                if arrival_ns - last_ns > max_age_ns:
+                    self._stall()
                 continue
             last_ns = arrival_ns
             index = raw.index if raw.index is not None else self._count
@@ -283,6 +288,12 @@ class CameraSensor(Sensor):
             if not self._stop.is_set():  # a reader that outlived stop() must not revive it
                 self._set_state(SensorState.STREAMING)
             self._first.set()
+
+    def _stall(self) -> None:
+        with self._stall_lock:  # the reader and a waiting consumer may both notice it
+            if self.state is SensorState.STREAMING:
+                self.stalls += 1
+                self._set_state(SensorState.STALLED)
 
     def _fail(self, exc: BaseException) -> None:
         self._error = exc

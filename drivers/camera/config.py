@@ -146,6 +146,10 @@ class CameraConfig:
     def period_ns(self) -> int:
         return round(1e9 / self.fps)
 
+    def with_replay(self, replay: str | Path) -> CameraConfig:
+        """This config playing ``replay`` (what ``edge-run --replay SCRIPT`` does to a profile)."""
+        return dataclasses.replace(self, backend=Backend.REPLAY, replay=str(replay))
+
     def replay_path(self, base_dir: Path) -> Path:
         """``replay`` as a path, against ``base_dir`` (the profile's folder) unless absolute."""
         path = Path(self.replay).expanduser()
