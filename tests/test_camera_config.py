@@ -6,11 +6,26 @@ from pathlib import Path
 
 import pytest
 
+from drivers.camera import CameraSensor
 from drivers.camera.config import Backend, CameraConfig, ColorOrder, camera_config_from_dict
-from drivers.camera.replay import load_script
+from drivers.camera.replay import ReplayBackend, load_script
 from edge.errors import ConfigError
+from edge.frames import Frame, LatestFrame
+from tests.camera_fakes import FakeClock
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+class _Recorder(LatestFrame):
+    """A slot that also keeps every frame put into it (to check a whole replay)."""
+
+    def __init__(self, seen: list[Frame]) -> None:
+        super().__init__()
+        self.seen = seen
+
+    def put(self, frame: Frame) -> None:
+        self.seen.append(frame)
+        super().put(frame)
 
 
 def test_defaults_and_a_full_table():
@@ -58,3 +73,14 @@ def test_the_camera_demo_script_plays_real_photos(shared_data: Path):
     labels = [s.label for s in script.segments]
     assert all(labels) and len(set(labels)) >= 3
     assert all(p.is_file() for s in script.segments for p in s.images)
+    seen: list[Frame] = []
+    clock = FakeClock()
+    sensor = CameraSensor(CameraConfig(backend="replay", replay=str(script.path)),
+                          backend=ReplayBackend(script, clock=clock), clock=clock,
+                          slot=_Recorder(seen))
+    sensor.start(timeout_s=20.0)
+    assert sensor.wait_ended(20.0)
+    sensor.stop()
+    assert len(seen) == script.frames == 8 * 30  # 8 photos for 2 s at 15 fps
+    assert {f.image.shape for f in seen} == {(480, 640, 3)}
+    assert [seen[i].label for i in range(0, len(seen), 30)] == labels

@@ -20,7 +20,7 @@ from drivers.camera import (
     make_camera_sensor,
 )
 from drivers.camera.replay import ReplayBackend, load_script
-from edge.errors import DeviceNotFoundError, DeviceTimeoutError, StaleDataError
+from edge.errors import DeviceError, DeviceNotFoundError, DeviceTimeoutError, StaleDataError
 from edge.sensor import SensorState, sensor_factory
 from tests.camera_fakes import FakeClock, ScriptedBackend, StuckBackend, solid
 
@@ -159,6 +159,8 @@ def test_stop_is_bounded_when_the_reader_is_stuck_in_the_driver():
     thread = sensor._thread
     sensor.stop(timeout_s=0.2)
     assert sensor.stats()["reader_stuck"] and sensor.state is SensorState.DISCONNECTED
+    with pytest.raises(DeviceError, match="still stuck inside the camera driver"):
+        sensor.start(timeout_s=WAIT_S)  # never two readers on one camera
     backend.release.set()  # let the left-behind thread finish before the test ends
     thread.join(WAIT_S)
     assert not thread.is_alive()

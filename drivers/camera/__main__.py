@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.camera.camera import CameraSensor
-from drivers.camera.config import CameraConfig, CameraFaults
+from drivers.camera.config import Backend, CameraConfig, CameraFaults
 from edge.errors import DeviceTimeoutError, GestureEdgeError, StaleDataError
 
 
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     backend = args.backend or ("replay" if args.replay else d.backend.value)
     try:
-        config = CameraConfig(backend=backend, device=args.device, width=args.width,
+        config = CameraConfig(backend=Backend(backend), device=args.device, width=args.width,
                               height=args.height, fps=args.fps, max_age_ms=args.max_age_ms,
                               replay=str(args.replay or ""), loop=args.loop,
                               faults=CameraFaults(drop=args.drop, seed=args.seed))
@@ -63,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     except GestureEdgeError as exc:
         print(f"camera: {exc}", file=sys.stderr)
         return 1
-    intervals, late, labels = [], [], collections.Counter()
+    intervals: list[int] = []
+    late: list[int] = []
+    labels: collections.Counter[str | None] = collections.Counter()
     last = None
     end = None if args.seconds is None else time.monotonic() + args.seconds
     try:

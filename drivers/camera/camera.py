@@ -108,6 +108,7 @@ class CameraSensor(Sensor):
         self._stall_lock = threading.Lock()
         self.disconnects = 0
         self.reader_stuck = False
+        self._stuck: threading.Thread | None = None  # a reader left behind by stop()
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -125,6 +126,11 @@ class CameraSensor(Sensor):
         """
         if self._thread is not None and self._thread.is_alive():
             return
+        if self._stuck is not None and self._stuck.is_alive():
+            raise DeviceError(
+                f"camera ({self.config.backend}, device {self.config.device!r}): the reader of "
+                "the last run is still stuck inside the camera driver; unplug or reset the "
+                "camera, or restart the program")
         backend = self.backend  # build it here, so a bad script fails in the caller's thread
         self._stop.clear()
         self._ended.clear()
@@ -158,6 +164,7 @@ class CameraSensor(Sensor):
             thread.join(timeout_s)
             if thread.is_alive():
                 self.reader_stuck = True
+                self._stuck = thread
                 logger.warning("camera reader still inside %s after %.1f s; left behind",
                                self.backend.name or type(self.backend).__name__, timeout_s)
         self._thread = None
