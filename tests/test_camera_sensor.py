@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -239,3 +240,105 @@ def test_the_timing_report_counts_what_a_replay_delivered(tmp_path: Path, capsys
     assert report["ended"] and report["labels"] == {"blue": report["read"]}
     assert report["source"]["delivered"] + report["source"]["skipped_late"] == 10
     assert report["frames"] == report["source"]["delivered"]
+
+
+class _FakeRequest:
+    def __init__(self, cam: _FakePicamera2, t_ns: int) -> None:
+        self.cam, self.t_ns = cam, t_ns
+
+    def make_array(self, stream: str) -> np.ndarray:
+        assert stream == "main"
+        return solid(64, 48, (255, 0, 0))  # RGB888 is laid out B, G, R: this is blue
+
+    def get_metadata(self) -> dict:
+        return {"SensorTimestamp": self.t_ns}
+
+    def release(self) -> None:
+        self.cam.released += 1
+
+
+class _FakeJob:
+    def __init__(self, cam: _FakePicamera2) -> None:
+        self.cam = cam
+
+    def get_result(self, timeout: float):
+        self.cam.waits.append(timeout)
+        if self.cam.ready <= 0:
+            raise TimeoutError
+        self.cam.ready -= 1
+        self.cam.made += 1
+        # As libcamera's: on the monotonic clock, a little before the frame reaches the reader.
+        self.cam.stamps.append(time.monotonic_ns() - 5_000_000)
+        return _FakeRequest(self.cam, self.cam.stamps[-1])
+
+
+class _FakePicamera2:
+    """Stands in for picamera2.Picamera2 (tests only): two frames, then silence."""
+
+    instances: list[_FakePicamera2] = []
+
+    def __init__(self, camera_num: int = 0) -> None:
+        self.camera_num = camera_num
+        self.calls: list = []
+        self.jobs = self.released = self.made = 0
+        self.ready = 2
+        self.waits: list[float] = []
+        self.stamps: list[int] = []
+        _FakePicamera2.instances.append(self)
+
+    def create_video_configuration(self, main: dict, controls: dict) -> dict:
+        self.calls.append(("create", main, controls))
+        return {"main": main}
+
+    def configure(self, config: dict) -> None:
+        self.calls.append("configure")
+
+    def start(self) -> None:
+        self.calls.append("start")
+
+    def capture_request(self, wait: bool) -> _FakeJob:
+        assert wait is False
+        self.jobs += 1
+        return _FakeJob(self)
+
+    def stop(self) -> None:
+        self.calls.append("stop")
+
+    def close(self) -> None:
+        self.calls.append("close")
+
+
+def test_picamera2_backend_stamps_with_the_sensor_timestamp(monkeypatch: pytest.MonkeyPatch):
+    import types
+
+    monkeypatch.setitem(sys.modules, "picamera2", types.SimpleNamespace(Picamera2=_FakePicamera2))
+    _FakePicamera2.instances.clear()
+    sensor = CameraSensor(config(backend="picamera2", device="1", fps=20, color="rgb"))
+    sensor.start(timeout_s=WAIT_S)
+    assert sensor.read(timeout_s=WAIT_S).index in (0, 1)
+    cam = _FakePicamera2.instances[0]
+    # Wait until the camera has gone silent and the reader has waited on it at least twice.
+    assert sensor.wait_for_state(SensorState.STALLED, WAIT_S)
+    sensor.stop(timeout_s=WAIT_S)
+    assert cam.camera_num == 1
+    assert cam.calls[0] == ("create", {"size": (32, 24), "format": "RGB888"}, {"FrameRate": 20.0})
+    assert cam.calls[-2:] == ["stop", "close"]
+    assert cam.released == cam.made == 2
+    assert cam.jobs == 3  # two frames, then one pending job reused by every timed-out wait
+    newest = sensor.slot.newest()
+    assert newest.index == 1 and newest.t_ns == cam.stamps[1] < newest.arrival_ns
+    assert newest.image[0, 0].tolist() == [0, 0, 255]  # blue in RGB order
+
+
+@pytest.mark.hardware
+def test_a_real_camera_streams_frames_of_the_profile_size():
+    """GESTURE_EDGE_CAMERA=backend:device picks the camera (default opencv:0)."""
+    import os
+
+    backend, _, device = os.environ.get("GESTURE_EDGE_CAMERA", "opencv:0").partition(":")
+    sensor = CameraSensor(config(backend=backend, device=device or "0", width=640, height=480))
+    with sensor:
+        frames = [sensor.read(timeout_s=5.0) for _ in range(30)]
+    assert all(f.image.shape == (480, 640, 3) for f in frames)
+    assert [f.index for f in frames] == sorted({f.index for f in frames})
+    print(sensor.stats())
