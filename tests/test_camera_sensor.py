@@ -101,7 +101,9 @@ def test_a_stale_frame_is_refused_with_its_age():
 
 def test_a_replay_on_the_monotonic_clock_stamps_frames_on_the_deadline_grid(tmp_path: Path):
     fps = 50
-    sensor = CameraSensor(config(backend="replay", replay=str(image_script(tmp_path, 0.6, fps))))
+    # A long max_age: this test is about stamps; a loaded machine must not make frames stale.
+    sensor = CameraSensor(config(backend="replay", replay=str(image_script(tmp_path, 0.6, fps)),
+                                 max_age_ms=60_000))
     ends = []
     sensor.add_end_listener(lambda: ends.append(True))
     frames = []
@@ -235,7 +237,8 @@ def test_the_timing_report_counts_what_a_replay_delivered(tmp_path: Path, capsys
     from drivers.camera.__main__ import main
 
     script = image_script(tmp_path, 0.5, 20)
-    assert main(["--replay", str(script), "--width", "32", "--height", "24"]) == 0
+    assert main(["--replay", str(script), "--width", "32", "--height", "24",
+                 "--max-age-ms", "60000"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["ended"] and report["labels"] == {"blue": report["read"]}
     assert report["source"]["delivered"] + report["source"]["skipped_late"] == 10
