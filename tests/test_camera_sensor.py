@@ -57,6 +57,19 @@ def test_frames_are_resized_and_converted_once_in_the_reader():
     sensor.stop()
 
 
+@pytest.mark.parametrize(("src", "expected"), [
+    ((1280, 960), cv2.INTER_AREA),     # 2x: averaging, as fast as bilinear
+    ((1280, 720), cv2.INTER_LINEAR),   # 2 x 1.5: bilinear (area would cost 16x)
+    ((1920, 1080), cv2.INTER_AREA),    # 3 x 2.25: bilinear would alias
+    ((320, 240), cv2.INTER_LINEAR),    # enlarging 2x
+    ((400, 300), cv2.INTER_LINEAR),    # enlarging 1.6x
+])
+def test_resize_interpolation_fits_the_factor(src: tuple[int, int], expected: int):
+    from drivers.camera.camera import interpolation
+
+    assert interpolation(*src, (640, 480)) == expected
+
+
 def test_without_a_backend_stamp_the_arrival_is_the_time():
     clock = FakeClock(start_ns=5_000)
     raw = RawFrame(solid(32, 24, (0, 0, 0)), ColorOrder.BGR)

@@ -49,11 +49,26 @@ FPS_WINDOW = 30
 EndListener = Callable[[], None]
 
 
+def interpolation(src_width: int, src_height: int, size: tuple[int, int]) -> int:
+    """The OpenCV interpolation for a resize from (src_width, src_height) to ``size``.
+
+    INTER_AREA averages pixels (no aliasing) and is as fast as bilinear for integer factors,
+    but about 16x slower for others (1280x720 -> 640x480: 9.8 ms against 0.6 ms on one core
+    here), too much for a reader on a 2-core budget. So, when shrinking: INTER_AREA for integer
+    factors and for factors of 2 or more (where bilinear would alias), INTER_LINEAR for factors
+    under 2 (slight aliasing); INTER_LINEAR when enlarging.
+    """
+    fx, fy = src_width / size[0], src_height / size[1]
+    if min(fx, fy) >= 1.0 and (fx.is_integer() and fy.is_integer() or min(fx, fy) >= 2.0):
+        return cv2.INTER_AREA
+    return cv2.INTER_LINEAR
+
+
 def convert(raw: RawFrame, size: tuple[int, int], color: ColorOrder) -> np.ndarray:
     """``raw.image`` as ``size`` (width, height), 3 channels in ``color`` order, read-only.
 
     The image is resized to exactly ``size`` (no crop: set the profile's size to the camera's
-    aspect ratio); INTER_AREA when shrinking (no aliasing), INTER_LINEAR when enlarging.
+    aspect ratio); see ``interpolation`` for how.
     """
     image = raw.image
     if image.ndim == 2:
@@ -63,9 +78,8 @@ def convert(raw: RawFrame, size: tuple[int, int], color: ColorOrder) -> np.ndarr
                              else cv2.COLOR_RGBA2RGB)
     width, height = size
     if image.shape[1] != width or image.shape[0] != height:
-        shrink = image.shape[1] > width or image.shape[0] > height
         image = cv2.resize(image, (width, height),
-                           interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+                           interpolation=interpolation(image.shape[1], image.shape[0], size))
     if raw.color is not color:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)  # the same swap both ways
     if image is raw.image:
