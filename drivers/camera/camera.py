@@ -135,8 +135,9 @@ class CameraSensor(Sensor):
     def start(self, timeout_s: float = 20.0) -> None:
         """Open the camera and start the reader; return once the first frame is in the slot.
 
-        Blocks up to ``timeout_s``. Raises what opening raised (``DeviceError`` naming the
-        camera, ``BackendUnavailableError`` with the install hint) or ``DeviceTimeoutError``.
+        Blocks up to ``timeout_s`` (on failure up to 5 s more, the bounded stop of the reader).
+        Raises what opening raised (``DeviceError`` naming the camera,
+        ``BackendUnavailableError`` with the install hint) or ``DeviceTimeoutError``.
         """
         if self._thread is not None and self._thread.is_alive():
             return
