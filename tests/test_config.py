@@ -24,7 +24,7 @@ from edge.mapping import (
 
 REPO = Path(__file__).resolve().parents[1]
 PROFILES = sorted((REPO / "profiles").glob("*.toml"))
-DEVICE_PROFILES = [p for p in PROFILES if p.name != "demo-script.toml"]
+DEVICE_PROFILES = [p for p in PROFILES if not p.name.endswith("-script.toml")]  # replay scripts
 
 
 def minimal(**sections: dict[str, object]) -> dict[str, object]:
