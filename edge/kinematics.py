@@ -11,7 +11,7 @@ Pure numpy; no I/O, no state. A few tens of microseconds per call.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -61,6 +61,19 @@ class StepLimits:
     limit_margin_rad: float = math.radians(2.0)
     # The IK answer must put the tool within this distance of the target (FK check).
     tolerance_m: float = 1e-6
+
+    def within(self, max_step_rad: float, position_margin_rad: float) -> StepLimits:
+        """These limits, tightened to a motion planner's per-command step and position margin.
+
+        A planner that clamps single joints of a joint target moves the tool somewhere else
+        than the Cartesian step asked (issue 10: up to 30 mm off, in another direction), so a
+        step is resolved only inside the planner's limits and refused otherwise.
+        """
+        return replace(
+            self,
+            max_joint_delta_rad=min(self.max_joint_delta_rad, max_step_rad),
+            limit_margin_rad=max(self.limit_margin_rad, position_margin_rad),
+        )
 
 
 def _dh(theta: float, d: float, a: float, alpha: float) -> np.ndarray:

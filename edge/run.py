@@ -88,7 +88,10 @@ class RosSink:
 
     def __init__(self, node: Any, step_limits: StepLimits) -> None:
         self.node = node
-        self.step_limits = step_limits
+        # The node clamps each joint of a target to its own step limit and position margin; a
+        # clamped Cartesian target would land elsewhere, so the IK keeps inside them (issue 10).
+        arm = node.config.arm_limits
+        self.step_limits = step_limits.within(arm.max_step_rad, arm.position_margin_rad)
 
     def send(self, decision: Decision) -> None:
         command: Command | None = decision.command
@@ -96,9 +99,16 @@ class RosSink:
         try:
             if isinstance(command, CartesianStep):
                 joints = self.node.joint_positions
-                if joints is None:
-                    raise SafetyError(f"{command} refused: no /joint_states received yet")
-                command = cartesian_step_target(joints, command, self.step_limits)
+                try:
+                    if joints is None:
+                        raise SafetyError(f"{command} refused: no /joint_states received yet")
+                    command = cartesian_step_target(joints, command, self.step_limits)
+                except SafetyError as exc:
+                    from drivers.ros.node import CommandOutcome
+
+                    # The refusal and its reason go into the events like the node's own.
+                    outcome = CommandOutcome(command, "refused", str(exc), time.monotonic_ns())
+                    raise
             if command is not None:
                 outcome = self.node.publish(command)
         finally:

@@ -163,6 +163,11 @@ class FakeNode:
     """The parts of drivers.ros.node.EdgeRosNode that RosSink uses."""
 
     def __init__(self, joints: tuple[float, ...] | None, status: str = "sent") -> None:
+        from types import SimpleNamespace
+
+        from drivers.ros.limits import ArmLimits
+
+        self.config = SimpleNamespace(arm_limits=ArmLimits())
         self.joint_positions = joints
         self.status = status
         self.published: list[object] = []
