@@ -114,12 +114,14 @@ def real_windows(profile: Profile, data: Path | None, window: int, count: int) -
     if root is None or not root.is_dir():
         raise DatasetError(f"recordings not found at {root}; pass --data with the folder that"
                            " holds myo-armband-dataset")
-    files = sorted(root.glob("*/*/classe_*.dat"))[:28]
+    from drivers.myo.recordings import find_recordings, read_recording
+
+    files = find_recordings(root)[:28]
     if not files:
         raise DatasetError(f"no classe_<i>.dat recordings under {root}")
     out = []
     rng = np.random.default_rng(0)
-    signals = [np.fromfile(f, "<i2").reshape(-1, 8) for f in files]
+    signals = [read_recording(f) for f in files]
     for i in range(count):
         sig = signals[i % len(signals)]
         start = int(rng.integers(0, len(sig) - window))

@@ -1,9 +1,10 @@
 """Load EMG recordings laid out as ``<root>/<person>/<session>/classe_<i>.dat``.
 
 This is the layout of the Myo armband dataset (Côté-Allard et al. 2019) and of the folders
-``edge-record --gesture`` writes. File ``classe_<i>.dat`` holds little-endian int16 samples,
-interleaved over ``channels`` channels; its gesture is ``i % n_classes`` and its cycle
-(repetition of the whole gesture set) is ``i // n_classes``.
+``edge-record --gesture`` writes; ``drivers.myo.recordings`` reads and checks each file
+(little-endian int16 holding int8 values, ``channels`` interleaved). The gesture of file
+``classe_<i>.dat`` is ``i % n_classes`` and its cycle (repetition of the whole gesture set) is
+``i // n_classes``.
 
 Class names come, in order of precedence, from the ``classes`` argument, a ``classes.json``
 in the session, person or root folder (a JSON list of names, or an object whose ``classes``
@@ -13,13 +14,13 @@ entry is that list), or the shared dataset's seven gestures.
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from drivers.myo.recordings import read_recording, recording_index
 from edge.errors import DatasetError
 from edge.preprocess import PreprocessConfig, sliding_windows
 
@@ -29,7 +30,6 @@ MYO_DATASET_CLASSES: tuple[str, ...] = (
     "wrist_extension", "hand_close", "hand_open",
 )
 CLASSES_FILE = "classes.json"
-_FILE_RE = re.compile(r"^classe_(\d+)\.dat$")
 
 
 @dataclass(frozen=True)
@@ -116,15 +116,6 @@ def find_classes(root: Path) -> tuple[str, ...] | None:
     return next(iter(distinct))
 
 
-def read_dat(path: Path, channels: int = 8) -> np.ndarray:
-    """Samples of one ``.dat`` file as ``(n, channels)`` int16."""
-    raw = np.fromfile(path, dtype="<i2")
-    if raw.size == 0 or raw.size % channels:
-        raise DatasetError(f"{path}: {raw.size} int16 values is not a non-empty multiple of "
-                           f"{channels} channels; is it a Myo EMG .dat file?")
-    return raw.reshape(-1, channels)
-
-
 def load_dataset(root: str | Path, classes: Sequence[str] | None = None,
                  persons: Iterable[str] | None = None, sessions: Iterable[str] | None = None,
                  channels: int = 8) -> Dataset:
@@ -156,14 +147,13 @@ def load_dataset(root: str | Path, classes: Sequence[str] | None = None,
             if want_s is not None and session_dir.name not in want_s:
                 continue
             for f in sorted(session_dir.iterdir()):
-                m = _FILE_RE.match(f.name)
-                if not m:
+                i = recording_index(f)
+                if i is None or not f.is_file():
                     continue
-                i = int(m.group(1))
                 recordings.append(Recording(
                     person=person_dir.name, session=session_dir.name, index=i,
                     label=i % n_classes, cycle=i // n_classes,
-                    data=read_dat(f, channels), path=f))
+                    data=read_recording(f, channels), path=f))
     if not recordings:
         raise DatasetError(f"no recordings under {root}: expected <person>/<session>/"
                            f"classe_<i>.dat (e.g. {root}/Female0/training0/classe_0.dat)")

@@ -1,7 +1,7 @@
 """Signal sources of the simulated armband and the on-board filters it applies.
 
 A source yields 200 Hz samples of 8 channels as int16 holding int8 values, exactly as the shared
-dataset stores them (``np.fromfile(path, '<i2').reshape(-1, 8)``):
+dataset stores them (``drivers.myo.recordings.read_recording``):
 
 - :class:`ArraySource` plays an array once (or looping), used for a replayed ``.dat`` file and
   for a TOML script, which is flattened into one array up front;
@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.myo.recordings import read_recording
 from edge.errors import ConfigError, DatasetError
 
 if sys.version_info >= (3, 11):
@@ -128,18 +129,6 @@ class SyntheticSource:
 Source = ArraySource | SyntheticSource
 
 
-def read_dat(path: Path) -> np.ndarray:
-    """A dataset recording: little-endian int16, 8 channels interleaved."""
-    if not path.is_file():
-        raise DatasetError(f"recording {path} does not exist; check the path or the script root")
-    raw = np.fromfile(path, "<i2")
-    if raw.size == 0 or raw.size % CHANNELS:
-        raise DatasetError(
-            f"recording {path} holds {raw.size} int16 values, not a non-empty multiple of 8"
-        )
-    return raw.reshape(-1, CHANNELS)
-
-
 def load_script(path: Path) -> tuple[np.ndarray, tuple[Segment, ...]]:
     """Flatten a TOML script into one (N, 8) array and its segments; ConfigError names the field."""
     try:
@@ -171,7 +160,7 @@ def load_script(path: Path) -> tuple[np.ndarray, tuple[Segment, ...]]:
             )
         if label is not None and not isinstance(label, str):
             raise ConfigError(f"replay script {path}: segment {i} 'label' must be a string")
-        data = read_dat(root / file_value)
+        data = read_recording(root / file_value)
         n = int(round(seconds * RATE_HZ))
         reps = math.ceil(n / data.shape[0])
         blocks.append(np.tile(data, (reps, 1))[:n])
@@ -188,7 +177,7 @@ def load_source(replay: str | Path | None, *, loop: bool = False, seed: int = 0)
     if path.suffix == ".toml":
         data, segments = load_script(path)
         return ArraySource(data, loop=loop, segments=segments)
-    return ArraySource(read_dat(path), loop=loop)
+    return ArraySource(read_recording(path), loop=loop)
 
 
 # --------------------------------------------------------------------------- on-board filters
