@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any
 
 from edge.commands import (
@@ -183,6 +184,11 @@ def parse_action(where: str, table: Mapping[str, Any]) -> Command | None:
     return BaseVelocity(v, w)
 
 
+def stop_gestures(actions: Mapping[str, Command | None]) -> tuple[str, ...]:
+    """The gestures of a map whose command is ``Stop``, in map order."""
+    return tuple(g for g, c in actions.items() if isinstance(c, Stop))
+
+
 @dataclass(frozen=True)
 class DriveLimits:
     """Limits of the diff-drive base; every default says why."""
@@ -250,13 +256,11 @@ class GestureMapper:
     """
 
     def __init__(self, actions: Mapping[str, Command | None], drive: DriveLimits) -> None:
-        self.actions = dict(actions)
+        # Read-only, so the stop gestures found once here stay those of the map in use.
+        self.actions: Mapping[str, Command | None] = MappingProxyType(dict(actions))
         self.limiter = DriveLimiter(drive)
-
-    @property
-    def stop_gestures(self) -> tuple[str, ...]:
-        """Gestures whose command is ``Stop``."""
-        return tuple(g for g, c in self.actions.items() if isinstance(c, Stop))
+        #: Gestures whose command is ``Stop`` (computed once; the map cannot change).
+        self.stop_gestures: tuple[str, ...] = stop_gestures(self.actions)
 
     def command(self, gesture: str, t_ns: int, *, repeat: bool = False) -> Command | None:
         """The command for a firing of ``gesture`` at ``t_ns``.
