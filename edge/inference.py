@@ -13,7 +13,6 @@ with training.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -21,16 +20,9 @@ import numpy as np
 import onnxruntime as ort
 
 from edge.errors import ModelError
-from edge.manifest import VARIANTS, Manifest, ModelEntry, load_manifest
+from edge.manifest import VARIANTS, Manifest, ModelEntry, load_manifest, verify_file
+from edge.manifest import sha256_file as sha256_file  # re-exported: export.package uses it
 from edge.preprocess import PreprocessConfig, as_batch, feature_input, network_input
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 16), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def available_cores() -> int:
@@ -121,13 +113,7 @@ class Classifier:
             raise ModelError(
                 f"{manifest.path}: the int8 model is marked unfit (accuracy gate: {gate}); "
                 f"use variant='fp32', or force=True to run it anyway")
-        model_path = manifest.model_path(variant)
-        if not model_path.is_file():
-            raise ModelError(f"{model_path}: model file named in {manifest.path} is missing")
-        digest = sha256_file(model_path)
-        if digest != entry.sha256:
-            raise ModelError(f"{model_path}: sha256 {digest} differs from the manifest's "
-                             f"{entry.sha256}; the file is corrupt or from another export")
+        model_path = verify_file(entry, manifest)
         try:
             session = ort.InferenceSession(str(model_path), sess_options=session_options(
                 threads, spinning), providers=["CPUExecutionProvider"])

@@ -38,12 +38,15 @@ Schema (``schema_version`` 1)::
     versions         library versions of the export (python, numpy, torch, onnx,
                      onnxscript, onnxruntime, scikit-learn, skl2onnx)
 
-Only ``schema_version``, ``classes``, ``preprocessing`` and ``models`` are validated here;
-the rest is a record for people and for ``edge-eval``.
+Only ``schema_version``, ``classes``, ``preprocessing`` and ``models`` are validated on load;
+the rest is a record for people and for ``edge-eval``. ``verify_file`` checks a file the
+manifest names (a model or the checkpoint) against its sha256 and size before it is read;
+``verify_files`` checks them all.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from collections.abc import Mapping
@@ -243,3 +246,58 @@ def write_manifest(data: Mapping[str, Any], folder: str | Path) -> Path:
     parse_manifest(json.loads(json.dumps(data)), path)
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
     return path
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file, read in 64 KiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 16), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_file(entry: ModelEntry | Mapping[str, Any], manifest: Manifest) -> Path:
+    """The path of a file ``manifest`` names, once it is there with its recorded sha256.
+
+    ``entry`` is a model entry or a ``{file, sha256, size_bytes}`` record such as the
+    manifest's ``checkpoint``. Raises ``ModelError`` naming the file, the manifest and the
+    fix when the record is malformed, the file is missing, or its sha256 differs.
+    Reads the whole file once (a few ms per MB).
+    """
+    if isinstance(entry, ModelEntry):
+        name, sha, size = entry.file, entry.sha256, entry.size_bytes
+    else:
+        name, sha, size = entry.get("file"), entry.get("sha256"), entry.get("size_bytes")
+        if not (isinstance(name, str) and Path(name).name == name and isinstance(sha, str)
+                and _SHA_RE.match(sha)):
+            raise ModelError(f"manifest {manifest.path}: file record {dict(entry)!r} needs a "
+                             f"file name beside the manifest and a 64-digit sha256; re-export "
+                             f"the model")
+    path = manifest.folder / name
+    if not path.is_file():
+        raise ModelError(f"{path}: model file named in {manifest.path} is missing; restore the "
+                         f"folder or re-export the model")
+    digest = sha256_file(path)
+    if digest != sha:
+        raise ModelError(f"{path}: sha256 {digest} differs from the manifest's {sha} ("
+                         f"{path.stat().st_size} bytes, the manifest says {size}); the file is "
+                         f"corrupt, truncated or from another export: re-export the model")
+    return path
+
+
+def checkpoint_path(manifest: Manifest) -> Path:
+    """The verified torch checkpoint (``crnn.pt``) of ``manifest``; ``ModelError`` if absent."""
+    record = manifest.raw.get("checkpoint")
+    if not isinstance(record, Mapping):
+        raise ModelError(f"manifest {manifest.path}: field 'checkpoint' is missing; this model "
+                         f"has no torch weights to adapt: re-export it with edge-export")
+    return verify_file(record, manifest)
+
+
+def verify_files(manifest: Manifest, *, checkpoint: bool = False) -> None:
+    """Check every model file of ``manifest`` (and the checkpoint when ``checkpoint``)."""
+    for entry in manifest.models.values():
+        verify_file(entry, manifest)
+    if checkpoint:
+        checkpoint_path(manifest)

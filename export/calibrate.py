@@ -14,31 +14,47 @@ The recordings folder is what ``edge-record --gesture`` writes (``<person>/<sess
 classe_<i>.dat`` with an optional ``classes.json``), or a single person's folder, or a
 single session folder. A gesture set different from the shipped one (e.g. ten gestures) is
 fine: the output layer is then re-initialised and trained on the new classes.
+
+Every file the ``--model`` manifest names (the three ONNX files and ``crnn.pt``) is checked
+against its sha256 before any work. ``--out`` must not exist (``--force`` replaces an older
+model folder); the models are written into a hidden temporary folder beside it and renamed
+into place only when complete, so an interrupted run leaves the old folder as it was. An
+int8 model that fails its accuracy gate is not installed: the command says so and exits 3,
+unless ``--keep-unfit`` (then it warns, writes it marked unfit, and exits 0).
+
+Exit status: 0 done, 2 bad input (model, recordings, options), 3 int8 unfit, 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import signal
 import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import FrameType
 
 import numpy as np
 import torch
 from torch import nn
 
 from edge.errors import ConfigError, DatasetError, GestureEdgeError, ModelError
-from edge.manifest import Manifest, load_manifest
+from edge.manifest import Manifest, checkpoint_path, load_manifest, verify_files
 from edge.preprocess import feature_input, network_input
 from export.data import Recording, find_classes, load_dataset, windows_of
 from export.model import CRNN, CRNNEnsemble, members_of
-from export.package import CHECKPOINT, ModelFolder, load_checkpoint, write_models
+from export.package import ModelFolder, load_checkpoint, staged_folder, write_models
 from export.train import Log, predict_torch, set_determinism, train_baseline
 
 METHODS = ("lda", "head", "all")
+EXIT_USER, EXIT_UNFIT, EXIT_SIGNAL = 2, 3, 130
+
+
+class UnfitInt8Error(ModelError):
+    """The calibrated int8 model failed its accuracy gate and was not kept."""
 
 
 @dataclass(frozen=True)
@@ -151,13 +167,20 @@ def _trunk_output(m: CRNN, x: torch.Tensor) -> torch.Tensor:
 
 def calibrate(manifest: Manifest, recordings: Sequence[Recording], classes: tuple[str, ...],
               out: Path, cfg: CalibrationConfig, log: Log = print,
-              source: str = "") -> ModelFolder:
+              source: str = "", *, replace: bool = False,
+              keep_unfit: bool = True) -> ModelFolder:
     """Adapt the model of ``manifest`` to ``recordings`` and write a model folder to ``out``.
 
     The int8 gate is measured on the calibration windows themselves (there is no held-out
-    data here; ``edge-eval --protocol per-user`` measures on later sessions).
+    data here; ``edge-eval --protocol per-user`` measures on later sessions). Raises
+    ``ModelError`` before any work if a file of ``manifest`` (checkpoint included) is
+    missing or differs from its sha256, or ``out`` exists and ``replace`` is false (see
+    ``export.package.staged_folder``); ``UnfitInt8Error`` instead of installing ``out`` when
+    int8 is unfit and ``keep_unfit`` is false. Blocks for the whole fit and export (seconds
+    to minutes, depending on method and data).
     """
     t0 = time.monotonic()
+    verify_files(manifest, checkpoint=True)
     pre = manifest.preprocessing
     xr, y, _ = windows_of(recordings, pre)
     if len(xr) == 0:
@@ -168,7 +191,7 @@ def calibrate(manifest: Manifest, recordings: Sequence[Recording], classes: tupl
         raise DatasetError(f"{source or 'recordings'}: no recording of class(es) "
                            f"{[classes[i] for i in missing]}; every gesture needs at least one")
     x = network_input(xr, pre)
-    base_model = load_checkpoint(manifest.folder / CHECKPOINT)
+    base_model = load_checkpoint(checkpoint_path(manifest))
     model = adapt_crnn(base_model, x, y, len(classes), cfg)
     baseline = train_baseline(feature_input(xr, pre), y)
     t_fit = time.monotonic() - t0
@@ -187,29 +210,41 @@ def calibrate(manifest: Manifest, recordings: Sequence[Recording], classes: tupl
     }
     # lda and head change only the dense layers: patch the shipped fp32 graph.
     dense_from = manifest.model_path("fp32") if cfg.method in ("lda", "head") else None
-    folder = write_models(out, model, baseline, pre, classes, x[::step],
-                          created_by="edge-calibrate", extra=extra, dense_from=dense_from)
-    probs = {v: folder.classifier(v).run_prepared(x if v != "baseline"
-                                                  else feature_input(xr, pre))
-             for v in ("fp32", "int8", "baseline")}
-    # The exported graph must compute what the adapted torch model computes (it was
-    # patched, not re-traced, for lda and head): check on real windows.
-    ref, _ = predict_torch(model, x[:256])
-    if not np.allclose(probs["fp32"][:256], ref, atol=1e-3):
-        raise ModelError(f"{out}: exported fp32 disagrees with the adapted model (max diff "
-                         f"{np.abs(probs['fp32'][:256] - ref).max():.2e}); please report")
-    preds = {v: p.argmax(1) for v, p in probs.items()}
-    accs = {v: float((p == y).mean()) for v, p in preds.items()}
-    for v, a in accs.items():
-        folder.manifest["models"][v]["accuracy"] = {"calibration_data": round(a, 4)}
-    agreement = float((preds["fp32"] == preds["int8"]).mean())
-    fit = folder.apply_int8_gate(accs["fp32"], accs["int8"], agreement, "calibration windows")
-    folder.manifest["training"]["seconds_total"] = round(time.monotonic() - t0, 2)
-    folder.finish()
-    log(f"calibrated on {len(x)} windows of {', '.join(persons)} in "
-        f"{time.monotonic() - t0:.1f} s (fit {t_fit:.1f} s); accuracy on them: fp32 "
-        f"{accs['fp32'] * 100:.1f} %, int8 {accs['int8'] * 100:.1f} % "
-        f"({'fit' if fit else 'UNFIT'}), baseline {accs['baseline'] * 100:.1f} %")
+    with staged_folder(out, replace) as staging:
+        folder = write_models(staging, model, baseline, pre, classes, x[::step],
+                              created_by="edge-calibrate", extra=extra, dense_from=dense_from)
+        probs = {v: folder.classifier(v).run_prepared(x if v != "baseline"
+                                                      else feature_input(xr, pre))
+                 for v in ("fp32", "int8", "baseline")}
+        # The exported graph must compute what the adapted torch model computes (it was
+        # patched, not re-traced, for lda and head): check on real windows.
+        ref, _ = predict_torch(model, x[:256])
+        if not np.allclose(probs["fp32"][:256], ref, atol=1e-3):
+            raise ModelError(f"{out}: exported fp32 disagrees with the adapted model (max diff "
+                             f"{np.abs(probs['fp32'][:256] - ref).max():.2e}); please report")
+        preds = {v: p.argmax(1) for v, p in probs.items()}
+        accs = {v: float((p == y).mean()) for v, p in preds.items()}
+        for v, a in accs.items():
+            folder.manifest["models"][v]["accuracy"] = {"calibration_data": round(a, 4)}
+        agreement = float((preds["fp32"] == preds["int8"]).mean())
+        fit = folder.apply_int8_gate(accs["fp32"], accs["int8"], agreement,
+                                     "calibration windows")
+        summary = (f"calibrated on {len(x)} windows of {', '.join(persons)} in "
+                   f"{time.monotonic() - t0:.1f} s (fit {t_fit:.1f} s); accuracy on them: fp32 "
+                   f"{accs['fp32'] * 100:.1f} %, int8 {accs['int8'] * 100:.1f} % "
+                   f"({'fit' if fit else 'UNFIT'}), baseline {accs['baseline'] * 100:.1f} %")
+        if not fit and not keep_unfit:
+            gate = folder.manifest["models"]["int8"]["gate"]
+            raise UnfitInt8Error(
+                f"the calibrated int8 model is UNFIT: it loses {gate['loss_points']:.1f} accuracy"
+                f" points against fp32 on the calibration windows (limit"
+                f" {gate['max_loss_points']} points), so nothing was written to {out} ({summary})."
+                f" Record the gestures again (steady, every gesture distinct), or pass"
+                f" --keep-unfit to write it anyway (the runtime then needs variant fp32)")
+        folder.manifest["training"]["seconds_total"] = round(time.monotonic() - t0, 2)
+        folder.finish()
+    folder.out = out
+    log(summary)
     return folder
 
 
@@ -235,7 +270,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                                       "the recordings, else the model's)")
     ap.add_argument("--method", choices=list(METHODS), default=CalibrationConfig.method)
     ap.add_argument("--epochs", type=int, default=CalibrationConfig.epochs)
+    ap.add_argument("--force", action="store_true",
+                    help="replace an existing model folder at --out (only once the new one "
+                         "is complete)")
+    ap.add_argument("--keep-unfit", action="store_true",
+                    help="write the models even if int8 fails its accuracy gate (marked "
+                         "unfit; the runtime then needs variant fp32)")
     args = ap.parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # clean up the staging folder too
     try:
         manifest = load_manifest(args.model)
         root, persons, sessions = _recordings_root(args.recordings)
@@ -248,14 +290,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         if len(ds.persons) != 1:
             raise DatasetError(f"{args.recordings}: holds {len(ds.persons)} persons "
                                f"{ds.persons}; calibrate one person at a time")
-        calibrate(manifest, ds.recordings, ds.classes, args.out,
-                  CalibrationConfig(method=args.method, epochs=args.epochs),
-                  source=str(args.recordings))
+        folder = calibrate(manifest, ds.recordings, ds.classes, args.out,
+                           CalibrationConfig(method=args.method, epochs=args.epochs),
+                           source=str(args.recordings), replace=args.force,
+                           keep_unfit=args.keep_unfit)
+        if not folder.manifest["models"]["int8"]["fit"]:
+            print(f"edge-calibrate: WARNING: the int8 model in {args.out} is UNFIT (gate "
+                  f"{folder.manifest['models']['int8']['gate']}); kept because of --keep-unfit;"
+                  f" run it with variant fp32", file=sys.stderr)
         print(f"wrote {args.out}/manifest.json")
+    except UnfitInt8Error as exc:
+        print(f"edge-calibrate: {exc}", file=sys.stderr)
+        return EXIT_UNFIT
     except GestureEdgeError as exc:
         print(f"edge-calibrate: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USER
+    except KeyboardInterrupt:
+        print(f"edge-calibrate: interrupted; {args.out} is as it was before", file=sys.stderr)
+        return EXIT_SIGNAL
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":

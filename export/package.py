@@ -6,8 +6,14 @@ adapted to one person), so both produce the same layout and manifest schema.
 
 from __future__ import annotations
 
+import os
+import pickle
 import platform
+import shutil
 import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +24,7 @@ from sklearn.pipeline import Pipeline
 
 from edge.errors import ModelError
 from edge.inference import Classifier, sha256_file
-from edge.manifest import SCHEMA_VERSION, write_manifest
+from edge.manifest import MANIFEST_NAME, SCHEMA_VERSION, write_manifest
 from edge.preprocess import PreprocessConfig
 from export.model import CRNN, CRNNEnsemble, members_of
 from export.onnx_export import (
@@ -72,14 +78,20 @@ def save_checkpoint(model: CRNN | CRNNEnsemble, path: Path) -> Path:
 def load_checkpoint(path: Path) -> CRNN | CRNNEnsemble:
     if not path.is_file():
         raise ModelError(f"{path}: CRNN checkpoint missing; re-export the model with edge-export")
-    blob = torch.load(path, weights_only=True)
     members = []
-    # A checkpoint of one network written before ensembles existed has no "members".
-    for part in blob.get("members", [blob]):
-        model = CRNN(**part["architecture"])
-        model.load_state_dict(part["state_dict"])
-        model.eval()
-        members.append(model)
+    try:
+        blob = torch.load(path, weights_only=True)
+        # A checkpoint of one network written before ensembles existed has no "members".
+        for part in blob.get("members", [blob]):
+            model = CRNN(**part["architecture"])
+            model.load_state_dict(part["state_dict"])
+            model.eval()
+            members.append(model)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, TypeError,
+            AttributeError) as exc:
+        # What torch.load and load_state_dict raise for a damaged or foreign file.
+        raise ModelError(f"{path}: not a CRNN checkpoint edge-export wrote ({exc}); "
+                         f"re-export the model with edge-export") from exc
     return members[0] if len(members) == 1 else CRNNEnsemble(members).eval()
 
 
@@ -164,3 +176,50 @@ def write_models(out: Path, model: CRNN | CRNNEnsemble, baseline: Pipeline, cfg:
     folder = ModelFolder(out, manifest)
     folder.finish()
     return folder
+
+
+@contextmanager
+def staged_folder(out: Path, replace: bool = False) -> Iterator[Path]:
+    """A temporary folder beside ``out`` that becomes ``out`` only when the block completes.
+
+    Refuses (``ModelError``) an existing ``out`` unless ``replace``, and even then anything
+    but a model folder (one holding ``manifest.json``), so a mistyped ``--out`` never
+    deletes someone's files. Whatever ends the block early (an error, KeyboardInterrupt)
+    removes the temporary folder and leaves ``out`` as it was; a killed process leaves a
+    hidden ``.<name>.partial-*`` folder beside it and ``out`` untouched. On success an old
+    ``out`` is renamed aside, the new one renamed into place, then the old one deleted.
+    """
+    out = Path(out)
+    _check_target(out, replace)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        # mkdtemp makes it private (0700); a model folder is read by other users' runtimes.
+        tmp.chmod(0o755)
+        yield tmp
+        _check_target(out, replace)  # it may have appeared while the models were written
+        if out.exists():
+            # rename(2) may replace an empty folder: a fresh unique name for the old model.
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.rename(out, old)
+            try:
+                os.rename(tmp, out)
+            except BaseException:
+                os.rename(old, out)
+                raise
+            shutil.rmtree(old)
+        else:
+            os.rename(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # gone already after a successful rename
+
+
+def _check_target(out: Path, replace: bool) -> None:
+    if not out.exists() and not out.is_symlink():
+        return
+    if not replace:
+        raise ModelError(f"{out} already exists; pass --force to replace it (the old folder "
+                         f"stays until the new one is complete) or choose another --out")
+    if not out.is_dir() or out.is_symlink() or not (out / MANIFEST_NAME).is_file():
+        raise ModelError(f"{out} exists and is not a model folder (no {MANIFEST_NAME}); it is "
+                         f"not replaced even with --force: choose another --out")
