@@ -46,7 +46,13 @@ from edge.manifest import Manifest, checkpoint_path, load_manifest, verify_files
 from edge.preprocess import feature_input, network_input
 from export.data import Recording, find_classes, load_dataset, windows_of
 from export.model import CRNN, CRNNEnsemble, members_of
-from export.package import ModelFolder, load_checkpoint, staged_folder, write_models
+from export.package import (
+    ModelFolder,
+    check_out_folder,
+    load_checkpoint,
+    staged_folder,
+    write_models,
+)
 from export.train import Log, predict_torch, set_determinism, train_baseline
 
 METHODS = ("lda", "head", "all")
@@ -180,6 +186,7 @@ def calibrate(manifest: Manifest, recordings: Sequence[Recording], classes: tupl
     to minutes, depending on method and data).
     """
     t0 = time.monotonic()
+    check_out_folder(out, replace)  # now, not after minutes of fitting
     verify_files(manifest, checkpoint=True)
     pre = manifest.preprocessing
     xr, y, _ = windows_of(recordings, pre)

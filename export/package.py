@@ -190,14 +190,14 @@ def staged_folder(out: Path, replace: bool = False) -> Iterator[Path]:
     ``out`` is renamed aside, the new one renamed into place, then the old one deleted.
     """
     out = Path(out)
-    _check_target(out, replace)
+    check_out_folder(out, replace)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
         # mkdtemp makes it private (0700); a model folder is read by other users' runtimes.
         tmp.chmod(0o755)
         yield tmp
-        _check_target(out, replace)  # it may have appeared while the models were written
+        check_out_folder(out, replace)  # it may have appeared while the models were written
         if out.exists():
             # rename(2) may replace an empty folder: a fresh unique name for the old model.
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
@@ -214,7 +214,8 @@ def staged_folder(out: Path, replace: bool = False) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)  # gone already after a successful rename
 
 
-def _check_target(out: Path, replace: bool) -> None:
+def check_out_folder(out: Path, replace: bool) -> None:
+    """``ModelError`` unless ``out`` is free, or ``replace`` and ``out`` is a model folder."""
     if not out.exists() and not out.is_symlink():
         return
     if not replace:

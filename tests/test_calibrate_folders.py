@@ -141,9 +141,15 @@ def test_a_missing_checkpoint_record_is_refused(tmp_path: Path, random_recording
 
 
 def test_an_existing_out_folder_is_refused_without_force(
-        tmp_path: Path, random_recordings: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        tmp_path: Path, random_recordings: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
     old = _model_copy(tmp_path / "old")
     before = _digests(old)
+
+    def no_fit(*args: object, **kwargs: object) -> None:
+        raise AssertionError("refused only after fitting")
+
+    monkeypatch.setattr(calibrate_cli, "adapt_crnn", no_fit)
     assert _calibrate(SHIPPED, random_recordings, old) == 2
     assert "already exists; pass --force" in capsys.readouterr().err
     assert _digests(old) == before
