@@ -6,7 +6,9 @@ The runtime produces these; only ``drivers.ros`` turns them into messages. Units
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 UR3_JOINTS: tuple[str, ...] = (
     "shoulder_pan_joint",
@@ -63,3 +65,10 @@ class Stop:
 
 
 Command = GripperCommand | JointJog | JointTarget | CartesianStep | BaseVelocity | Stop
+
+
+def command_to_dict(command: Command | None) -> dict[str, Any] | None:
+    """A JSON-ready form of a command: ``{"type": name, **fields}``, or None."""
+    if command is None:
+        return None
+    return {"type": type(command).__name__, **dataclasses.asdict(command)}

@@ -14,7 +14,6 @@ with training.
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
@@ -31,14 +30,6 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 16), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def available_cores() -> int:
-    """Cores this process may run on (affinity), not the machine's count."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def session_options(threads: int = 1, spinning: bool = False) -> ort.SessionOptions:

@@ -243,6 +243,11 @@ def _clamp(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
 
 
+def stop_gestures(actions: Mapping[str, Command | None]) -> tuple[str, ...]:
+    """The gestures a map sends ``Stop`` for: the decision layer's stop gestures."""
+    return tuple(g for g, c in actions.items() if isinstance(c, Stop))
+
+
 class GestureMapper:
     """Gesture name to the command to send, with drive targets rate limited.
 
@@ -252,11 +257,8 @@ class GestureMapper:
     def __init__(self, actions: Mapping[str, Command | None], drive: DriveLimits) -> None:
         self.actions = dict(actions)
         self.limiter = DriveLimiter(drive)
-
-    @property
-    def stop_gestures(self) -> tuple[str, ...]:
-        """Gestures whose command is ``Stop``."""
-        return tuple(g for g, c in self.actions.items() if isinstance(c, Stop))
+        # Gestures whose command is ``Stop`` (the map does not change after construction).
+        self.stop_gestures: tuple[str, ...] = stop_gestures(self.actions)
 
     def command(self, gesture: str, t_ns: int, *, repeat: bool = False) -> Command | None:
         """The command for a firing of ``gesture`` at ``t_ns``.

@@ -6,7 +6,8 @@ acquisition never blocks on a slow consumer. Every item carries the ``time.monot
 of each stage it passed, starting with the arrival stamp of the window's newest sample as the
 ring recorded it (``sample``), then ``acquired``, ``recognised``, ``decided`` and ``sent``.
 
-``Pipeline`` knows nothing of BLE, ONNX or ROS: it reads a ``SampleRing``, calls a
+``Pipeline`` knows nothing of BLE, ONNX or ROS: it reads an ``edge.acquisition.Acquisition``
+(sliding windows over a ``SampleRing``, or the newest frame of a latest-value slot), calls a
 ``Recogniser`` (``edge.inference.Classifier`` is one), the decision layer and a
 ``GestureMapper``, and hands each ``Decision`` to a ``CommandSink`` (the ROS node implements it;
 tests inject a recording sink).
@@ -23,24 +24,21 @@ from typing import Generic, Protocol, TypeVar
 
 import numpy as np
 
+from edge.acquisition import Acquisition
 from edge.decision import Decision, DecisionLayer
-from edge.errors import ConfigError, DataOverwrittenError, SafetyError
+from edge.errors import ConfigError, SafetyError
 from edge.mapping import GestureMapper
-from edge.ringbuffer import SampleRing
 
 T = TypeVar("T")
 STAGES = ("sample", "acquired", "recognised", "decided", "sent")
-# Consecutive windows further apart than this (one 260 ms window) mean the sensor went quiet;
-# the decision layer then forgets what it saw before.
-RESET_AFTER_NS = 260_000_000
 
 
 class Recogniser(Protocol):
-    """Anything that turns one raw window into class probabilities."""
+    """Anything that turns one acquired input (a raw window, a frame) into class probabilities."""
 
     def predict(self, window: np.ndarray) -> np.ndarray:
-        """Probabilities (n_classes,) for a (W, C) window of raw samples; blocks for one
-        inference (about a millisecond on the target CPUs)."""
+        """Probabilities (n_classes,) for one input as acquired (a (W, C) window of raw samples
+        for EMG); blocks for one inference (about a millisecond on the target CPUs)."""
         ...
 
 
@@ -135,21 +133,21 @@ class PipelineStats:
 class Pipeline:
     """Acquisition -> recognition -> decision -> transmission, each on its own thread.
 
-    ``window`` and ``stride`` are in samples. ``on_decision`` (optional) is called from the
+    ``source`` is where inputs come from (``edge.acquisition.RingWindows`` for EMG,
+    ``LatestFrames`` for a camera); its ``reset_after_ns`` is the silence after which the
+    decision layer starts afresh. ``on_decision`` (optional) is called from the
     transmission thread after each ``sink.send``; ``on_refused(decision, error)`` when the sink
     refused a command. ``clock`` is injectable for tests (default ``time.monotonic_ns``).
     """
 
     def __init__(
         self,
-        ring: SampleRing,
+        source: Acquisition,
         recogniser: Recogniser,
         decision: DecisionLayer,
         mapper: GestureMapper,
         sink: CommandSink,
         *,
-        window: int,
-        stride: int,
         queue_depth: int = 4,
         join_timeout_s: float = 2.0,
         poll_s: float = 0.05,
@@ -157,18 +155,11 @@ class Pipeline:
         on_refused: Callable[[Decision, SafetyError], None] | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
     ) -> None:
-        if window < 1 or window > ring.capacity:
-            raise ConfigError(f"window = {window} samples; allowed: 1 .. ring capacity"
-                              f" {ring.capacity}")
-        if stride < 1:
-            raise ConfigError(f"stride = {stride} samples; allowed: >= 1")
-        self.ring = ring
+        self.source = source
         self.recogniser = recogniser
         self.decision = decision
         self.mapper = mapper
         self.sink = sink
-        self.window = window
-        self.stride = stride
         self.join_timeout_s = join_timeout_s
         self.poll_s = poll_s
         self.on_decision = on_decision
@@ -246,31 +237,18 @@ class Pipeline:
     # ---- stages -------------------------------------------------------------------------
 
     def _acquisition(self) -> None:
-        ring, w, s = self.ring, self.window, self.stride
+        src = self.source
         out = self.queues["recognition"]
-        next_end = max(w, ring.head)  # start with the newest data, not a backlog
+        src.begin()  # start with the newest data, not a backlog
         while not self._acq_stop.is_set():
-            if not ring.wait_for(next_end - 1, timeout_s=self.poll_s):
+            got = src.next(self.poll_s)
+            self.stats.skipped_windows = src.skipped
+            if got is None:
                 continue
-            behind = ring.head - next_end
-            if behind >= s:
-                # This thread was starved: jump to the newest window on the stride grid.
-                skip = behind // s
-                next_end += skip * s
-                self.stats.skipped_windows += skip
-            start = next_end - w
-            try:
-                win = ring.read(start, w)
-            except DataOverwrittenError:
-                self.stats.skipped_windows += 1
-                next_end = max(w, ring.head)
-                continue
-            stamps = {"sample": int(win.t_ns[-1]), "acquired": self.clock()}
-            gap = any(start < g.index < next_end for g in ring.gaps(since=start + 1))
-            self.stats.gap_windows += gap
-            out.put(_Item(start, win.data, stamps, gap))
+            stamps = {"sample": got.t_ns, "acquired": self.clock()}
+            self.stats.gap_windows += got.gap
+            out.put(_Item(got.first_index, got.data, stamps, got.gap))
             self.stats.windows += 1
-            next_end += s
 
     def _next(self, name: str) -> _Item | _End | None:
         return self.queues[name].get(self.poll_s)
@@ -292,6 +270,7 @@ class Pipeline:
     def _decision(self) -> None:
         out = self.queues["transmission"]
         last_t: int | None = None
+        reset_after_ns = self.source.reset_after_ns
         while not self._stop.is_set():
             item = self._next("decision")
             if item is None:
@@ -301,7 +280,7 @@ class Pipeline:
                 return
             assert item.probabilities is not None
             t = item.stage_ns["sample"]
-            if last_t is not None and t - last_t > RESET_AFTER_NS:
+            if last_t is not None and t - last_t > reset_after_ns:
                 # The sensor stalled or reconnected: the votes, counter and hold describe
                 # the arm before the silence, not now. Start afresh.
                 self.decision.reset()

@@ -289,7 +289,3 @@ def hudgins_features(windows: np.ndarray, threshold: float = 1.0) -> np.ndarray:
 def feature_input(windows: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
     """The baseline's input for raw ``windows``: high-pass, then Hudgins features."""
     return hudgins_features(filtered(windows, cfg), cfg.feature_threshold)
-
-
-def feature_names(channels: int) -> list[str]:
-    return [f"{name}_ch{c}" for name in HUDGINS for c in range(channels)]

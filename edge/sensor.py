@@ -7,7 +7,9 @@ defines: rows of samples into an ``edge.ringbuffer.SampleRing`` (EMG, IMU) or wh
 an ``edge.frames.LatestFrame`` slot (cameras). The pipeline reads those sinks and never knows
 which device filled them.
 
-The registry maps the profile's ``[sensor] kind`` to a factory. The core registers nothing:
+The registry maps the profile's ``[sensor] kind`` to a factory and, optionally, the dataclass
+of the kind's own ``[sensor]`` section (the profile loader builds the table with it). The
+core registers nothing:
 drivers register their kinds (``drivers.myo`` registers ``myo``) and the application layer
 imports the drivers it wires, so ``edge/`` never imports a device.
 """
@@ -18,6 +20,7 @@ import enum
 import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from edge.errors import ConfigError
@@ -107,18 +110,42 @@ class Sensor(ABC):
 
 SensorFactory = Callable[..., Sensor]
 _REGISTRY: dict[str, SensorFactory] = {}
+_CONFIGS: dict[str, type] = {}
 
 
-def register_sensor(kind: str, factory: SensorFactory) -> None:
+def register_sensor(kind: str, factory: SensorFactory, config: type | None = None) -> None:
     """Make ``[sensor] kind = "<kind>"`` build sensors with ``factory``.
 
-    Registering the same kind twice with another factory is an error (two drivers claiming one
-    name is a wiring mistake, not something to resolve by import order).
+    ``config`` is the dataclass of the kind's ``[sensor]`` section (with a ``kind`` field);
+    without one the section may hold only ``kind``. Registering the same kind twice with
+    another factory is an error (two drivers claiming one name is a wiring mistake, not
+    something to resolve by import order).
     """
     known = _REGISTRY.get(kind)
     if known is not None and known is not factory:
         raise ConfigError(f"sensor kind {kind!r} is already registered by {known!r}")
     _REGISTRY[kind] = factory
+    if config is not None:
+        _CONFIGS[kind] = config
+
+
+def unregister_sensor(kind: str) -> None:
+    """Forget ``kind`` (tests register throw-away kinds); unknown kinds are ignored."""
+    _REGISTRY.pop(kind, None)
+    _CONFIGS.pop(kind, None)
+
+
+@dataclass(frozen=True)
+class KindOnly:
+    """The ``[sensor]`` section of a kind registered without a config type."""
+
+    kind: str = ""
+
+
+def sensor_config_type(kind: str) -> type:
+    """The dataclass of ``kind``'s ``[sensor]`` section; ``ConfigError`` for an unknown kind."""
+    sensor_factory(kind)  # raises, naming the known kinds
+    return _CONFIGS.get(kind, KindOnly)
 
 
 def sensor_factory(kind: str) -> SensorFactory:

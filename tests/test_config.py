@@ -10,8 +10,8 @@ import tomllib
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from app.profile import load_profile, profile_from_dict
 from edge.commands import BaseVelocity, CartesianStep, GripperCommand, JointJog, Stop
-from edge.config import load_profile, profile_from_dict
 from edge.errors import ConfigError
 from edge.mapping import (
     DEFAULT_MAPS,

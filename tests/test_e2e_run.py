@@ -124,7 +124,7 @@ def make_profile(tmp_path: Path, manifest: Path, variant: str = "int8") -> Path:
 def edge_run(tmp_path: Path, profile: Path, *extra: str) -> tuple[subprocess.CompletedProcess[str],
                                                                   list[dict], dict]:
     events, stats = tmp_path / "events.jsonl", tmp_path / "robots.json"
-    argv = [sys.executable, "-m", "edge.run", "--profile", str(profile), "--quiet",
+    argv = [sys.executable, "-m", "app.run", "--profile", str(profile), "--quiet",
             "--events", str(events), "--sim-robot-stats", str(stats), *extra]
     with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                           cwd=REPO) as p:
@@ -295,7 +295,7 @@ def test_sigterm_stops_the_driving_base_before_edge_run_exits(
     samples: list[tuple[int, float]] = []
     with ros_probe("e2e_sigterm_probe", lambda node: subscribe_odometry(node, samples)):
         stats = tmp_path / "robots.json"
-        argv = [sys.executable, "-m", "edge.run", "--profile", str(profile), "--quiet",
+        argv = [sys.executable, "-m", "app.run", "--profile", str(profile), "--quiet",
                 "--sim-robot-stats", str(stats)]
         err_log = (tmp_path / "stderr.txt").open("w")
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_log, text=True, cwd=REPO)

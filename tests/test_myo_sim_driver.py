@@ -450,7 +450,7 @@ def test_sim_config_rejects_impossible_faults() -> None:
 
 
 def test_edge_record_errors_say_what_to_fix(tmp_path: Path) -> None:
-    from drivers.myo.record import main
+    from app.record import main
 
     assert main(["--source", "sim", "--seconds", "1", "--out", str(tmp_path / "x.txt")]) == 2
     assert main(["--source", "ble", "--replay", "x.dat", "--seconds", "1",
@@ -759,7 +759,7 @@ def test_gesture_recording_prompts_name_countdown_and_progress(tmp_path: Path) -
     import io
     from types import SimpleNamespace
 
-    from drivers.myo.record import record_gestures
+    from app.record import record_gestures
     from edge.ringbuffer import SampleRing
 
     ring = SampleRing(2000, 8)

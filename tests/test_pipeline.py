@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from edge.acquisition import RingWindows
 from edge.commands import GripperCommand, JointJog
 from edge.decision import Decision, DecisionConfig, DecisionLayer
 from edge.errors import ModelError, SafetyError
@@ -17,6 +18,7 @@ from edge.ringbuffer import SampleRing
 
 W, S = 10, 5
 PERIOD_NS = 5_000_000  # 200 Hz
+RESET_AFTER_NS = 260_000_000  # the Myo's silence time: one 52-sample window at 200 Hz
 WAIT_S = 10.0  # generous upper bound for a thread to catch up; never a speed assertion
 
 
@@ -49,9 +51,10 @@ def make(
                          ci_counter=True, repeat_s=0.0, refractory_s=0.1)
     rec_sink = sink if sink is not None else RecordingSink()
     p = Pipeline(
-        ring, recogniser or LabelRecogniser(), DecisionLayer(cfg),  # type: ignore[arg-type]
+        RingWindows(ring, window=W, stride=S, reset_after_ns=RESET_AFTER_NS),
+        recogniser or LabelRecogniser(), DecisionLayer(cfg),  # type: ignore[arg-type]
         GestureMapper(DEFAULT_MAPS["shared7"], DriveLimits()), rec_sink,  # type: ignore[arg-type]
-        window=W, stride=S, **kw,  # type: ignore[arg-type]
+        **kw,  # type: ignore[arg-type]
     )
     return p, ring, rec_sink  # type: ignore[return-value]
 

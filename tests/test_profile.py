@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from fake_models import write_model_folder
 
-from edge.profile import Latency, VariantResult, choose, main
+from app.bench import Latency, VariantResult, choose, main
 
 
 def result(variant: str, p90: float, threads: int = 1, fit: bool = True,

@@ -158,10 +158,10 @@ def test_random_decision_streams_never_command_beyond_a_limit(
     -> node, as edge-run wires them; whatever the stream, nothing sent exceeds a limit."""
     import numpy as np
 
-    from edge.config import profile_from_dict
+    from app.profile import profile_from_dict
+    from app.run import RosSink
     from edge.decision import Decision, DecisionLayer
     from edge.errors import SafetyError
-    from edge.run import RosSink
 
     node, capture = edge_node
     profile = profile_from_dict({"model": {"manifest": "m.json"}, "map": {"preset": preset}})

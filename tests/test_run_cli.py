@@ -11,10 +11,12 @@ import pytest
 import tomllib
 from fake_models import write_model_folder
 
+from app.launch import prepare_script
+from app.report import Reporter, decision_json
+from app.run import main
 from edge.commands import GripperCommand
 from edge.decision import Decision
 from edge.errors import DatasetError
-from edge.run import Reporter, decision_json, main, prepare_script
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,7 +32,7 @@ def profile(tmp_path: Path, manifest: Path, extra: str = "", replay: str = "") -
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "edge.run", *args], capture_output=True, text=True, timeout=60,
+        [sys.executable, "-m", "app.run", *args], capture_output=True, text=True, timeout=60,
         cwd=REPO,
     )
 
@@ -119,8 +121,8 @@ def test_bad_duration_in_process(tmp_path: Path, capsys: pytest.CaptureFixture[s
 
 def test_console_script_is_declared() -> None:
     table = tomllib.loads((REPO / "pyproject.toml").read_text())
-    assert table["project"]["scripts"]["edge-run"] == "edge.run:main"
-    assert table["project"]["scripts"]["edge-profile"] == "edge.profile:main"
+    assert table["project"]["scripts"]["edge-run"] == "app.run:main"
+    assert table["project"]["scripts"]["edge-profile"] == "app.bench:main"
 
 
 def test_prepare_script_rewrites_the_root(tmp_path: Path, shared_data: Path) -> None:
@@ -180,10 +182,10 @@ class FakeNode:
 
 
 def test_ros_sink_resolves_cartesian_steps_and_reports_every_decision() -> None:
+    from app.run import RosSink
     from edge.commands import CartesianStep, JointTarget
     from edge.errors import SafetyError
     from edge.kinematics import StepLimits, forward
-    from edge.run import RosSink
 
     home = (0.3, -2.0, 2.0, -1.6, -1.5707963, 0.0)
     node = FakeNode(home)

@@ -29,7 +29,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -37,11 +37,11 @@ from drivers.myo import protocol as p
 from drivers.myo.transport import Transport
 from edge.errors import ConfigError, DeviceError, DeviceTimeoutError, ProtocolError
 from edge.ringbuffer import SampleRing
+from edge.sensor import Sensor, SensorState
 
 logger = logging.getLogger(__name__)
 
-State = Literal["connecting", "streaming", "stalled", "disconnected"]
-StateListener = Callable[[str, str], None]
+State = SensorState  # the driver's states are the shared sensor states
 _P = TypeVar("_P")  # what a payload parser returns
 
 _MS = 1_000_000
@@ -156,8 +156,8 @@ class ArrivalTracker:
         return lost
 
 
-class MyoDriver:
-    """One armband, streaming into rings, reconnecting by itself.
+class MyoDriver(Sensor):
+    """One armband, streaming into rings, reconnecting by itself (sensor kind ``myo``).
 
     ``emg_mode`` is ``"raw"``, ``"filtered"``, ``"smoothed"`` or ``"none"``. Rings are created
     when not given (``ring_seconds`` of data). ``stall_timeout_s`` without data turns
@@ -165,6 +165,8 @@ class MyoDriver:
     driver drops the link and reconnects. Reconnect attempts back off from
     ``backoff_initial_s`` doubling up to ``backoff_max_s``.
     """
+
+    kind = "myo"
 
     def __init__(
         self,
@@ -184,6 +186,7 @@ class MyoDriver:
         backoff_initial_s: float = 0.1,
         backoff_max_s: float = 5.0,
     ) -> None:
+        super().__init__()
         try:
             self.emg_mode = p.EmgMode.from_name(emg_mode)
         except ValueError as exc:
@@ -212,9 +215,6 @@ class MyoDriver:
             imu_ring = SampleRing(int(ring_seconds * p.IMU_RATE_HZ), 10, np.float32)
         self.imu_ring = imu_ring
 
-        self._state: State = "disconnected"
-        self._listeners: list[StateListener] = []
-        self._state_cond = threading.Condition()
         self._emg_tracker = ArrivalTracker(FV_PERIOD_NS if smoothed else EMG_PERIOD_NS,
                                            1 if smoothed else 4)
         self._imu_tracker = ArrivalTracker(IMU_PERIOD_NS, 1)
@@ -247,15 +247,8 @@ class MyoDriver:
 
     # ------------------------------------------------------------------ state
 
-    @property
-    def state(self) -> str:
-        return self._state
-
-    def add_state_listener(self, callback: StateListener) -> None:
-        """``callback(old, new)`` runs on the driver's thread at every state change."""
-        self._listeners.append(callback)
-
-    def _set_state(self, new: State) -> None:
+    def _set_state(self, new: State | str) -> None:
+        new = SensorState(new)
         old = self._state
         if new == old:
             return
@@ -272,11 +265,6 @@ class MyoDriver:
                 cb(old, new)
             except Exception:  # a listener's bug must not stop the stream; it is logged
                 logger.exception("state listener %r failed on %s -> %s", cb, old, new)
-
-    def wait_for_state(self, state: str, timeout_s: float) -> bool:
-        """Block up to ``timeout_s`` until the driver is in ``state``; return whether it is."""
-        with self._state_cond:
-            return self._state_cond.wait_for(lambda: self._state == state, timeout_s)
 
     def stats(self) -> dict[str, Any]:
         """Counters and link facts; safe to call from any thread."""
@@ -595,6 +583,3 @@ class MyoDriver:
     def __enter__(self) -> MyoDriver:
         self.start()
         return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()

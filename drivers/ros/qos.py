@@ -16,15 +16,23 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 
+from drivers.ros.config import QosConfig
+
+
+def command_profile(cfg: QosConfig) -> QoSProfile:
+    """The QoS of robot command topics, from the profile's ``[qos]`` table."""
+    return QoSProfile(
+        reliability=ReliabilityPolicy[cfg.reliability.upper()],
+        durability=DurabilityPolicy[cfg.durability.upper()],
+        history=HistoryPolicy.KEEP_LAST,
+        depth=cfg.depth,
+    )
+
+
 # Commands to the robots: only the newest command matters (a new trajectory replaces the running
 # one; a twist supersedes the last), so depth 1; reliable so a stop is never dropped; volatile so
 # a late-joining controller never executes an old command.
-COMMANDS = QoSProfile(
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-)
+COMMANDS = command_profile(QosConfig())
 
 # /io_and_status_controller/robot_program_running is latched by the UR driver: a subscriber that
 # joins later must still learn whether the program runs, so transient local on both sides.

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.myo.protocol import EMG_CHANNELS, EMG_RATE_HZ
 from edge.errors import ConfigError, DatasetError
 
 if sys.version_info >= (3, 11):
@@ -37,8 +38,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - 3.10 only
     import tomli as tomllib
 
-RATE_HZ = 200
-CHANNELS = 8
+# The armband's raw EMG stream, as the driver's protocol module defines it (one home each).
+RATE_HZ = EMG_RATE_HZ
+CHANNELS = EMG_CHANNELS
 
 
 @dataclass(frozen=True)

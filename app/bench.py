@@ -1,4 +1,4 @@
-"""``edge-profile``: latency of every model variant on this device, and which one to run.
+"""``edge-profile`` (``app.bench``): latency of every model variant here, and which to run.
 
     edge-profile --profile profiles/NAME.toml [--out profiles/reports/NAME.md] [--data ROOT]
                  [--queries N] [--warmup N] [--e2e-seconds S]
@@ -31,13 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from edge.config import Profile, load_profile, read_toml
+from app.profile import Profile, check_model_fits_sensor, load_profile
+from edge.acquisition import RingWindows
+from edge.config import read_toml
 from edge.decision import DecisionLayer
 from edge.errors import ConfigError, DatasetError, GestureEdgeError, ModelError
 from edge.pipeline import Pipeline, RecordingSink
 from edge.ringbuffer import SampleRing
 
-RATE_HZ = 200
 MIN_QUERIES = 1024  # MLPerf single-stream minimum
 # Two variants whose accuracies differ by less than this are "as accurate" (points of %):
 # below the spread between people in the held-out evaluation.
@@ -185,9 +186,22 @@ def _accuracy(acc: dict[str, Any]) -> tuple[float | None, float | None]:
     return None, None
 
 
+def stream_format(profile: Profile) -> tuple[float, int, np.dtype]:
+    """Sample rate (the manifest's), channels and dtype (the sensor's) of the stream to feed.
+
+    ``ConfigError`` when the profile's sensor does not give what the model was trained on.
+    """
+    from edge.manifest import load_manifest
+
+    manifest = load_manifest(profile.manifest_path)
+    check_model_fits_sensor(profile, manifest)
+    return (float(manifest.preprocessing.sample_rate_hz), int(profile.sensor.channels),
+            np.dtype(profile.sensor.dtype))
+
+
 def end_to_end(profile: Profile, windows_signal: np.ndarray, seconds: float,
                variant: str, threads: int) -> tuple[Latency, dict[str, Latency], dict[str, Any]]:
-    """Sample arrival to decision sent, over a ``seconds`` pipeline run fed at 200 Hz.
+    """Sample arrival to decision sent, over a ``seconds`` pipeline run fed at the model's rate.
 
     A feeder thread writes samples in pairs every 10 ms (as the armband's notifications
     arrive), stamped on write like the driver does; the sink only records.
@@ -196,17 +210,19 @@ def end_to_end(profile: Profile, windows_signal: np.ndarray, seconds: float,
 
     clf = Classifier.from_manifest(profile.manifest_path, variant=variant, threads=threads,
                                    spinning=profile.model.spinning, force=True)
-    ring = SampleRing(int(profile.pipeline.ring_s * RATE_HZ), 8)
+    rate_hz, channels, dtype = stream_format(profile)
+    ring = SampleRing(int(profile.pipeline.ring_s * rate_hz), channels, dtype)
     sink = RecordingSink()
+    source = RingWindows(ring, window=clf.window, stride=profile.pipeline.stride,
+                         reset_after_ns=profile.sensor.silence_reset_ms * 1_000_000)
     pipe = Pipeline(
-        ring, clf, DecisionLayer(profile.decision_config(tuple(clf.classes))),
-        profile.mapper(), sink, window=clf.window, stride=profile.pipeline.stride,
-        queue_depth=profile.pipeline.queue_depth,
+        source, clf, DecisionLayer(profile.decision_config(tuple(clf.classes))),
+        profile.mapper(), sink, queue_depth=profile.pipeline.queue_depth,
     )
     stop = threading.Event()
 
     def feed() -> None:
-        period = 2 * 1_000_000_000 // RATE_HZ
+        period = round(2 * 1e9 / rate_hz)
         nxt = time.monotonic_ns()
         i = 0
         n = len(windows_signal)
@@ -331,8 +347,9 @@ def report(profile: Profile, cores: list[int], results: list[VariantResult], not
            best: VariantResult, reasons: list[str], e2e: tuple[Latency, dict[str, Latency],
                                                              dict[str, Any]] | None,
            e2e_variant: str, queries: int, warmup: int, command: str,
-           load: tuple[float, float] = (0.0, 0.0)) -> str:
-    period_us = profile.pipeline.stride / RATE_HZ * 1e6
+           load: tuple[float, float] = (0.0, 0.0), rate_hz: float = 200.0) -> str:
+    """The Markdown report; ``rate_hz`` is the stream's sample rate (the manifest's)."""
+    period_us = profile.pipeline.stride / rate_hz * 1e6
     lines = [
         f"# Latency report: {profile.device.name}",
         "",
@@ -349,7 +366,7 @@ def report(profile: Profile, cores: list[int], results: list[VariantResult], not
         f"- Model: `{profile.model.manifest}` (profile variant `{profile.model.variant}`).",
         f"- Queries: {warmup} untimed warm-up, then {queries} timed batch-1 queries per row, on"
         " real windows of the shared recordings; percentiles from an HDR histogram (us).",
-        f"- Decision period: stride {profile.pipeline.stride} samples at {RATE_HZ} Hz ="
+        f"- Decision period: stride {profile.pipeline.stride} samples at {rate_hz:g} Hz ="
         f" {period_us / 1000:.0f} ms; \"share\" is mean predict time / period, i.e. the part"
         " of one core recognition takes.",
         f"- Load average (1 min) {load[0]:.2f} before and {load[1]:.2f} after the model"
@@ -474,6 +491,7 @@ def main(argv: list[str] | None = None) -> int:
         from edge.manifest import load_manifest
 
         manifest = load_manifest(profile.manifest_path)
+        rate_hz, channels, _ = stream_format(profile)
         window = manifest.preprocessing.window
         windows = real_windows(profile, args.data, window, 256)
         load_before = os.getloadavg()[0]
@@ -481,18 +499,18 @@ def main(argv: list[str] | None = None) -> int:
                                           args.queries)
         if not results:
             raise ModelError(f"{profile.manifest_path}: no model variant to measure")
-        period_us = profile.pipeline.stride / RATE_HZ * 1e6
+        period_us = profile.pipeline.stride / rate_hz * 1e6
         best, reasons = choose(results, profile.model.variant, period_us)
         e2e = None
         e2e_variant = f"{profile.model.variant}, {profile.model.intra_threads} thread(s)"
         if args.e2e_seconds > 0:
-            signal = windows.reshape(-1, 8)
+            signal = windows.reshape(-1, channels)
             e2e = end_to_end(profile, signal, args.e2e_seconds, profile.model.variant,
                              profile.model.intra_threads)
         load = (load_before, os.getloadavg()[0])
         command = "edge-profile " + " ".join(argv if argv is not None else sys.argv[1:])
         text = report(profile, cores, results, notes, best, reasons, e2e, e2e_variant,
-                      args.queries, args.warmup, command, load)
+                      args.queries, args.warmup, command, load, rate_hz)
     except GestureEdgeError as exc:
         print(f"edge-profile: {exc}", file=sys.stderr)
         return 2

@@ -103,7 +103,7 @@ def record_stream(driver: MyoDriver, seconds: float, sim: object | None, out: Te
     """Collect ``seconds`` of stream (or until a replay ends) from a started driver."""
     ring = driver.emg_ring
     # From the stream's first sample (a replay starts there), not from when start() returned.
-    first, imu_first, first_gap = ring.oldest, driver.imu_ring.oldest, 0
+    first, imu_first = ring.oldest, driver.imu_ring.oldest
     t_start = time.monotonic() - (ring.head - first) / driver.rate_hz
     ended = getattr(sim, "stream_ended", None)
     while True:
@@ -121,7 +121,7 @@ def record_stream(driver: MyoDriver, seconds: float, sim: object | None, out: Te
     window = ring.read(first, n)
     imu_n = driver.imu_ring.head - imu_first
     imu = driver.imu_ring.read(imu_first, imu_n)
-    gaps = ring.gaps()[first_gap:]  # those recorded while recording
+    gaps = ring.gaps(since=first)  # those recorded while recording
     span = (window.t_ns[-1] - window.t_ns[0]) / 1e9 if n > 1 else 0.0
     stats = driver.stats()
     out.write("\n")

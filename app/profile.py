@@ -1,0 +1,306 @@
+"""Device profiles: the schema of ``profiles/*.toml`` and its loader.
+
+The tables are typed dataclasses, built by the generic loader ``edge.config`` and validated on
+load. The core's own settings live here; each driver owns its section
+(``drivers.myo.config`` the Myo's ``[sensor]``, ``drivers.ros.config`` ``[robots]``,
+``[topics]`` and ``[qos]``), and the ``[sensor]`` table is built by the config type the
+sensor kind registered (``edge.sensor.register_sensor``; ``kind`` defaults to ``myo``).
+
+Every error names the field (``section.field``), the value and what is allowed. Relative paths
+in a profile resolve against the profile's own folder, so a profile works from any directory.
+
+Schema (every table and field optional unless marked; see ``profiles/*.toml`` for examples):
+
+- ``[device]`` ``name``, ``cores``
+- ``[sensor]`` ``kind`` (default ``myo``; the rest is the kind's own section, for the Myo see
+  ``drivers.myo.config``: ``source`` sim|ble, ``mode`` raw|filtered|smoothed, ``replay``,
+  ``data_subdir``, ``address``, ``name``, ``connect_timeout_s``, ``stall_ms``,
+  ``silence_reset_ms``)
+- ``[model]`` ``manifest`` (required), ``variant`` int8|fp32|baseline, ``force``,
+  ``intra_threads``, ``spinning``
+- ``[pipeline]`` ``stride``, ``queue_depth``, ``ring_s``, ``join_timeout_s``
+- ``[decision]`` ``labels``, ``threshold``, ``vote_window``, ``ci_counter``, ``ci_alpha``,
+  ``ci_max``, ``rest``, ``stop_threshold``, ``repeat_s``, ``refractory_s``, ``min_hold_s``,
+  ``require_agreement``
+- ``[map]`` ``preset`` myo10|shared7|shared7_cartesian|shared7_base|none and
+  ``[map.gestures]`` ``<gesture> = { kind = ..., ... }`` (see ``edge.mapping.parse_action``);
+  gestures mapped to ``kind = "stop"`` are the stop gestures
+- ``[drive]`` ``max_v``, ``max_w``, ``max_acc``, ``max_alpha``, ``idle_s``, ``first_dt_s``
+- ``[arm]`` ``reach_m``, ``min_radius_m``, ``max_joint_step_deg``, ``limit_margin_deg``
+- ``[robots]`` ``targets`` (ur3, gripper, base), ``simulate``, ``gripper_interface``
+  GripperCommand|ParallelGripperCommand, ``gripper_closed_rad``,
+  ``base_topic_type`` TwistStamped|Twist, ``watchdog_ms``
+- ``[topics]`` every ROS topic / action name the node uses
+- ``[qos]`` ``reliability`` reliable, ``durability`` volatile, ``depth`` 1 (the only safe
+  combination for robot commands; see ``drivers.ros.config.QosConfig``)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import drivers.myo  # noqa: F401  (registers sensor kind "myo" and its [sensor] section)
+from drivers.myo.config import MyoSensorConfig
+from drivers.ros.config import QosConfig, RobotsConfig, TopicsConfig
+from edge.commands import Command
+from edge.config import build, read_toml
+from edge.config import require as _require
+from edge.decision import DecisionConfig
+from edge.errors import ConfigError
+from edge.kinematics import REACH_M, StepLimits
+from edge.mapping import (
+    DEFAULT_MAPS,
+    PRESET_LABELS,
+    DriveLimits,
+    GestureMapper,
+    parse_action,
+    stop_gestures,
+)
+from edge.sensor import sensor_config_type
+
+DEFAULT_SENSOR_KIND = "myo"
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    name: str = "unnamed"
+    # The CPU budget the runtime may use; ORT threads and the profiler's affinity follow it.
+    cores: int = 2
+
+    def __post_init__(self) -> None:
+        _require("device.cores", self.cores >= 1, self.cores, "an integer >= 1")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    manifest: str
+    variant: Literal["int8", "fp32", "baseline"] = "int8"
+    # Use an int8 model even when the manifest marks it unfit (its accuracy dropped too far).
+    force: bool = False
+    # 1 thread, or 2 without spinning: spinning threads burn a core between 5 ms sensor ticks.
+    intra_threads: int = 1
+    spinning: bool = False
+
+    def __post_init__(self) -> None:
+        _require("model.intra_threads", 1 <= self.intra_threads <= 64, self.intra_threads,
+                 "an integer 1..64 (at most the device's cores)")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    # A new window every 5 samples (25 ms at 200 Hz), as the shared dataset's paper.
+    stride: int = 5
+    # Items waiting between two stages; beyond it the oldest is dropped (fresh data matters
+    # more than old data for a robot).
+    queue_depth: int = 4
+    # Seconds of samples the ring holds: long enough to ride out a slow stage, bounded memory.
+    ring_s: float = 10.0
+    # Each thread gets this long to finish on stop; a stuck thread is reported, not waited for.
+    join_timeout_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        _require("pipeline.stride", self.stride >= 1, self.stride, "samples >= 1")
+        _require("pipeline.queue_depth", self.queue_depth >= 1, self.queue_depth, ">= 1")
+        _require("pipeline.ring_s", self.ring_s >= 1.0, self.ring_s, "seconds >= 1")
+        _require("pipeline.join_timeout_s", self.join_timeout_s > 0, self.join_timeout_s, "> 0")
+
+
+@dataclass(frozen=True)
+class DecisionSettings:
+    """The profile's ``[decision]`` table; see ``edge.decision.DecisionConfig`` for the why."""
+
+    labels: tuple[str, ...] = ()  # empty: the map preset's labels (then the model's)
+    threshold: float = 0.6
+    vote_window: int = 5
+    ci_counter: bool = True
+    ci_alpha: float = 0.05
+    ci_max: int = 10
+    rest: tuple[str, ...] = ("neutral",)
+    stop_threshold: float = 0.8
+    repeat_s: float = 0.5
+    refractory_s: float = 0.175
+    min_hold_s: float = 0.2
+    require_agreement: bool = True
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    preset: Literal["myo10", "shared7", "shared7_cartesian", "shared7_base", "none"] = "shared7"
+    gestures: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """The ``[drive]`` table; see ``edge.mapping.DriveLimits`` for the why of each default."""
+
+    max_v: float = DriveLimits.max_v
+    max_w: float = DriveLimits.max_w
+    max_acc: float = DriveLimits.max_acc
+    max_alpha: float = DriveLimits.max_alpha
+    idle_s: float = DriveLimits.idle_s
+    first_dt_s: float = DriveLimits.first_dt_s
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """The ``[arm]`` table; see ``edge.kinematics.StepLimits`` for the why of each default."""
+
+    reach_m: float = REACH_M
+    min_radius_m: float = 0.12
+    max_joint_step_deg: float = 34.0
+    limit_margin_deg: float = 2.0
+
+    def __post_init__(self) -> None:
+        # Never beyond the UR3 datasheet reach, whatever a profile says.
+        _require("arm.reach_m", 0.1 <= self.reach_m <= REACH_M, self.reach_m,
+                 f"0.1 .. {REACH_M} m (the UR3 reach)")
+        _require("arm.min_radius_m", 0 <= self.min_radius_m < self.reach_m, self.min_radius_m,
+                 "0 .. reach_m")
+        _require("arm.max_joint_step_deg", 0 < self.max_joint_step_deg <= 90,
+                 self.max_joint_step_deg, "0 .. 90 deg")
+        _require("arm.limit_margin_deg", 0 <= self.limit_margin_deg <= 30,
+                 self.limit_margin_deg, "0 .. 30 deg")
+
+    def step_limits(self) -> StepLimits:
+        return StepLimits(
+            reach_m=self.reach_m,
+            min_radius_m=self.min_radius_m,
+            max_joint_delta_rad=math.radians(self.max_joint_step_deg),
+            limit_margin_rad=math.radians(self.limit_margin_deg),
+        )
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A whole device profile. ``path`` is the file it came from (relative paths resolve there)."""
+
+    model: ModelConfig
+    device: DeviceConfig = DeviceConfig()
+    # The kind's own section (MyoSensorConfig for "myo"); built by the kind's config type.
+    sensor: Any = MyoSensorConfig()
+    pipeline: PipelineConfig = PipelineConfig()
+    decision: DecisionSettings = DecisionSettings()
+    map: MapConfig = MapConfig()
+    drive: DriveConfig = DriveConfig()
+    arm: ArmConfig = ArmConfig()
+    robots: RobotsConfig = RobotsConfig()
+    topics: TopicsConfig = TopicsConfig()
+    qos: QosConfig = QosConfig()
+    path: Path = Path("profile.toml")
+
+    def resolve(self, relative: str) -> Path:
+        """``relative`` as a path, against the profile's folder unless absolute."""
+        p = Path(relative).expanduser()
+        return p if p.is_absolute() else (self.path.parent / p).resolve()
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.resolve(self.model.manifest)
+
+    @property
+    def replay_path(self) -> Path | None:
+        replay = getattr(self.sensor, "replay", "")
+        return self.resolve(replay) if replay else None
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """The class names the profile was written for (decision.labels or the preset's)."""
+        if self.decision.labels:
+            return self.decision.labels
+        return PRESET_LABELS.get(self.map.preset, ())
+
+    def actions(self) -> dict[str, Command | None]:
+        """The gesture map: the preset's, overridden by ``[map.gestures]``."""
+        actions: dict[str, Command | None] = dict(DEFAULT_MAPS.get(self.map.preset, {}))
+        for gesture, table in self.map.gestures.items():
+            actions[gesture] = parse_action(f"map.gestures.{gesture}", table)
+        return actions
+
+    def decision_config(self, labels: tuple[str, ...] | None = None) -> DecisionConfig:
+        """The decision layer's settings for a model with class names ``labels``.
+
+        Raises ``ConfigError`` if the map or rest gestures name classes the model lacks.
+        """
+        labels = tuple(labels) if labels is not None else self.labels
+        check_labels(self, labels)
+        d = self.decision
+        stops = stop_gestures(self.actions())
+        return DecisionConfig(
+            labels=labels, threshold=d.threshold, vote_window=d.vote_window,
+            ci_counter=d.ci_counter, ci_alpha=d.ci_alpha, ci_max=d.ci_max, rest=d.rest,
+            stop=stops, stop_threshold=d.stop_threshold, repeat_s=d.repeat_s,
+            refractory_s=d.refractory_s, min_hold_s=d.min_hold_s,
+            require_agreement=d.require_agreement,
+        )
+
+    def mapper(self) -> GestureMapper:
+        return GestureMapper(self.actions(), DriveLimits(**dataclasses.asdict(self.drive)))
+
+
+def check_labels(profile: Profile, labels: tuple[str, ...]) -> None:
+    """Raise ``ConfigError`` if the profile names gestures outside ``labels``."""
+    if not labels:
+        raise ConfigError("no class labels known; set decision.labels or a map.preset")
+    for where, names in (("map.gestures", list(profile.actions())),
+                         ("decision.rest", list(profile.decision.rest))):
+        unknown = [g for g in names if g not in labels]
+        if unknown:
+            raise ConfigError(
+                f"{where} names {unknown}, which the model does not know;"
+                f" allowed: {list(labels)}"
+            )
+
+
+
+
+def load_profile(path: str | Path) -> Profile:
+    """Read and validate a profile; raises ``ConfigError`` naming the file and the field."""
+    path = Path(path)
+    return profile_from_dict(read_toml(path, "profile"), path)
+
+
+def _sensor_section(table: Any) -> Any:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"[sensor] must be a table, got {table!r}")
+    kind = table.get("kind", DEFAULT_SENSOR_KIND)
+    if not isinstance(kind, str):
+        raise ConfigError(f"sensor.kind = {kind!r} is not allowed; allowed: a sensor kind name")
+    config_type = sensor_config_type(kind)
+    return build("sensor", config_type, {"kind": kind, **table})
+
+
+def profile_from_dict(table: Mapping[str, Any], path: str | Path = "profile.toml") -> Profile:
+    """Validate a parsed profile (as ``tomllib`` returns it); ``path`` anchors relative paths."""
+    path = Path(path).resolve()
+    try:
+        rest = dict(table)
+        sensor = _sensor_section(rest.pop("sensor", {}))
+        built: Profile = build("", Profile, rest)
+        profile = dataclasses.replace(built, sensor=sensor, path=path)
+        profile.actions()  # parse the map now, so a bad action fails at load
+        if profile.labels:  # otherwise checked against the model's labels when it loads
+            profile.decision_config()
+    except ConfigError as exc:
+        raise ConfigError(f"profile {path}: {exc}") from None
+    return profile
+
+
+def check_model_fits_sensor(profile: Profile, manifest: Any) -> None:
+    """``ConfigError`` naming both when the profile's sensor gives what the model never saw.
+
+    The model was trained on one sensor mode at one rate; any other input (the smoothed 50 Hz
+    magnitudes given to a raw-EMG model, say) would run and produce meaningless gestures.
+    """
+    sensor = profile.sensor
+    pre = manifest.preprocessing
+    if sensor.mode != pre.mode or float(sensor.rate_hz) != float(pre.sample_rate_hz):
+        raise ConfigError(
+            f"profile {profile.path.name}: sensor.mode = {sensor.mode!r} ({sensor.rate_hz} Hz,"
+            f" sensor kind {sensor.kind}) does not fit the model {manifest.path}, trained on"
+            f" {pre.mode!r} EMG at {pre.sample_rate_hz:g} Hz; set sensor.mode ="
+            f" {pre.mode!r} or point model.manifest at a model exported for {sensor.mode!r}")

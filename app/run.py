@@ -1,0 +1,399 @@
+"""``edge-run``: armband -> recogniser -> decisions -> robots, as a device profile says.
+
+    edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--duration S]
+             [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet]
+
+It prints one line per decision (time, gesture, confidence, command, latency) and a summary at
+the end (counts, drops, latency percentiles). ``--events`` writes one JSON object per decision.
+With ``--source sim`` it starts the simulated armband (``firmware_sim.myo``, HCI over TCP on a
+free loopback port) and, when the profile's ``robots.simulate`` is true, the simulated robots
+(``edge-sim-robots``), both as subprocesses, and ends by itself when the replay script ends.
+
+Errors (profile, model, data, sensor, robots) are reported on stderr in one clear message and
+a non-zero exit status: 2 for what the user must fix before starting (profile, model, data),
+1 for what went wrong while running, 130 after SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from app.launch import (
+    Subprocess,
+    describe_sim_robots,
+    prepare_script,
+    sim_myo_argv,
+    sim_robots_argv,
+)
+from app.profile import Profile, check_model_fits_sensor, load_profile
+from app.report import Reporter
+from app.signals import Interrupted, signals_raise
+from drivers.ros.config import node_config
+from edge.acquisition import RingWindows
+from edge.commands import CartesianStep, Command
+from edge.decision import Decision, DecisionLayer
+from edge.errors import (
+    ConfigError,
+    DatasetError,
+    DeviceError,
+    GestureEdgeError,
+    ModelError,
+    SafetyError,
+)
+from edge.kinematics import StepLimits, cartesian_step_target
+from edge.pipeline import NullSink, Pipeline
+from edge.ringbuffer import SampleRing
+from edge.sensor import Sensor, sensor_factory
+
+# How long the simulator may take to print READY (it imports bumble and opens a socket).
+SIM_READY_TIMEOUT_S = 20.0
+# edge-sim-robots starts one process per robot, each importing rclpy (1-3 s on 2 cores).
+ROBOTS_READY_TIMEOUT_S = 40.0
+# After the replay ends, the windows still in flight get this long to reach the robots.
+END_TAIL_S = 0.5
+EXIT_USER, EXIT_RUNTIME, EXIT_SIGNAL = 2, 1, 130
+# The armband driver's counters that go into the sensor diagnostics status.
+SENSOR_DIAGNOSTICS = ("samples", "lost_notifications", "malformed", "reconnects", "stalls",
+                      "disconnect_gap_samples", "battery")
+
+
+# ---- sinks ---------------------------------------------------------------------------------
+
+
+class RosSink:
+    """``CommandSink`` over ``drivers.ros.node.EdgeRosNode``.
+
+    Resolves ``CartesianStep`` into a ``JointTarget`` from the latest ``/joint_states`` with
+    ``edge.kinematics`` (the node accepts joint commands only), publishes the command, and
+    reports every decision on the events topic. A refused command raises ``SafetyError`` so the
+    pipeline counts it. ``send`` does not block (the node's publish is asynchronous).
+    """
+
+    def __init__(self, node: Any, step_limits: StepLimits) -> None:
+        self.node = node
+        self.step_limits = step_limits
+
+    def send(self, decision: Decision) -> None:
+        command: Command | None = decision.command
+        outcome = None
+        try:
+            if isinstance(command, CartesianStep):
+                joints = self.node.joint_positions
+                if joints is None:
+                    raise SafetyError(f"{command} refused: no /joint_states received yet")
+                command = cartesian_step_target(joints, command, self.step_limits)
+            if command is not None:
+                outcome = self.node.publish(command)
+        finally:
+            self.node.report_decision(
+                gesture=decision.gesture, confidence=decision.confidence, command=command,
+                outcome=outcome, t_ns=decision.t_ns,
+                latency_ms={k: v / 1e6 for k, v in decision.latencies_ns().items()},
+            )
+        if outcome is not None and outcome.status == "refused":
+            raise SafetyError(outcome.detail)
+
+
+# ---- model, data, sensor, robots ---------------------------------------------------------
+
+
+@dataclasses.dataclass
+class ModelInfo:
+    classifier: Any
+    labels: tuple[str, ...]
+    window: int
+    description: str
+
+
+def load_model(profile: Profile) -> ModelInfo:
+    """Load and check the profile's model; ``ModelError``/``ConfigError`` with the reason.
+
+    Runs one prediction on a zero window so a model that loads but cannot take the window
+    fails here, before any sensor or robot starts.
+    """
+    try:
+        from edge.inference import Classifier
+    except ImportError as exc:
+        raise ModelError(f"edge.inference is not available ({exc}); the package is incomplete")\
+            from None
+    m = profile.model
+    path = profile.manifest_path
+    if not path.is_file():
+        raise ModelError(
+            f"model manifest {path} not found (profile {profile.path.name}, model.manifest);"
+            " run `make export` or point model.manifest at a manifest.json"
+        )
+    clf = Classifier.from_manifest(path, variant=m.variant, threads=m.intra_threads,
+                                   spinning=m.spinning, force=m.force)
+    labels = tuple(clf.classes)
+    window = int(clf.window)
+    sensor = profile.sensor
+    channels = int(sensor.channels)
+    if clf.channels != channels:
+        raise ModelError(f"{path}: the model takes {clf.channels} channels; the profile's"
+                         f" sensor (kind {sensor.kind}) gives {channels}")
+    check_model_fits_sensor(profile, clf.manifest)
+    probe = np.zeros((window, channels), dtype=sensor.dtype)
+    try:
+        p = np.asarray(clf.predict(probe))
+    except GestureEdgeError:
+        raise
+    except Exception as exc:  # onnxruntime raises its own types for a bad graph or shape
+        raise ModelError(f"{path} ({m.variant}): the model cannot take a ({window}, {channels})"
+                         f" window: {exc}") from None
+    if p.shape != (len(labels),):
+        raise ModelError(
+            f"{path} ({m.variant}): the model outputs shape {p.shape} but the manifest names"
+            f" {len(labels)} classes {list(labels)}; re-export the model"
+        )
+    return ModelInfo(clf, labels, window, f"{path.parent.name}/{m.variant}")
+
+
+# ---- main ----------------------------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="edge-run",
+        description="Recognise Myo EMG gestures and drive the robots a device profile names.",
+    )
+    ap.add_argument("--profile", required=True, type=Path, help="profiles/NAME.toml")
+    ap.add_argument("--source", choices=("sim", "ble"), help="override sensor.source")
+    ap.add_argument("--replay", type=Path, help="override sensor.replay (simulator script)")
+    ap.add_argument("--duration", type=float, help="stop after S seconds of streaming")
+    ap.add_argument("--events", type=Path, help="write one JSON object per decision here")
+    ap.add_argument("--data", type=Path,
+                    help="root of the shared data (replaces the replay script's root)")
+    ap.add_argument("--no-robots", action="store_true",
+                    help="do not start or talk to robots (decisions are only printed)")
+    ap.add_argument("--quiet", action="store_true", help="print only decisions with a command")
+    # For tests: the robots' stats file, and faults for the armband simulator.
+    ap.add_argument("--sim-robot-stats", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--sim-myo-arg", action="append", default=[], help=argparse.SUPPRESS)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``edge-run``; returns the exit status (see the module docstring)."""
+    args = _parser().parse_args(argv)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        print(f"edge-run: --duration {args.duration} must be a positive number of seconds",
+              file=sys.stderr)
+        return EXIT_USER
+    try:
+        with signals_raise():
+            return _run(args)
+    except Interrupted as exc:
+        print(f"edge-run: stopped by {exc}", file=sys.stderr)
+        return EXIT_SIGNAL
+    except (ConfigError, ModelError, DatasetError) as exc:
+        print(f"edge-run: {exc}", file=sys.stderr)
+        return EXIT_USER
+    except GestureEdgeError as exc:
+        print(f"edge-run: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+
+
+def _run(args: argparse.Namespace) -> int:
+    profile = load_profile(args.profile)
+    sensor_cfg = profile.sensor
+    if sensor_cfg.kind != "myo":
+        raise ConfigError(f"edge-run wires sensor kind 'myo' only; {profile.path.name} has"
+                          f" sensor.kind = {sensor_cfg.kind!r}")
+    source = args.source or sensor_cfg.source
+    model = load_model(profile)
+    decision_cfg = profile.decision_config(model.labels)
+    mapper = profile.mapper()
+    ring = SampleRing(int(profile.pipeline.ring_s * sensor_cfg.rate_hz), sensor_cfg.channels,
+                      sensor_cfg.dtype)
+    helpers: list[Subprocess] = []
+    driver: Sensor | None = None
+    node: Any = None
+    pipeline: Pipeline | None = None
+    events: IO[str] | None = None
+    robot_stats: Path | None = None
+    driver_stopped = False
+    status = 0
+    with tempfile.TemporaryDirectory(prefix="edge-run-") as tmpdir, contextlib.ExitStack() as st:
+        try:
+            if args.events is not None:
+                try:
+                    events = st.enter_context(open(args.events, "w", encoding="utf-8"))
+                except OSError as exc:
+                    raise ConfigError(f"--events {args.events}: {exc.strerror}") from None
+            sim: Subprocess | None = None
+            robots_sim: Subprocess | None = None
+            use_robots = not args.no_robots and bool(profile.robots.targets)
+            if source == "sim":
+                replay = args.replay or profile.replay_path
+                if replay is None:
+                    raise ConfigError("--source sim needs a replay script: set sensor.replay in"
+                                      f" {profile.path.name} or pass --replay SCRIPT")
+                script = prepare_script(Path(replay).resolve(), args.data,
+                                        sensor_cfg.data_subdir, Path(tmpdir))
+                sim = Subprocess("edge-sim-myo", sim_myo_argv(sensor_cfg, script,
+                                                              args.sim_myo_arg))
+                helpers.append(sim)
+                if use_robots and profile.robots.simulate:
+                    # Simulated robots stay on this machine unless the caller said otherwise.
+                    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+                    robot_stats = args.sim_robot_stats or Path(tmpdir) / "robots.json"
+                    robots_sim = Subprocess("edge-sim-robots",
+                                            sim_robots_argv(profile, robot_stats))
+                    helpers.append(robots_sim)
+                served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
+                transport_args: dict[str, Any] = {"hci": served.replace("tcp-server:",
+                                                                        "tcp-client:", 1)}
+                backend = "bumble"
+            else:
+                transport_args = {}
+                backend = "bleak"
+            # The armband is picked by its address or name, real or simulated alike.
+            transport_args.update(address=sensor_cfg.address or None,
+                                  name=sensor_cfg.name or None)
+
+            sink: Any
+            if not use_robots:
+                sink = NullSink()
+            else:
+                if robots_sim is not None:
+                    robots_sim.wait_line("READY", ROBOTS_READY_TIMEOUT_S)
+                try:
+                    from drivers.ros.node import EdgeRosNode
+                except ImportError as exc:
+                    raise DeviceError(f"the ROS 2 node cannot load ({exc}); install the ros"
+                                      " extra or run with --no-robots") from None
+                node = EdgeRosNode(node_config(profile.robots, profile.topics))
+                node.start()
+                node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
+                sink = RosSink(node, profile.arm.step_limits())
+
+            from drivers.myo.transport import make_transport
+
+            driver = sensor_factory(sensor_cfg.kind)(
+                sensor_cfg, transport=make_transport(backend, **transport_args), ring=ring)
+            t0 = time.monotonic_ns()
+            reporter = Reporter(sys.stdout, events, args.quiet, t0)
+            if node is not None:
+                driver.add_state_listener(lambda old, new: node.set_sensor_link(new))
+            driver.add_state_listener(reporter.on_sensor_state)
+            windows = RingWindows(ring, window=model.window, stride=profile.pipeline.stride,
+                                  reset_after_ns=sensor_cfg.silence_reset_ms * 1_000_000)
+            pipeline = Pipeline(
+                windows, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
+                queue_depth=profile.pipeline.queue_depth,
+                join_timeout_s=profile.pipeline.join_timeout_s,
+                on_decision=reporter.on_decision, on_refused=reporter.on_refused,
+            )
+            pipeline.start()
+            try:
+                driver.start(timeout_s=sensor_cfg.connect_timeout_s)
+            except GestureEdgeError:
+                driver_stopped = True  # a failed start has stopped the driver already
+                raise
+            try:
+                status = _supervise(args, pipeline, driver, node, sim, model.description,
+                                    reporter)
+            except Interrupted as exc:  # stop cleanly and still print the summary
+                print(f"edge-run: stopped by {exc}", file=sys.stderr)
+                status = EXIT_SIGNAL
+                if node is not None:
+                    # The robots stop first, acknowledged, before the sensor link and the
+                    # pipeline wind down (a BLE disconnect can take seconds).
+                    node.stop(f"edge-run stopped by {exc}", wait_s=0.3)
+        finally:
+            # Sensor first (the node hears "disconnected" and stops the robots), then the
+            # pipeline drains, then the node closes (stopping the robots once more), then the
+            # simulators. Every step runs even when an earlier one failed.
+            alive: list[str] = []
+            steps: list[tuple[str, Any]] = []
+            if driver is not None and not driver_stopped:
+                steps.append(("armband driver stop", driver.stop))
+            if pipeline is not None:
+                steps.append(("pipeline stop", lambda: alive.extend(pipeline.stop(drain=True))))
+            if node is not None:
+                steps.append(("ROS node close", node.close))
+            for h in reversed(helpers):
+                # The robots' launcher stops its children in order and writes its stats.
+                steps.append((f"{h.name} stop", lambda h=h: h.close(
+                    timeout_s=10.0 if h.name == "edge-sim-robots" else 3.0)))
+            _shutdown(steps)
+        if pipeline is not None and pipeline.failure is not None:
+            failure = pipeline.failure
+            if isinstance(failure, GestureEdgeError):
+                raise failure
+            raise ModelError(f"the pipeline failed: {type(failure).__name__}: {failure}")
+        extra: dict[str, Any] = {"model": model.description}
+        if driver is not None:
+            s = driver.stats()
+            extra["sensor"] = (f"{s.get('samples', 0)} samples, lost notifications "
+                               f"{s.get('lost_notifications', 0)}, reconnects "
+                               f"{s.get('reconnects', 0)}, state {s.get('state')}")
+        if node is not None:
+            extra["robots"] = node.counts()
+        if robot_stats is not None:
+            extra["simulated robots"] = describe_sim_robots(robot_stats)
+        if alive:
+            extra["threads not stopped"] = alive
+        sys.stdout.write(reporter.summary(pipeline.stats.as_dict(), extra))
+        sys.stdout.flush()
+    return status
+
+
+def _shutdown(steps: list[tuple[str, Any]]) -> None:
+    """Run every step; a failing step is reported on stderr and does not skip the others."""
+    for what, step in steps:
+        try:
+            step()
+        except Exception as exc:  # reported, and shutdown goes on: the robots must stop
+            print(f"edge-run: warning: {what} failed: {type(exc).__name__}: {exc}",
+                  file=sys.stderr)
+
+
+def _supervise(args: argparse.Namespace, pipeline: Pipeline, driver: Sensor, node: Any,
+               sim: Subprocess | None, model: str, reporter: Reporter) -> int:
+    """Wait for the end: duration, end of replay, simulator exit or a failure. Polls at 20 Hz."""
+    start = time.monotonic()
+    ended_at: float | None = None
+    last_diag = start
+    while True:
+        now = time.monotonic()
+        if pipeline.failure is not None:
+            return EXIT_RUNTIME
+        if args.duration is not None and now - start >= args.duration:
+            return 0
+        if sim is not None and ended_at is None:
+            if sim.poll_line("STREAM-END") is not None:
+                ended_at = now
+            elif sim.proc.poll() is not None:
+                raise DeviceError(f"the armband simulator exited (status {sim.proc.poll()})"
+                                  f" before its replay ended{sim.stderr_text()}")
+        if ended_at is not None and now - ended_at >= END_TAIL_S:
+            return 0
+        if node is not None and now - last_diag >= 1.0:
+            last_diag = now
+            stats = pipeline.stats
+            link = driver.stats()
+            node.publish_diagnostics(
+                sensor_link=driver.state,
+                drops={k: q.dropped for k, q in pipeline.queues.items()},
+                latency_ms=reporter.recent_latency_ms(), model=model,
+                extra={"decisions": stats.decisions, "commands": stats.commands},
+                sensor={k: link.get(k) for k in SENSOR_DIAGNOSTICS},
+            )
+        time.sleep(0.05)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
