@@ -36,7 +36,8 @@ profile: $(STAMP)
 	$(BIN)/edge-profile --profile $(PROFILE)
 
 lint: $(STAMP)
-	$(BIN)/ruff check edge export firmware_sim drivers tests
+	$(BIN)/ruff check app edge export firmware_sim drivers tests
+	$(BIN)/lint-imports
 
 clean-venv:
 	rm -rf $(VENV)
