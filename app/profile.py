@@ -291,16 +291,21 @@ def profile_from_dict(table: Mapping[str, Any], path: str | Path = "profile.toml
 
 
 def check_model_fits_sensor(profile: Profile, manifest: Any) -> None:
-    """``ConfigError`` naming both when the profile's sensor gives what the model never saw.
+    """``ConfigError`` naming both when the profile's sensor cannot feed the manifest's model.
 
-    The model was trained on one sensor mode at one rate; any other input (the smoothed 50 Hz
-    magnitudes given to a raw-EMG model, say) would run and produce meaningless gestures.
+    The model kind (``edge.modelkinds``) names the sensor kinds that produce its input and
+    checks the sensor's section (for EMG: mode and rate). A model trained on one input runs
+    on any other without complaint and produces meaningless gestures, so this is refused at
+    start-up.
     """
     sensor = profile.sensor
-    pre = manifest.preprocessing
-    if sensor.mode != pre.mode or float(sensor.rate_hz) != float(pre.sample_rate_hz):
+    kind = manifest.model_kind
+    where = f"profile {profile.path.name} with model {manifest.path}"
+    if sensor.kind not in kind.sensor_kinds:
         raise ConfigError(
-            f"profile {profile.path.name}: sensor.mode = {sensor.mode!r} ({sensor.rate_hz} Hz,"
-            f" sensor kind {sensor.kind}) does not fit the model {manifest.path}, trained on"
-            f" {pre.mode!r} EMG at {pre.sample_rate_hz:g} Hz; set sensor.mode ="
-            f" {pre.mode!r} or point model.manifest at a model exported for {sensor.mode!r}")
+            f"{where}: sensor.kind = {sensor.kind!r} cannot feed a {kind.name!r} model (it"
+            f" takes input from sensor kinds {list(kind.sensor_kinds)})")
+    try:
+        kind.check_sensor(manifest.preprocessing, sensor)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None

@@ -6,9 +6,11 @@ onnxruntime session with explicit thread counts, spinning off, sequential execut
 graph optimisation done at load (the shipped files are unoptimised so that the optimised
 graph matches the CPU it runs on).
 
-``predict(window)`` takes raw samples ``(W, C)`` exactly as the armband sends them and
-applies ``edge.preprocess`` with the manifest's constants, so the runtime cannot disagree
-with training.
+``predict(window)`` takes one input exactly as the sensor gives it (raw samples ``(W, C)``
+for EMG) and applies the preprocessing the manifest's model kind selects
+(``edge.modelkinds``; ``edge.preprocess`` for ``emg``) with the manifest's constants, so the
+runtime cannot disagree with training. A model that is a chain of sessions (manifest version
+2) runs them in turn, each file checked against its own hash.
 """
 
 from __future__ import annotations
@@ -20,8 +22,11 @@ import numpy as np
 import onnxruntime as ort
 
 from edge.errors import ModelError
-from edge.manifest import VARIANTS, Manifest, ModelEntry, load_manifest
-from edge.preprocess import PreprocessConfig, as_batch, feature_input, network_input
+from edge.manifest import VARIANTS, Manifest, Stage, load_manifest
+
+# How the manifest's dtypes appear in onnxruntime's input types.
+ORT_TYPES = {"float32": "tensor(float)", "uint8": "tensor(uint8)"}
+NUMPY_TYPES = {"float32": np.float32, "uint8": np.uint8}
 
 
 def sha256_file(path: Path) -> str:
@@ -52,7 +57,7 @@ def session_options(threads: int = 1, spinning: bool = False) -> ort.SessionOpti
     return so
 
 
-def _check_input(sess: ort.InferenceSession, entry: ModelEntry, path: Path) -> None:
+def _check_input(sess: ort.InferenceSession, entry: Stage, path: Path) -> None:
     inputs = sess.get_inputs()
     if len(inputs) != 1:
         raise ModelError(f"{path}: expected one input, the model has "
@@ -61,8 +66,9 @@ def _check_input(sess: ort.InferenceSession, entry: ModelEntry, path: Path) -> N
     if got.name != entry.input.name:
         raise ModelError(f"{path}: input is named {got.name!r}, the manifest says "
                          f"{entry.input.name!r}")
-    if got.type != "tensor(float)":
-        raise ModelError(f"{path}: input type {got.type}, expected tensor(float)")
+    if got.type != ORT_TYPES[entry.input.dtype]:
+        raise ModelError(f"{path}: input type {got.type}, the manifest says"
+                         f" {entry.input.dtype} ({ORT_TYPES[entry.input.dtype]})")
     shape = list(got.shape)
     want = list(entry.input.shape)
     # The batch dimension must be symbolic (dynamic): a model frozen at batch 1 would fail
@@ -75,6 +81,25 @@ def _check_input(sess: ort.InferenceSession, entry: ModelEntry, path: Path) -> N
         raise ModelError(f"{path}: no output {entry.output!r}; the model has {outputs}")
 
 
+def _open_stage(manifest: Manifest, stage: Stage, threads: int, spinning: bool
+                ) -> ort.InferenceSession:
+    """One checked session: the file exists, has the manifest's hash and input."""
+    model_path = manifest.folder / stage.file
+    if not model_path.is_file():
+        raise ModelError(f"{model_path}: model file named in {manifest.path} is missing")
+    digest = sha256_file(model_path)
+    if digest != stage.sha256:
+        raise ModelError(f"{model_path}: sha256 {digest} differs from the manifest's "
+                         f"{stage.sha256}; the file is corrupt or from another export")
+    try:
+        session = ort.InferenceSession(str(model_path), sess_options=session_options(
+            threads, spinning), providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types
+        raise ModelError(f"{model_path}: onnxruntime cannot load it ({exc})") from exc
+    _check_input(session, stage, model_path)
+    return session
+
+
 class Classifier:
     """One model variant of a manifest, ready to classify raw EMG windows.
 
@@ -84,15 +109,20 @@ class Classifier:
     intended caller (with ``threads=1`` there is nothing to gain from more).
     """
 
-    def __init__(self, manifest: Manifest, variant: str, session: ort.InferenceSession) -> None:
+    def __init__(self, manifest: Manifest, variant: str,
+                 sessions: ort.InferenceSession | list[ort.InferenceSession]) -> None:
         self.manifest = manifest
         self.variant = variant
         self.entry = manifest.entry(variant)
-        self.session = session
-        self.preprocessing: PreprocessConfig = manifest.preprocessing
+        self.sessions = list(sessions) if isinstance(sessions, list) else [sessions]
+        self.session = self.sessions[0]
+        self.kind = manifest.model_kind
+        self.preprocessing = manifest.preprocessing
         self.classes: tuple[str, ...] = manifest.classes
-        self._input = self.entry.input.name
-        self._output = self.entry.output
+        stages = self.entry.stages or (Stage(self.entry.file, self.entry.sha256,
+                                             self.entry.size_bytes, self.entry.input,
+                                             self.entry.output),)
+        self._io = [(st.input.name, st.output, NUMPY_TYPES[st.input.dtype]) for st in stages]
 
     @classmethod
     def from_manifest(cls, path: str | Path, variant: str = "int8", threads: int = 1,
@@ -112,40 +142,28 @@ class Classifier:
             raise ModelError(
                 f"{manifest.path}: the int8 model is marked unfit (accuracy gate: {gate}); "
                 f"use variant='fp32', or force=True to run it anyway")
-        model_path = manifest.model_path(variant)
-        if not model_path.is_file():
-            raise ModelError(f"{model_path}: model file named in {manifest.path} is missing")
-        digest = sha256_file(model_path)
-        if digest != entry.sha256:
-            raise ModelError(f"{model_path}: sha256 {digest} differs from the manifest's "
-                             f"{entry.sha256}; the file is corrupt or from another export")
-        try:
-            session = ort.InferenceSession(str(model_path), sess_options=session_options(
-                threads, spinning), providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ModelError(f"{model_path}: onnxruntime cannot load it ({exc})") from exc
-        _check_input(session, entry, model_path)
-        return cls(manifest, variant, session)
+        sessions = [_open_stage(manifest, stage, threads, spinning) for stage in entry.stages]
+        return cls(manifest, variant, sessions)
 
     @property
     def window(self) -> int:
-        return self.preprocessing.window
+        """Samples per window (EMG kinds); 1 for kinds that take one frame."""
+        return int(getattr(self.preprocessing, "window", 1))
 
     @property
     def channels(self) -> int:
-        return self.preprocessing.channels
+        return int(getattr(self.preprocessing, "channels", 1))
 
     def prepare(self, windows: np.ndarray) -> np.ndarray:
-        """Model input for raw windows ``(W, C)`` or ``(k, W, C)``: a batch, float32."""
-        batch = as_batch(windows, self.preprocessing)
-        if self.entry.kind == "crnn":
-            return network_input(batch, self.preprocessing)
-        return feature_input(batch, self.preprocessing)
+        """Model input for one acquired input or a batch (EMG: ``(W, C)`` or ``(k, W, C)``)."""
+        x = self.kind.prepare(windows, self.preprocessing, self.entry.kind)
+        return np.asarray(x, dtype=self._io[0][2])
 
     def run_prepared(self, x: np.ndarray) -> np.ndarray:
-        """Probabilities ``(k, n_classes)`` for already prepared input."""
-        (probs,) = self.session.run([self._output], {self._input: x})
-        return np.asarray(probs, dtype=np.float32)
+        """Probabilities ``(k, n_classes)`` for already prepared input (every session)."""
+        for session, (name, output, dtype) in zip(self.sessions, self._io, strict=True):
+            (x,) = session.run([output], {name: np.asarray(x, dtype=dtype)})
+        return np.asarray(x, dtype=np.float32)
 
     def predict(self, window: np.ndarray) -> np.ndarray:
         """Class probabilities ``(n_classes,)`` for one raw window ``(W, C)``."""

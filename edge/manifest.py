@@ -5,23 +5,30 @@ reads it through ``load_manifest``, which validates every field it relies on and
 field, the bad value and what was expected when something is wrong. The edge runtime
 imports it: only the standard library and ``edge.preprocess`` (numpy).
 
-Schema (``schema_version`` 1)::
+Schema (``schema_version`` 2; version 1 differs only where noted)::
 
-    schema_version   1
-    kind             "emg-gesture"
+    schema_version   2 (1: the first release, still read)
+    kind             the model kind, a name in ``edge.modelkinds`` ("emg"; version 1 and the
+                     exporter so far write "emg-gesture", read as "emg"); it selects how
+                     ``preprocessing`` is read and applied
     created_by       tool and package version that wrote it
     created_from     free-form note (command line)
     classes          [name, ...]                 class i of every model's output
-    preprocessing    edge.preprocess.PreprocessConfig.to_dict()
+    preprocessing    the kind's table; for "emg" edge.preprocess.PreprocessConfig.to_dict()
                      (mode, sample_rate_hz, window, stride, channels, highpass_hz,
                       normalisation, offset, scale, feature_threshold)
     models           {variant: model}            variant in fp32 | int8 | baseline
         file         file name, relative to the manifest's folder
         sha256       hex digest of the file
         size_bytes   file size
-        input        {name, shape, dtype}        shape[0] is "batch" (dynamic)
+        input        {name, shape, dtype}        shape[0] is "batch" (dynamic); dtype
+                                                 float32 or uint8 (uint8: version 2 only)
         output       name of the probability output
-        kind         "crnn" | "hudgins-lda"
+        chain        (version 2, instead of file .. output) a list of ONNX Runtime
+                     sessions run in turn, each {file, sha256, size_bytes, input, output}:
+                     the output of one is the input of the next (a landmark network feeding
+                     a classifier); the last one's output is the probabilities
+        kind         "crnn" | "hudgins-lda" for "emg"; any name for other model kinds
         accuracy     {protocol: {mean, min, per_person}} measured on held-out people
         fit          (int8 only) false when int8 failed the accuracy gate
         gate         (int8 only) {max_loss_points, loss_points, agreement}
@@ -38,7 +45,8 @@ Schema (``schema_version`` 1)::
     versions         library versions of the export (python, numpy, torch, onnx,
                      onnxscript, onnxruntime, scikit-learn, skl2onnx)
 
-Only ``schema_version``, ``classes``, ``preprocessing`` and ``models`` are validated here;
+Only ``schema_version``, ``kind``, ``classes``, ``preprocessing`` and ``models`` are
+validated here;
 the rest is a record for people and for ``edge-eval``.
 """
 
@@ -52,13 +60,14 @@ from pathlib import Path
 from typing import Any
 
 from edge.errors import ConfigError, ModelError
-from edge.preprocess import PreprocessConfig
+from edge.modelkinds import ModelKind, model_kind
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 MANIFEST_NAME = "manifest.json"
 VARIANTS = ("fp32", "int8", "baseline")
-MODEL_KINDS = ("crnn", "hudgins-lda")
-DTYPES = ("float32",)
+EMG_MODEL_KINDS = ("crnn", "hudgins-lda")
+DTYPES = ("float32", "uint8")
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 
 
@@ -75,8 +84,23 @@ class TensorSpec:
 
 
 @dataclass(frozen=True)
+class Stage:
+    """One ONNX Runtime session of a model: its file, hash, input and output."""
+
+    file: str
+    sha256: str
+    size_bytes: int
+    input: TensorSpec
+    output: str
+
+
+@dataclass(frozen=True)
 class ModelEntry:
-    """One model file of the manifest."""
+    """One model of the manifest: one file, or a chain of them (``stages``).
+
+    ``file``, ``sha256``, ``size_bytes`` and ``input`` are the first session's, ``output``
+    the last one's (for a single file, simply the file's).
+    """
 
     variant: str
     file: str
@@ -88,6 +112,7 @@ class ModelEntry:
     accuracy: dict[str, Any] = field(default_factory=dict)
     fit: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
+    stages: tuple[Stage, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -96,15 +121,22 @@ class Manifest:
 
     path: Path
     classes: tuple[str, ...]
-    preprocessing: PreprocessConfig
+    preprocessing: Any  # the kind's config: edge.preprocess.PreprocessConfig for "emg"
     models: dict[str, ModelEntry]
     raw: dict[str, Any]
+    kind: str = "emg"
+    version: int = SCHEMA_VERSION
+
+    @property
+    def model_kind(self) -> ModelKind:
+        return model_kind(self.kind)
 
     @property
     def folder(self) -> Path:
         return self.path.parent
 
     def model_path(self, variant: str) -> Path:
+        """The (first) ONNX file of ``variant``."""
         return self.folder / self.entry(variant).file
 
     def entry(self, variant: str) -> ModelEntry:
@@ -132,7 +164,7 @@ def _get(obj: Mapping[str, Any], key: str, kind: type | tuple[type, ...], path: 
     return value
 
 
-def _tensor(obj: Any, path: Path, where: str) -> TensorSpec:
+def _tensor(obj: Any, path: Path, where: str, dtypes: tuple[str, ...] = DTYPES) -> TensorSpec:
     if not isinstance(obj, Mapping):
         raise _fail(path, where, f"must be an object {{name, shape, dtype}}, got {obj!r}")
     name = _get(obj, "name", str, path, f"{where}.")
@@ -141,13 +173,12 @@ def _tensor(obj: Any, path: Path, where: str) -> TensorSpec:
             isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in shape[1:]):
         raise _fail(path, f"{where}.shape", f"must be [\"batch\", positive ints...], got {shape}")
     dtype = _get(obj, "dtype", str, path, f"{where}.")
-    if dtype not in DTYPES:
-        raise _fail(path, f"{where}.dtype", f"must be one of {list(DTYPES)}, got {dtype!r}")
+    if dtype not in dtypes:
+        raise _fail(path, f"{where}.dtype", f"must be one of {list(dtypes)}, got {dtype!r}")
     return TensorSpec(name=name, shape=tuple(shape), dtype=dtype)
 
 
-def _model(variant: str, obj: Any, path: Path) -> ModelEntry:
-    where = f"models.{variant}"
+def _stage(obj: Any, path: Path, where: str, dtypes: tuple[str, ...]) -> Stage:
     if not isinstance(obj, Mapping):
         raise _fail(path, where, f"must be an object, got {obj!r}")
     file = _get(obj, "file", str, path, f"{where}.")
@@ -159,22 +190,42 @@ def _model(variant: str, obj: Any, path: Path) -> ModelEntry:
     size = _get(obj, "size_bytes", int, path, f"{where}.")
     if size <= 0:
         raise _fail(path, f"{where}.size_bytes", f"must be > 0, got {size}")
+    return Stage(file=file, sha256=sha, size_bytes=size,
+                 input=_tensor(obj.get("input"), path, f"{where}.input", dtypes),
+                 output=_get(obj, "output", str, path, f"{where}."))
+
+
+def _model(variant: str, obj: Any, path: Path, version: int, kind_name: str) -> ModelEntry:
+    where = f"models.{variant}"
+    if not isinstance(obj, Mapping):
+        raise _fail(path, where, f"must be an object, got {obj!r}")
+    dtypes = DTYPES if version >= 2 else ("float32",)
+    if version >= 2 and "chain" in obj:
+        chain = obj["chain"]
+        if not isinstance(chain, list) or not chain:
+            raise _fail(path, f"{where}.chain", f"must list at least one session, got {chain!r}")
+        stages = tuple(_stage(st, path, f"{where}.chain[{i}]", dtypes)
+                       for i, st in enumerate(chain))
+    else:
+        stages = (_stage(obj, path, where, dtypes),)
     kind = _get(obj, "kind", str, path, f"{where}.")
-    if kind not in MODEL_KINDS:
-        raise _fail(path, f"{where}.kind", f"must be one of {list(MODEL_KINDS)}, got {kind!r}")
+    if kind_name == "emg" and kind not in EMG_MODEL_KINDS:
+        raise _fail(path, f"{where}.kind", f"must be one of {list(EMG_MODEL_KINDS)}, got"
+                    f" {kind!r}")
     accuracy = obj.get("accuracy", {})
     if not isinstance(accuracy, Mapping):
         raise _fail(path, f"{where}.accuracy", f"must be an object, got {accuracy!r}")
     fit = obj.get("fit", True)
     if not isinstance(fit, bool):
         raise _fail(path, f"{where}.fit", f"must be true or false, got {fit!r}")
-    known = {"file", "sha256", "size_bytes", "input", "output", "kind", "accuracy", "fit"}
+    known = {"file", "sha256", "size_bytes", "input", "output", "kind", "accuracy", "fit",
+             "chain"}
+    first, last = stages[0], stages[-1]
     return ModelEntry(
-        variant=variant, file=file, sha256=sha, size_bytes=size,
-        input=_tensor(obj.get("input"), path, f"{where}.input"),
-        output=_get(obj, "output", str, path, f"{where}."), kind=kind,
+        variant=variant, file=first.file, sha256=first.sha256, size_bytes=first.size_bytes,
+        input=first.input, output=last.output, kind=kind,
         accuracy=dict(accuracy), fit=fit,
-        extra={k: v for k, v in obj.items() if k not in known})
+        extra={k: v for k, v in obj.items() if k not in known}, stages=stages)
 
 
 def parse_manifest(data: Any, path: Path) -> Manifest:
@@ -182,19 +233,26 @@ def parse_manifest(data: Any, path: Path) -> Manifest:
     if not isinstance(data, Mapping):
         raise ModelError(f"manifest {path}: must be a JSON object, got {type(data).__name__}")
     version = _get(data, "schema_version", int, path, "")
-    if version != SCHEMA_VERSION:
-        raise _fail(path, "schema_version", f"is {version}; this runtime reads version "
-                    f"{SCHEMA_VERSION}: re-export the model or update gesture-edge")
+    if version not in READABLE_VERSIONS:
+        raise _fail(path, "schema_version", f"is {version}; this runtime reads versions "
+                    f"{list(READABLE_VERSIONS)}: re-export the model or update gesture-edge")
+    # Version 1 had one kind, and some version-1 files do not name it.
+    kind_field = data.get("kind", "emg-gesture") if version == 1 else _get(
+        data, "kind", str, path, "")
+    try:
+        kind = model_kind(kind_field)
+    except ConfigError as exc:
+        raise _fail(path, "kind", str(exc)) from None
     classes = _get(data, "classes", list, path, "")
     if len(classes) < 2 or not all(isinstance(c, str) and c for c in classes) \
             or len(set(classes)) != len(classes):
         raise _fail(path, "classes", f"must list at least 2 distinct names, got {classes}")
     pre = _get(data, "preprocessing", dict, path, "")
     try:
-        cfg = PreprocessConfig.from_dict(pre)
+        cfg = kind.parse(pre)
     except ConfigError as exc:
         raise ModelError(f"manifest {path}: {exc}") from exc
-    if not cfg.fitted:
+    if getattr(cfg, "fitted", True) is False:
         raise _fail(path, "preprocessing.offset/scale", f"are empty but normalisation is "
                     f"{cfg.normalisation!r}: the export did not store its constants")
     models_obj = _get(data, "models", dict, path, "")
@@ -204,16 +262,15 @@ def parse_manifest(data: Any, path: Path) -> Manifest:
     for variant, obj in models_obj.items():
         if variant not in VARIANTS:
             raise _fail(path, f"models.{variant}", f"is not a known variant {list(VARIANTS)}")
-        entry = _model(variant, obj, path)
-        expected = ((cfg.window, cfg.channels) if entry.kind == "crnn"
-                    else (4 * cfg.channels,))
+        entry = _model(variant, obj, path, version, kind.name)
+        expected = tuple(kind.input_shape(cfg, entry.kind))
         if tuple(entry.input.shape[1:]) != expected:
             raise _fail(path, f"models.{variant}.input.shape",
                         f"is {list(entry.input.shape)} but preprocessing gives "
                         f"[\"batch\", {', '.join(map(str, expected))}]")
         models[variant] = entry
     return Manifest(path=path, classes=tuple(classes), preprocessing=cfg, models=models,
-                    raw=dict(data))
+                    raw=dict(data), kind=kind.name, version=version)
 
 
 def resolve_manifest_path(path: str | Path) -> Path:

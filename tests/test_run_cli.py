@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -216,3 +219,37 @@ def test_no_armband_is_a_clear_runtime_error(tmp_path: Path) -> None:
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("edge-run: armband")
     assert "warning" not in proc.stderr
+
+
+def test_smoothed_sensor_with_the_raw_model_is_refused_naming_both(tmp_path: Path) -> None:
+    manifest = write_model_folder(tmp_path / "m")
+    proc = run_cli("--profile", str(profile(tmp_path, manifest, extra='mode = "smoothed"\n')))
+    assert proc.returncode == 2
+    assert_clean_error(proc, "sensor.mode = 'smoothed'", "50 Hz", str(manifest), "'raw'",
+                       "200 Hz")
+
+
+def test_unknown_sensor_kind_names_the_known_ones(tmp_path: Path) -> None:
+    manifest = write_model_folder(tmp_path / "m")
+    proc = run_cli("--profile", str(profile(tmp_path, manifest, extra='kind = "sonar"\n')))
+    assert proc.returncode == 2
+    assert_clean_error(proc, "sensor kind 'sonar'", "myo")
+
+
+def test_ctrl_c_during_the_model_load_exits_130(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    # The model's probe prediction runs inside `except Exception` (onnxruntime's errors):
+    # a SIGINT there must stop the run (130), not be reported as a model error (2).
+    from edge.inference import Classifier
+
+    def interrupted_predict(self: Classifier, window: object) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(30)  # the handler raises out of this sleep at once
+        raise AssertionError("SIGINT did not interrupt the model probe")
+
+    monkeypatch.setattr(Classifier, "predict", interrupted_predict)
+    manifest = write_model_folder(tmp_path / "m")
+    status = main(["--profile", str(profile(tmp_path, manifest)), "--no-robots"])
+    err = capsys.readouterr().err
+    assert status == 130, err
+    assert "stopped by SIGINT" in err and "model" not in err
