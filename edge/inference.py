@@ -166,12 +166,13 @@ class Classifier:
         return np.asarray(x, dtype=np.float32)
 
     def predict(self, window: np.ndarray) -> np.ndarray:
-        """Class probabilities ``(n_classes,)`` for one raw window ``(W, C)``."""
+        """Class probabilities ``(n_classes,)`` for one input (EMG: one raw window ``(W, C)``)."""
         w = np.asarray(window)
-        if w.ndim != 2:
-            raise ValueError(f"predict takes one window (W, C); got shape {w.shape}; "
-                             f"use predict_batch for (k, W, C)")
-        return self.run_prepared(self.prepare(w))[0]
+        x = self.prepare(w)
+        if x.shape[0] != 1 or (self.kind.acquisition == "window" and w.ndim != 2):
+            raise ValueError(f"predict takes one input (EMG: one window (W, C)); got shape"
+                             f" {w.shape}; use predict_batch for a batch")
+        return self.run_prepared(x)[0]
 
     def predict_batch(self, windows: np.ndarray) -> np.ndarray:
         """Class probabilities ``(k, n_classes)`` for raw windows ``(k, W, C)``."""

@@ -141,6 +141,55 @@ def edge_run(tmp_path: Path, profile: Path, *extra: str) -> tuple[subprocess.Com
     return proc, records, json.loads(stats.read_text())
 
 
+def edge_run_until(tmp_path: Path, profile: Path, done: Callable[[str], bool], *extra: str,
+                   deadline_s: float = 120.0) -> tuple[subprocess.CompletedProcess[str],
+                                                       list[dict], dict]:
+    """``edge-run`` until ``done(stdout so far)`` holds, then SIGTERM (or until it ends).
+
+    For conditions that take as long as the machine needs: the test waits for them with a
+    deadline instead of counting what happened in a fixed run. Exit 0 (ended by itself) and
+    130 (stopped here) are both a clean end.
+    """
+    import signal
+
+    events, stats = tmp_path / "events.jsonl", tmp_path / "robots.json"
+    argv = [sys.executable, "-m", "app.run", "--profile", str(profile), "--quiet",
+            "--events", str(events), "--sim-robot-stats", str(stats), *extra]
+    err_log = (tmp_path / "stderr.txt").open("w")
+    out: list[str] = []
+    with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_log, text=True,
+                          cwd=REPO) as p:
+        def pump() -> None:
+            assert p.stdout is not None
+            for line in p.stdout:
+                out.append(line)
+
+        pumper = threading.Thread(target=pump, daemon=True)
+        pumper.start()
+        deadline = time.monotonic() + deadline_s
+        try:
+            while p.poll() is None and not done("".join(out)):
+                if time.monotonic() > deadline:
+                    pytest.fail(f"edge-run did not reach the condition within {deadline_s:g} s:"
+                                f"\n{''.join(out)[-2000:]}")
+                time.sleep(0.05)
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+            p.wait(timeout=60)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)
+            pumper.join(5.0)
+            err_log.close()
+    err = (tmp_path / "stderr.txt").read_text()
+    proc = subprocess.CompletedProcess(argv, p.returncode, "".join(out), err)
+    assert proc.returncode in (0, 130), err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    records = [json.loads(line) for line in events.read_text().splitlines()]
+    return proc, records, json.loads(stats.read_text())
+
+
 def segments(script: Path) -> list[tuple[str, float, float]]:
     """(label, start s, end s) of each segment, from the first sample."""
     out, t = [], 0.0
@@ -239,7 +288,9 @@ def test_armband_disconnect_stops_the_driving_base_within_the_watchdog_time(
     from drivers.ros import qos
 
     watchdog_ms = 300
-    profile = drive_base_profile(tmp_path, myo_root, centroid_manifest, 4.5, watchdog_ms)
+    # A replay long enough for every condition below on a loaded machine; the run is stopped
+    # once they all hold.
+    profile = drive_base_profile(tmp_path, myo_root, centroid_manifest, 30.0, watchdog_ms)
     samples: list[tuple[int, float]] = []
     diagnostics: list[tuple[int, dict[str, dict[str, str]]]] = []
     ros_events: list[dict] = []
@@ -255,9 +306,21 @@ def test_armband_disconnect_stops_the_driving_base_within_the_watchdog_time(
         node.create_subscription(String, "/gesture_edge/events",
                                  lambda m: ros_events.append(json.loads(m.data)), qos.EVENTS)
 
+    link_down = re.compile(r"sensor link streaming -> disconnected \(t_ns (\d+)\)")
+
+    def seen_everything(stdout: str) -> bool:
+        """The link dropped, the base stopped after it, and diagnostics came for 1.5 s+."""
+        found = link_down.search(stdout)
+        if not found or len(diagnostics) < 3:
+            return False
+        t_down = int(found.group(1))
+        stopped = any(t >= t_down and abs(v) < 1e-3 for t, v in list(samples))
+        return stopped and (diagnostics[-1][0] - diagnostics[0][0]) / 1e9 >= 1.5
+
     with ros_probe("e2e_odom_probe", subscribe):
-        proc, records, robots = edge_run(tmp_path, profile, "--sim-myo-arg=--disconnect-after=2.5")
-    found = re.search(r"sensor link streaming -> disconnected \(t_ns (\d+)\)", proc.stdout)
+        proc, records, robots = edge_run_until(tmp_path, profile, seen_everything,
+                                               "--sim-myo-arg=--disconnect-after=2.5")
+    found = link_down.search(proc.stdout)
     assert found, proc.stdout[-2000:]
     t_down = int(found.group(1))
     before = [v for t, v in samples if t_down - 200_000_000 <= t < t_down]
