@@ -181,6 +181,8 @@ def _parser() -> argparse.ArgumentParser:
     # For tests: the robots' stats file, and faults for the armband simulator.
     ap.add_argument("--sim-robot-stats", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--sim-myo-arg", action="append", default=[], help=argparse.SUPPRESS)
+    # For tests: connect to an armband simulator already serving HCI here (tcp-client:H:P).
+    ap.add_argument("--sim-hci", help=argparse.SUPPRESS)
     return ap
 
 
@@ -235,7 +237,11 @@ def _run(args: argparse.Namespace) -> int:
             sim: Subprocess | None = None
             robots_sim: Subprocess | None = None
             use_robots = not args.no_robots and bool(profile.robots.targets)
-            if source == "sim":
+            if source == "sim" and args.sim_hci:
+                # An armband simulator already running (tests with several armbands in range).
+                transport_args: dict[str, Any] = {"hci": args.sim_hci}
+                backend = "bumble"
+            elif source == "sim":
                 replay = args.replay or profile.replay_path
                 if replay is None:
                     raise ConfigError("--source sim needs a replay script: set sensor.replay in"
@@ -253,8 +259,7 @@ def _run(args: argparse.Namespace) -> int:
                                             sim_robots_argv(profile, robot_stats))
                     helpers.append(robots_sim)
                 served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
-                transport_args: dict[str, Any] = {"hci": served.replace("tcp-server:",
-                                                                        "tcp-client:", 1)}
+                transport_args = {"hci": served.replace("tcp-server:", "tcp-client:", 1)}
                 backend = "bumble"
             else:
                 transport_args = {}
@@ -339,7 +344,8 @@ def _run(args: argparse.Namespace) -> int:
             s = driver.stats()
             extra["sensor"] = (f"{s.get('samples', 0)} samples, lost notifications "
                                f"{s.get('lost_notifications', 0)}, reconnects "
-                               f"{s.get('reconnects', 0)}, state {s.get('state')}")
+                               f"{s.get('reconnects', 0)}, state {s.get('state')}, address"
+                               f" {s.get('address')}")
         if node is not None:
             extra["robots"] = node.counts()
         if robot_stats is not None:
