@@ -30,7 +30,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 from types import FrameType
 from typing import Any, Literal
 
@@ -69,6 +69,7 @@ from edge.commands import (
     JointJog,
     JointTarget,
     Stop,
+    command_to_dict,
 )
 from edge.errors import ConfigError, DeviceError, DeviceTimeoutError, SafetyError
 
@@ -175,14 +176,6 @@ class CommandOutcome:
             "status": self.status,
             "detail": self.detail,
         }
-
-
-def command_to_dict(command: Command | None) -> dict[str, Any] | None:
-    """A JSON-ready form of a command: its type name and fields."""
-    if command is None:
-        return None
-    body: dict[str, Any] = asdict(command) if is_dataclass(command) else {}
-    return {"type": type(command).__name__, **body}
 
 
 def _duration_msg(seconds: float) -> DurationMsg:
