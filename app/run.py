@@ -139,11 +139,11 @@ def load_model(profile: Profile) -> ModelInfo:
     labels = tuple(clf.classes)
     window = int(clf.window)
     sensor = profile.sensor
+    check_model_fits_sensor(profile, clf.manifest)  # kind, mode and rate, before shapes
     channels = int(sensor.channels)
     if clf.channels != channels:
         raise ModelError(f"{path}: the model takes {clf.channels} channels; the profile's"
                          f" sensor (kind {sensor.kind}) gives {channels}")
-    check_model_fits_sensor(profile, clf.manifest)
     probe = np.zeros((window, channels), dtype=sensor.dtype)
     try:
         p = np.asarray(clf.predict(probe))
