@@ -113,3 +113,45 @@ def test_written_manifest_is_stable(tmp_path: Path) -> None:
     a = write_manifest(valid_manifest(), tmp_path).read_bytes()
     b = write_manifest(json.loads(a), tmp_path).read_bytes()
     assert a == b
+
+
+def v2_manifest() -> dict[str, Any]:
+    d = copy.deepcopy(valid_manifest())
+    d["schema_version"], d["kind"] = 2, "emg"
+    fp32 = d["models"]["fp32"]
+    stage = {k: fp32.pop(k) for k in ("file", "sha256", "size_bytes", "input", "output")}
+    fp32["chain"] = [stage]
+    return d
+
+
+def test_version_1_and_version_2_read_alike(tmp_path: Path) -> None:
+    v1 = parse_manifest(valid_manifest(), Path("m/manifest.json"))
+    v2 = parse_manifest(v2_manifest(), Path("m/manifest.json"))
+    assert (v1.version, v1.kind) == (1, "emg") and (v2.version, v2.kind) == (2, "emg")
+    assert v1.preprocessing == v2.preprocessing
+    for variant in ("fp32", "int8", "baseline"):
+        a, b = v1.models[variant], v2.models[variant]
+        assert (a.file, a.sha256, a.input, a.output) == (b.file, b.sha256, b.input, b.output)
+        assert len(a.stages) == len(b.stages) == 1
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d.update(kind="sonar"), "kind.*unknown model kind 'sonar'; known kinds: .*emg"),
+    (lambda d: d.pop("kind"), r"'kind' is missing"),
+    (lambda d: d["models"]["fp32"].update(chain=[]), r"models\.fp32\.chain"),
+    (lambda d: d["models"]["fp32"]["chain"][0]["input"].update(dtype="int4"),
+     r"models\.fp32\.chain\[0\]\.input\.dtype.*float32.*uint8"),
+    (lambda d: d["models"]["fp32"].update(kind="resnet"), r"models\.fp32\.kind"),
+])
+def test_version_2_errors_name_the_field(edit: Any, message: str) -> None:
+    d = v2_manifest()
+    edit(d)
+    with pytest.raises(ModelError, match=message):
+        parse_manifest(d, Path("m/manifest.json"))
+
+
+def test_uint8_inputs_need_version_2() -> None:
+    d = valid_manifest()
+    d["models"]["fp32"]["input"]["dtype"] = "uint8"
+    with pytest.raises(ModelError, match=r"models\.fp32\.input\.dtype.*\['float32'\]"):
+        parse_manifest(d, Path("m/manifest.json"))
