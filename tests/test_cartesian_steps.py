@@ -16,12 +16,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from app.run import RosSink
 from drivers.ros.limits import ArmLimits, plan_motion
 from edge.commands import CartesianStep, Command, JointTarget
 from edge.decision import Decision
 from edge.errors import SafetyError
 from edge.kinematics import StepLimits, cartesian_step_target, forward
-from edge.run import RosSink
 
 # The acceptance bound: a step ends within 1 mm of where it was asked to go.
 LANDING_TOLERANCE_M = 1e-3

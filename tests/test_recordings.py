@@ -14,9 +14,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from app.bench import real_windows
 from drivers.myo.recordings import find_recordings, read_recording, recording_index
 from edge.errors import DatasetError
-from edge.profile import real_windows
 from export.data import load_dataset
 from firmware_sim.myo.sources import load_source
 

@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import tomllib
 from fake_models import write_model_folder
 
+from app.launch import prepare_script
+from app.report import Reporter, decision_json
+from app.run import main
 from edge.commands import GripperCommand
 from edge.decision import Decision
 from edge.errors import DatasetError
-from edge.run import Reporter, decision_json, main, prepare_script
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,7 +35,7 @@ def profile(tmp_path: Path, manifest: Path, extra: str = "", replay: str = "") -
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "edge.run", *args], capture_output=True, text=True, timeout=60,
+        [sys.executable, "-m", "app.run", *args], capture_output=True, text=True, timeout=60,
         cwd=REPO,
     )
 
@@ -119,8 +124,8 @@ def test_bad_duration_in_process(tmp_path: Path, capsys: pytest.CaptureFixture[s
 
 def test_console_script_is_declared() -> None:
     table = tomllib.loads((REPO / "pyproject.toml").read_text())
-    assert table["project"]["scripts"]["edge-run"] == "edge.run:main"
-    assert table["project"]["scripts"]["edge-profile"] == "edge.profile:main"
+    assert table["project"]["scripts"]["edge-run"] == "app.run:main"
+    assert table["project"]["scripts"]["edge-profile"] == "app.bench:main"
 
 
 def test_prepare_script_rewrites_the_root(tmp_path: Path, shared_data: Path) -> None:
@@ -185,10 +190,10 @@ class FakeNode:
 
 
 def test_ros_sink_resolves_cartesian_steps_and_reports_every_decision() -> None:
+    from app.run import RosSink
     from edge.commands import CartesianStep, JointTarget
     from edge.errors import SafetyError
     from edge.kinematics import StepLimits, forward
-    from edge.run import RosSink
 
     home = (0.3, -2.0, 2.0, -1.6, -1.5707963, 0.0)
     node = FakeNode(home)
@@ -219,3 +224,37 @@ def test_no_armband_is_a_clear_runtime_error(tmp_path: Path) -> None:
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("edge-run: armband")
     assert "warning" not in proc.stderr
+
+
+def test_smoothed_sensor_with_the_raw_model_is_refused_naming_both(tmp_path: Path) -> None:
+    manifest = write_model_folder(tmp_path / "m")
+    proc = run_cli("--profile", str(profile(tmp_path, manifest, extra='mode = "smoothed"\n')))
+    assert proc.returncode == 2
+    assert_clean_error(proc, "sensor.mode = 'smoothed'", "50 Hz", str(manifest), "'raw'",
+                       "200 Hz")
+
+
+def test_unknown_sensor_kind_names_the_known_ones(tmp_path: Path) -> None:
+    manifest = write_model_folder(tmp_path / "m")
+    proc = run_cli("--profile", str(profile(tmp_path, manifest, extra='kind = "sonar"\n')))
+    assert proc.returncode == 2
+    assert_clean_error(proc, "sensor kind 'sonar'", "myo")
+
+
+def test_ctrl_c_during_the_model_load_exits_130(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    # The model's probe prediction runs inside `except Exception` (onnxruntime's errors):
+    # a SIGINT there must stop the run (130), not be reported as a model error (2).
+    from edge.inference import Classifier
+
+    def interrupted_predict(self: Classifier, window: object) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(30)  # the handler raises out of this sleep at once
+        raise AssertionError("SIGINT did not interrupt the model probe")
+
+    monkeypatch.setattr(Classifier, "predict", interrupted_predict)
+    manifest = write_model_folder(tmp_path / "m")
+    status = main(["--profile", str(profile(tmp_path, manifest)), "--no-robots"])
+    err = capsys.readouterr().err
+    assert status == 130, err
+    assert "stopped by SIGINT" in err and "model" not in err
