@@ -6,7 +6,8 @@ The runtime produces these; only ``drivers.ros`` turns them into messages. Units
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
 
 UR3_JOINTS: tuple[str, ...] = (
     "shoulder_pan_joint",
@@ -63,3 +64,10 @@ class Stop:
 
 
 Command = GripperCommand | JointJog | JointTarget | CartesianStep | BaseVelocity | Stop
+
+
+def command_to_dict(command: Command | None) -> dict[str, Any] | None:
+    """A JSON-ready form of a command: ``{"type": class name, **fields}``, or None for None."""
+    if command is None:
+        return None
+    return {"type": type(command).__name__, **asdict(command)}

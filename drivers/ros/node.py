@@ -10,12 +10,15 @@
   fixed rate while the command is fresh;
 - gesture events (``std_msgs/String`` JSON) and ``diagnostic_msgs/DiagnosticArray``.
 
-Safety: a base velocity is a dead-man command, valid for ``motion_timeout_s`` after the
-command that asked for it (a held gesture repeats it); an arm motion runs to its end only while
-valid decisions keep arriving (``publish``, ``report_decision`` and ``heartbeat`` all count, a
-rest decision too). A watchdog timer stops the robots (zero twist; a trajectory holding the
-current positions) when that time passes, at once when the sensor link reports anything but
-``streaming``, on ``Stop``, on SIGINT/SIGTERM (``install_signal_handlers``) and on ``close``.
+Safety: every decision about what may be sent is ``drivers.ros.supervisor.MotionSupervisor``'s
+(pure, tested without rclpy); this node feeds it the robots' topics and the sensor's state and
+publishes the ``Actions`` it returns. A base velocity is a dead-man command, valid for
+``motion_timeout_s`` after the command that asked for it (a held gesture repeats it); an arm
+motion runs to its end only while valid decisions keep arriving (``publish``,
+``report_decision`` and ``heartbeat`` all count, a rest decision too). A watchdog timer stops
+the robots (zero twist; a trajectory holding the current positions) when that time passes, at
+once when the sensor's state is anything but ``SensorState.STREAMING``, on ``Stop``, on
+SIGINT/SIGTERM (``install_signal_handlers``) and on ``close``.
 
 Threads: one SingleThreadedExecutor spins in its own thread (the measured fastest and most
 predictable choice on these 2-core machines); ``publish`` and the other public methods may be
@@ -30,9 +33,8 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, is_dataclass
 from types import FrameType
-from typing import Any, Literal
+from typing import Any
 
 import rclpy
 from builtin_interfaces.msg import Duration as DurationMsg
@@ -48,141 +50,22 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from drivers.ros import qos, topics
-from drivers.ros.limits import (
-    ArmLimits,
-    BaseLimits,
-    GripperLimits,
-    JointMotion,
-    TwistLimiter,
-    gripper_effort,
-    gripper_position,
-    jog_target,
-    plan_motion,
-)
-from edge.commands import (
-    UR3_JOINTS,
-    BaseVelocity,
-    CartesianStep,
-    Command,
-    GripperCommand,
-    JointJog,
-    JointTarget,
-    Stop,
-)
-from edge.errors import ConfigError, DeviceError, DeviceTimeoutError, SafetyError
+from drivers.ros import qos
+from drivers.ros.config import BaseTwist, GripperInterface, RosNodeConfig
+from drivers.ros.limits import JointMotion
+from drivers.ros.supervisor import Actions, CommandOutcome, MotionSupervisor, Status
+from edge.commands import UR3_JOINTS, Command, GripperCommand, command_to_dict
+from edge.errors import DeviceError, DeviceTimeoutError
+from edge.sensor import SensorState
 
-GripperInterface = Literal["gripper_command", "parallel_gripper_command"]
-BaseTwist = Literal["stamped", "plain"]
-Status = Literal["sent", "clamped", "refused"]
-
-SENSOR_OK = "streaming"
-
-
-@dataclass(frozen=True)
-class RosNodeConfig:
-    """Everything the node needs; every topic name is configurable (profiles set these)."""
-
-    node_name: str = "gesture_edge"
-    namespace: str = ""
-    # Which robots this node drives.
-    arm: bool = True
-    gripper: bool = True
-    base: bool = True
-    # UR3 (ur_robot_driver)
-    trajectory_topic: str = topics.TRAJECTORY
-    joint_states_topic: str = topics.JOINT_STATES
-    program_running_topic: str = topics.PROGRAM_RUNNING
-    # Robotiq (ros2_robotiq_gripper): GripperCommand (older) or ParallelGripperCommand (newer)
-    gripper_action: str = topics.GRIPPER_ACTION
-    gripper_interface: GripperInterface = "gripper_command"
-    gripper_joint_name: str = "robotiq_85_left_knuckle_joint"
-    # Diff-drive: TwistStamped for ros2_control's diff_drive_controller (Jazzy), Twist for Nav2
-    # and TurtleBot-style bases. base_topic "" picks the usual topic for the kind.
-    base_twist: BaseTwist = "stamped"
-    base_topic: str = ""
-    # What the node tells people and loggers
-    events_topic: str = topics.EVENTS
-    diagnostics_topic: str = topics.DIAGNOSTICS
-    # Watchdog time: a base velocity not repeated within it, or an arm motion with no decision
-    # within it, is stopped. 300 ms stops a base at walking pace within 15 cm and spans the
-    # decision layer's repeat period of a held gesture.
-    motion_timeout_s: float = 0.3
-    # Watchdog tick: the stop comes at most this late after the timeout.
-    watchdog_period_s: float = 0.02
-    # Twist re-send rate while a base command is fresh (controllers expect a stream and brake
-    # after 0.5 s of silence).
-    base_rate_hz: float = 20.0
-    # A trajectory is planned from /joint_states no older than this; older means the robot or
-    # its driver is gone, and motion is refused.
-    joint_state_max_age_s: float = 0.25
-    # The UR driver ignores commands while the program is not running; refuse them rather than
-    # queue motion that would start by surprise when someone presses play.
-    require_program_running: bool = True
-    arm_limits: ArmLimits = field(default_factory=ArmLimits)
-    base_limits: BaseLimits = field(default_factory=BaseLimits)
-    gripper_limits: GripperLimits = field(default_factory=GripperLimits)
-
-    def __post_init__(self) -> None:
-        if self.gripper_interface not in ("gripper_command", "parallel_gripper_command"):
-            raise ConfigError(
-                f"ros.gripper_interface = {self.gripper_interface!r}; allowed "
-                "'gripper_command', 'parallel_gripper_command'"
-            )
-        if self.base_twist not in ("stamped", "plain"):
-            raise ConfigError(
-                f"ros.base_twist = {self.base_twist!r}; allowed 'stamped', 'plain'"
-            )
-        for name, low, high in (
-            ("motion_timeout_s", 0.05, 5.0),
-            ("watchdog_period_s", 0.001, 0.5),
-            ("base_rate_hz", 1.0, 200.0),
-            ("joint_state_max_age_s", 0.01, 5.0),
-        ):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and low <= value <= high):
-                raise ConfigError(f"ros.{name} = {value!r} is out of range; allowed {low}..{high}")
-        for name in (
-            "trajectory_topic",
-            "joint_states_topic",
-            "program_running_topic",
-            "gripper_action",
-            "events_topic",
-            "diagnostics_topic",
-        ):
-            if not getattr(self, name):
-                raise ConfigError(f"ros.{name} is empty; give a topic name")
-
-    @property
-    def resolved_base_topic(self) -> str:
-        if self.base_topic:
-            return self.base_topic
-        return topics.BASE_CMD_STAMPED if self.base_twist == "stamped" else topics.BASE_CMD_PLAIN
-
-
-@dataclass(frozen=True)
-class CommandOutcome:
-    """What the node did with one command: sent as asked, sent clamped, or refused (and why)."""
-
-    command: Command
-    status: Status
-    detail: str = ""
-    t_ns: int = 0
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "command": command_to_dict(self.command),
-            "status": self.status,
-            "detail": self.detail,
-        }
-
-
-def command_to_dict(command: Command | None) -> dict[str, Any] | None:
-    """A JSON-ready form of a command: its type name and fields."""
-    if command is None:
-        return None
-    body: dict[str, Any] = asdict(command) if is_dataclass(command) else {}
-    return {"type": type(command).__name__, **body}
+__all__ = [
+    "BaseTwist",
+    "CommandOutcome",
+    "EdgeRosNode",
+    "GripperInterface",
+    "RosNodeConfig",
+    "Status",
+]
 
 
 def _duration_msg(seconds: float) -> DurationMsg:
@@ -202,40 +85,23 @@ class EdgeRosNode:
         self.config = config or RosNodeConfig()
         self._own_context = context is None
         self._context = context
-        self._lock = threading.Lock()  # state shared with the subscription callbacks
+        # What may be sent and when to stop: the pure policy; this class only carries it.
+        self.supervisor = MotionSupervisor(self.config)
+        self._lock = threading.Lock()  # the send counters and the gripper's goal records
         # Serialises every decide-and-send (commands, stops, watchdog, base timer) so a stop can
-        # never be overtaken by a motion command checked before it. Taken before _lock.
+        # never be overtaken by a motion command decided before it. Taken before _lock.
         self._command_lock = threading.RLock()
         self._node: Node | None = None
         self._executor: SingleThreadedExecutor | None = None
         self._thread: threading.Thread | None = None
         self._spinning = threading.Event()
         self._closing = False
-        # Robot state seen on topics (guarded by _lock)
-        self._joint_positions: tuple[float, ...] | None = None
-        self._joint_state_t_ns = 0
-        self._program_running: bool | None = None
-        # Motion state (guarded by _lock)
-        self._sensor_link = SENSOR_OK
-        self._base_target: tuple[float, float] | None = None
-        self._base_deadline_ns = 0
-        self._limiter = TwistLimiter(self.config.base_limits)
-        self._arm_motion_end_ns = 0  # when the running trajectory reaches its point
-        self._last_decision_ns = 0  # the decision stream's heartbeat (watchdog)
         self._gripper_pending: tuple[float, float] | None = None
         self._gripper_last: dict[str, Any] = {}
-        self._counts: dict[str, int] = {
-            "commands": 0,
-            "refused": 0,
-            "clamped": 0,
-            "stops": 0,
-            "watchdog_stops": 0,
-            "trajectories": 0,
-            "twists": 0,
-            "gripper_goals": 0,
-            "callback_errors": 0,
-        }
-        self._last_stop_reason = ""
+        # What went out (the supervisor counts what was decided).
+        self._counts = dict.fromkeys(
+            ("trajectories", "twists", "gripper_goals", "callback_errors"), 0
+        )
         self._previous_handlers: dict[int, Any] = {}
         self.stop_listeners: list[Callable[[str], None]] = []
 
@@ -362,11 +228,10 @@ class EdgeRosNode:
     def _missing_robots(self) -> list[str]:
         cfg = self.config
         missing: list[str] = []
-        with self._lock:
-            if cfg.arm and self._joint_positions is None:
-                missing.append(f"no {cfg.joint_states_topic}")
-            if cfg.arm and self._program_running is None:
-                missing.append(f"no {cfg.program_running_topic}")
+        if cfg.arm and self.joint_positions is None:
+            missing.append(f"no {cfg.joint_states_topic}")
+        if cfg.arm and self.program_running is None:
+            missing.append(f"no {cfg.program_running_topic}")
         if cfg.gripper and not self._gripper_client.server_is_ready():
             missing.append(f"no action server {cfg.gripper_action}")
         if cfg.base and self._twist_pub.get_subscription_count() == 0:
@@ -376,37 +241,24 @@ class EdgeRosNode:
     # ----------------------------------------------------------------- state from topics
     def _on_joint_state(self, msg: JointState) -> None:
         t_ns = time.monotonic_ns()  # stamped on arrival, before any processing
-        try:
-            index = {name: i for i, name in enumerate(msg.name)}
-            positions = tuple(float(msg.position[index[j]]) for j in UR3_JOINTS)
-        except (KeyError, IndexError):
-            return  # a joint_states message of another robot (e.g. the gripper's): not ours
-        with self._lock:
-            self._joint_positions = positions
-            self._joint_state_t_ns = t_ns
+        self.supervisor.joint_state(msg.name, msg.position, t_ns)
 
     def _on_program_running(self, msg: Bool) -> None:
-        with self._lock:
-            was = self._program_running
-            self._program_running = bool(msg.data)
-        if was and not msg.data:
-            # The driver ignores commands now; forget the motion so it cannot resume on play.
-            with self._lock:
-                self._arm_motion_end_ns = 0
+        self.supervisor.program_running(bool(msg.data))
 
     @property
     def joint_positions(self) -> tuple[float, ...] | None:
-        with self._lock:
-            return self._joint_positions
+        return self.supervisor.joint_positions
 
     @property
     def program_running(self) -> bool | None:
-        with self._lock:
-            return self._program_running
+        return self.supervisor.is_program_running
 
     def counts(self) -> dict[str, int]:
+        """What was decided (commands, refused, clamped, stops, watchdog_stops) and sent."""
         with self._lock:
-            return dict(self._counts)
+            sent = dict(self._counts)
+        return {**self.supervisor.counts(), **sent}
 
     # ----------------------------------------------------------------- commands
     def publish(self, command: Command) -> CommandOutcome:
@@ -415,112 +267,40 @@ class EdgeRosNode:
         Returns what was done; a refusal (limit, robot not ready, sensor down) is an outcome,
         not an exception, so the decision stream goes on. TypeError for a non-command.
         """
+        ready = (
+            self.config.gripper
+            and isinstance(command, GripperCommand)
+            and self._gripper_client.server_is_ready()
+        )
         with self._command_lock:
-            return self._publish(command)
-
-    def _publish(self, command: Command) -> CommandOutcome:
-        now = time.monotonic_ns()
-        with self._lock:
-            self._last_decision_ns = now
-        try:
-            if isinstance(command, Stop):
-                self.stop("Stop command")
-                outcome = CommandOutcome(command, "sent", "all robots stopped", now)
-            elif isinstance(command, BaseVelocity):
-                outcome = self._base(command, now)
-            elif isinstance(command, JointJog | JointTarget):
-                outcome = self._arm(command, now)
-            elif isinstance(command, GripperCommand):
-                outcome = self._gripper(command, now)
-            elif isinstance(command, CartesianStep):
-                outcome = CommandOutcome(
-                    command,
-                    "refused",
-                    "CartesianStep must be resolved to a JointTarget by edge.kinematics",
-                    now,
-                )
-            else:
-                raise TypeError(f"{command!r} is not an edge.commands command")
-        except SafetyError as exc:
-            outcome = CommandOutcome(command, "refused", str(exc), now)
-        with self._lock:
-            self._counts["commands"] += 1
-            if outcome.status != "sent":
-                self._counts[outcome.status] += 1
+            outcome, actions = self.supervisor.command(command, gripper_ready=ready)
+            self._send(actions)
+        self._after_stop(actions)
         return outcome
 
-    def _motion_allowed(self) -> None:
-        if self._sensor_link != SENSOR_OK:
-            raise SafetyError(f"motion refused: sensor link is {self._sensor_link}")
+    def _send(self, actions: Actions) -> None:
+        """Send what the supervisor decided (called with _command_lock held)."""
+        if actions.twist is not None:
+            self._send_twist(*actions.twist)
+        if actions.trajectory is not None:
+            self._send_trajectory(actions.trajectory)
+        if actions.gripper_goal is not None:
+            with self._lock:
+                self._gripper_pending = actions.gripper_goal
+            self._gripper_wake.trigger()
 
-    def _base(self, command: BaseVelocity, now: int) -> CommandOutcome:
-        if not self.config.base:
-            raise SafetyError("no base configured (ros.base = false)")
-        lim = self.config.base_limits
-        if not (math.isfinite(command.v) and math.isfinite(command.w)):
-            raise SafetyError(f"base velocity {command} refused: not finite")
-        with self._lock:
-            self._motion_allowed()
-            v = min(max(command.v, -lim.max_linear), lim.max_linear)
-            w = min(max(command.w, -lim.max_angular), lim.max_angular)
-            self._base_target = (v, w)
-            self._base_deadline_ns = now + int(self.config.motion_timeout_s * 1e9)
-            sent = self._limiter.step(v, w, now / 1e9)
-        self._send_twist(*sent)
-        if (v, w) != (command.v, command.w):
-            return CommandOutcome(command, "clamped", f"clamped to v={v:.3f} w={w:.3f}", now)
-        return CommandOutcome(command, "sent", f"ramping, now v={sent[0]:.3f} w={sent[1]:.3f}", now)
-
-    def _arm(self, command: JointJog | JointTarget, now: int) -> CommandOutcome:
-        cfg = self.config
-        if not cfg.arm:
-            raise SafetyError("no arm configured (ros.arm = false)")
-        with self._lock:
-            self._motion_allowed()
-            if cfg.require_program_running and not self._program_running:
-                raise SafetyError(
-                    "arm motion refused: robot program not running "
-                    f"({cfg.program_running_topic} is {self._program_running}); press play on "
-                    "the teach pendant"
-                )
-            current = self._joint_positions
-            age_s = (now - self._joint_state_t_ns) / 1e9
-            if current is None or age_s > cfg.joint_state_max_age_s:
-                raise SafetyError(
-                    f"arm motion refused: no {cfg.joint_states_topic} for {age_s:.2f} s "
-                    f"(limit {cfg.joint_state_max_age_s} s); is the UR driver running?"
-                )
-        if isinstance(command, JointJog):
-            target = jog_target(current, command.joint, command.delta_rad)
-        else:
-            target = tuple(command.positions)
-        motion = plan_motion(current, target, cfg.arm_limits)
-        self._send_trajectory(motion)
-        with self._lock:
-            self._arm_motion_end_ns = now + int(motion.duration_s * 1e9)
-        detail = f"{motion.duration_s:.3f} s to {[round(p, 4) for p in motion.positions]}"
-        if motion.clamped:
-            return CommandOutcome(command, "clamped", "; ".join(motion.notes) + "; " + detail, now)
-        return CommandOutcome(command, "sent", detail, now)
-
-    def _gripper(self, command: GripperCommand, now: int) -> CommandOutcome:
-        cfg = self.config
-        if not cfg.gripper:
-            raise SafetyError("no gripper configured (ros.gripper = false)")
-        position = gripper_position(command.position, cfg.gripper_limits)
-        effort = gripper_effort(command.max_effort, cfg.gripper_limits)
-        if not self._gripper_client.server_is_ready():
-            raise SafetyError(f"gripper refused: no action server on {cfg.gripper_action}")
-        with self._lock:
-            self._gripper_pending = (position, effort)
-        self._gripper_wake.trigger()
-        clamped = not (0.0 <= command.position <= 1.0) or effort != command.max_effort
-        return CommandOutcome(
-            command,
-            "clamped" if clamped else "sent",
-            f"goal position {position:.4f} rad, max_effort {effort:.1f}",
-            now,
-        )
+    def _after_stop(self, actions: Actions, wait_s: float = 0.0) -> None:
+        """For a stop: wait up to ``wait_s`` for the robots' acks, then tell the listeners."""
+        if actions.stop_reason is None:
+            return
+        if wait_s > 0.0:
+            timeout = Duration(nanoseconds=int(wait_s * 1e9))
+            if actions.twist is not None:
+                self._twist_pub.wait_for_all_acked(timeout)
+            if actions.trajectory is not None:
+                self._traj_pub.wait_for_all_acked(timeout)
+        for listener in list(self.stop_listeners):
+            listener(actions.stop_reason)
 
     def _on_gripper_wake(self) -> None:
         with self._lock:
@@ -580,23 +360,17 @@ class EdgeRosNode:
             return dict(self._gripper_last)
 
     # ----------------------------------------------------------------- stopping
-    def set_sensor_link(self, state: str) -> None:
-        """Tell the node the sensor's state (the Myo driver's ``state``); any thread.
+    def set_sensor_link(self, state: SensorState | str) -> None:
+        """Tell the node the sensor's state (``edge.sensor.SensorState``); any thread.
 
-        Anything but ``streaming`` stops the robots at once and refuses motion until the link
-        streams again.
+        Anything but ``SensorState.STREAMING`` stops the robots at once and refuses motion
+        until the sensor streams again.
         """
-        with self._lock:
-            changed = state != self._sensor_link
-            self._sensor_link = state
-        if changed and state != SENSOR_OK:
-            self.stop(f"sensor link {state}")
+        self._carry_out(lambda: self.supervisor.set_sensor_link(state))
 
     def heartbeat(self) -> None:
         """Note that the decision layer produced a valid decision now (any thread)."""
-        now = time.monotonic_ns()
-        with self._lock:
-            self._last_decision_ns = now
+        self.supervisor.heartbeat()
 
     def stop(self, reason: str, *, wait_s: float = 0.0) -> None:
         """Stop every robot now: zero twist, hold the arm where it is; the gripper is left.
@@ -604,81 +378,19 @@ class EdgeRosNode:
         Any thread. With ``wait_s`` > 0, blocks up to that long until the robots' subscribers
         acknowledged the stop (reliable QoS).
         """
-        self._stop(reason, base=True, arm=True, wait_s=wait_s)
+        self._carry_out(lambda: self.supervisor.stop(reason), wait_s)
 
-    def _stop(self, reason: str, *, base: bool, arm: bool, wait_s: float = 0.0) -> None:
+    def _carry_out(self, decide: Callable[[], Actions], wait_s: float = 0.0) -> None:
         with self._command_lock:
-            send_base, send_arm = self._stop_locked(reason, base=base, arm=arm)
-        if wait_s > 0.0:
-            timeout = Duration(nanoseconds=int(wait_s * 1e9))
-            if send_base:
-                self._twist_pub.wait_for_all_acked(timeout)
-            if send_arm:
-                self._traj_pub.wait_for_all_acked(timeout)
-        for listener in list(self.stop_listeners):
-            listener(reason)
-
-    def _stop_locked(self, reason: str, *, base: bool, arm: bool) -> tuple[bool, bool]:
-        now = time.monotonic_ns()
-        with self._lock:
-            if base:
-                self._base_target = None
-                self._base_deadline_ns = 0
-                self._limiter.reset(now / 1e9)
-            if arm:
-                self._arm_motion_end_ns = 0
-            self._counts["stops"] += 1
-            self._last_stop_reason = reason
-            current = self._joint_positions
-            running = self._program_running
-        send_base = base and self.config.base
-        # No trajectory while the program is not running ("none while false"): the driver
-        # ignores it anyway. A hold needs positions, so none before the first /joint_states.
-        send_arm = (
-            arm
-            and self.config.arm
-            and current is not None
-            and (bool(running) or not self.config.require_program_running)
-        )
-        if send_base:
-            self._send_twist(0.0, 0.0)
-        if send_arm:
-            assert current is not None
-            self._send_hold(current)
-        return send_base, send_arm
+            actions = decide()
+            self._send(actions)
+        self._after_stop(actions, wait_s)
 
     def _on_watchdog(self) -> None:
-        with self._command_lock:
-            self._watchdog_locked()
-
-    def _watchdog_locked(self) -> None:
-        now = time.monotonic_ns()
-        with self._lock:
-            base_expired = self._base_target is not None and now >= self._base_deadline_ns
-            # An arm motion runs to its end while decisions keep coming (a rest decision is
-            # one); when the decision stream stops, the arm holds where it is.
-            arm_expired = (
-                now < self._arm_motion_end_ns
-                and now - self._last_decision_ns >= self.config.motion_timeout_s * 1e9
-            )
-        if base_expired or arm_expired:
-            with self._lock:
-                self._counts["watchdog_stops"] += 1
-            self._stop(
-                f"no command within {self.config.motion_timeout_s * 1000:.0f} ms",
-                base=base_expired,
-                arm=arm_expired,
-            )
+        self._carry_out(self.supervisor.watchdog)
 
     def _on_base_timer(self) -> None:
-        with self._command_lock:
-            now = time.monotonic_ns()
-            with self._lock:
-                target = self._base_target
-                if target is None or now >= self._base_deadline_ns:
-                    return
-                sent = self._limiter.step(target[0], target[1], now / 1e9)
-            self._send_twist(*sent)
+        self._carry_out(self.supervisor.base_tick)
 
     # ----------------------------------------------------------------- messages
     def _send_twist(self, v: float, w: float) -> None:
@@ -707,11 +419,6 @@ class EdgeRosNode:
         self._traj_pub.publish(msg)
         with self._lock:
             self._counts["trajectories"] += 1
-
-    def _send_hold(self, current: tuple[float, ...]) -> None:
-        # The stop the UR driver documents: one point at the current positions, zero velocity,
-        # a short time_from_start (an empty trajectory's hold behaviour varied by release).
-        self._send_trajectory(JointMotion(current, self.config.arm_limits.hold_duration_s))
 
     # ----------------------------------------------------------------- events, diagnostics
     def report_decision(
@@ -767,18 +474,16 @@ class EdgeRosNode:
                 values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()],
             )
 
-        link_level = ok if sensor_link == SENSOR_OK else (
-            error if sensor_link == "disconnected" else warn
+        link_level = ok if sensor_link == SensorState.STREAMING else (
+            error if sensor_link == SensorState.DISCONNECTED else warn
         )
-        with self._lock:
-            counts = dict(self._counts)
-            robots = {
-                "program_running": self._program_running,
-                "joint_state_age_ms": round((time.monotonic_ns() - self._joint_state_t_ns) / 1e6)
-                if self._joint_state_t_ns
-                else None,
-                "last_stop": self._last_stop_reason,
-            }
+        counts = self.counts()
+        age_s = self.supervisor.joint_state_age_s()
+        robots = {
+            "program_running": self.program_running,
+            "joint_state_age_ms": None if age_s is None else round(age_s * 1000),
+            "last_stop": self.supervisor.last_stop_reason,
+        }
         msg = DiagnosticArray()
         msg.header.stamp = self.node.get_clock().now().to_msg()
         msg.status = [
