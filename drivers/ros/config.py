@@ -15,6 +15,8 @@ from edge.errors import ConfigError
 
 GripperInterface = Literal["gripper_command", "parallel_gripper_command"]
 BaseTwist = Literal["stamped", "plain"]
+ExecutorKind = Literal["events", "single_threaded"]
+JointStatesRead = Literal["on_demand", "callback"]
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,14 @@ class RosNodeConfig:
     # The UR driver ignores commands while the program is not running; refuse them rather than
     # queue motion that would start by surprise when someone presses play.
     require_program_running: bool = True
+    # What spins the node's callbacks: rclpy's EventsExecutor (rclpy.experimental; callbacks
+    # queued from C++, no wait set rebuilt in Python on every wake-up) or the
+    # SingleThreadedExecutor. docs/ros.md has the measured CPU of each.
+    executor: ExecutorKind = "events"
+    # /joint_states comes at the UR driver's 125-500 Hz but is needed only when a command or a
+    # stop is decided. "on_demand": a reader that holds the newest sample only, taken when
+    # needed (no Python work per message); "callback": every message converted in the executor.
+    joint_states_read: JointStatesRead = "on_demand"
     arm_limits: ArmLimits = field(default_factory=ArmLimits)
     base_limits: BaseLimits = field(default_factory=BaseLimits)
     gripper_limits: GripperLimits = field(default_factory=GripperLimits)
@@ -66,6 +76,15 @@ class RosNodeConfig:
             raise ConfigError(
                 f"ros.gripper_interface = {self.gripper_interface!r}; allowed "
                 "'gripper_command', 'parallel_gripper_command'"
+            )
+        if self.executor not in ("events", "single_threaded"):
+            raise ConfigError(
+                f"ros.executor = {self.executor!r}; allowed 'events', 'single_threaded'"
+            )
+        if self.joint_states_read not in ("on_demand", "callback"):
+            raise ConfigError(
+                f"ros.joint_states_read = {self.joint_states_read!r}; allowed 'on_demand', "
+                "'callback'"
             )
         if self.base_twist not in ("stamped", "plain"):
             raise ConfigError(

@@ -43,9 +43,10 @@ from geometry_msgs.msg import Twist, TwistStamped
 from rclpy.action import ActionClient
 from rclpy.context import Context
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -55,6 +56,7 @@ from drivers.ros.config import BaseTwist, GripperInterface, RosNodeConfig
 from drivers.ros.limits import JointMotion
 from drivers.ros.supervisor import Actions, CommandOutcome, MotionSupervisor, Status
 from edge.commands import UR3_JOINTS, Command, GripperCommand, command_to_dict
+from edge.cputime import ThreadCpuMeter
 from edge.errors import DeviceError, DeviceTimeoutError
 from edge.sensor import SensorState
 
@@ -66,6 +68,10 @@ __all__ = [
     "RosNodeConfig",
     "Status",
 ]
+
+
+def _never_called(msg: JointState) -> None:
+    """The on-demand /joint_states subscription's callback: no executor spins its node."""
 
 
 def _duration_msg(seconds: float) -> DurationMsg:
@@ -92,7 +98,12 @@ class EdgeRosNode:
         # never be overtaken by a motion command decided before it. Taken before _lock.
         self._command_lock = threading.RLock()
         self._node: Node | None = None
-        self._executor: SingleThreadedExecutor | None = None
+        self._executor: Executor | None = None
+        # On-demand /joint_states: a subscription on a node no executor spins (see start).
+        self._state_node: Node | None = None
+        self._joint_sub: Subscription | None = None
+        self._take_lock = threading.Lock()
+        self._cpu_meter: ThreadCpuMeter | None = None
         self._thread: threading.Thread | None = None
         self._spinning = threading.Event()
         self._closing = False
@@ -130,9 +141,18 @@ class EdgeRosNode:
             self._traj_pub = node.create_publisher(
                 JointTrajectory, cfg.trajectory_topic, qos.COMMANDS
             )
-            node.create_subscription(
-                JointState, cfg.joint_states_topic, self._on_joint_state, qos.SENSOR_DATA
-            )
+            if cfg.joint_states_read == "callback":
+                node.create_subscription(
+                    JointState, cfg.joint_states_topic, self._on_joint_state, qos.SENSOR_DATA
+                )
+            else:
+                # Its reader keeps the newest sample (depth 1) and nothing runs per message:
+                # the executor never sees this node; _refresh_joint_state takes the sample.
+                self._state_node = Node(f"{cfg.node_name}_joint_states",
+                                        namespace=cfg.namespace, context=self._context)
+                self._joint_sub = self._state_node.create_subscription(
+                    JointState, cfg.joint_states_topic, _never_called, qos.LATEST_STATE
+                )
             node.create_subscription(
                 Bool, cfg.program_running_topic, self._on_program_running, qos.ROBOT_STATUS_LATCHED
             )
@@ -141,7 +161,8 @@ class EdgeRosNode:
             self._twist_pub = node.create_publisher(
                 twist_type, cfg.resolved_base_topic, qos.COMMANDS
             )
-            node.create_timer(1.0 / cfg.base_rate_hz, self._on_base_timer)
+            self._base_timer = node.create_timer(1.0 / cfg.base_rate_hz, self._on_base_timer)
+            self._base_timer.cancel()  # runs only while a base velocity is in force
         if cfg.gripper:
             if cfg.gripper_interface == "gripper_command":
                 from control_msgs.action import GripperCommand as GripperAction
@@ -149,13 +170,17 @@ class EdgeRosNode:
                 from control_msgs.action import ParallelGripperCommand as GripperAction
             self._gripper_action_type = GripperAction
             self._gripper_client = ActionClient(node, GripperAction, cfg.gripper_action)
-            # Goals are sent from the executor thread: ActionClient.send_goal_async records
-            # its pending request only after sending it, racing a fast reply from another thread.
-            self._gripper_wake = node.create_guard_condition(self._on_gripper_wake)
         self._events_pub = node.create_publisher(String, cfg.events_topic, qos.EVENTS)
         self._diag_pub = node.create_publisher(DiagnosticArray, cfg.diagnostics_topic, qos.EVENTS)
-        node.create_timer(cfg.watchdog_period_s, self._on_watchdog)
-        self._executor = SingleThreadedExecutor(context=self._context)
+        self._watchdog_timer = node.create_timer(cfg.watchdog_period_s, self._on_watchdog)
+        self._watchdog_timer.cancel()  # runs only while something can expire
+        self._cpu_meter = ThreadCpuMeter()
+        if cfg.executor == "events":
+            from rclpy.experimental import EventsExecutor
+
+            self._executor = EventsExecutor(context=self._context)
+        else:
+            self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(node)
         self._thread = threading.Thread(target=self._spin, name="ros-executor", daemon=True)
         self._thread.start()
@@ -167,7 +192,9 @@ class EdgeRosNode:
         self._spinning.set()
         while self._context.ok() and not self._closing:
             try:
-                self._executor.spin_once(timeout_sec=0.05)
+                # Nothing polls: close() wakes the executor, so the timeout only bounds how
+                # long a lost wake-up could delay the exit.
+                self._executor.spin_once(timeout_sec=0.5)
             except ExternalShutdownException:
                 return  # the context was shut down elsewhere (a signal): close() does the rest
             except Exception as exc:  # the watchdog must outlive a bad callback
@@ -189,12 +216,18 @@ class EdgeRosNode:
         if self._context is not None and self._context.ok():
             self.stop("node closing", wait_s=stop_wait_s)
         self._closing = True
+        if self._executor is not None:
+            self._executor.wake()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         if self._executor is not None:
             self._executor.shutdown(timeout_sec=1.0)
         self._node.destroy_node()
         self._node = None
+        if self._state_node is not None:
+            self._state_node.destroy_node()
+            self._state_node = None
+            self._joint_sub = None
         if self._own_context and self._context is not None:
             self._context.try_shutdown()
         self.uninstall_signal_handlers()
@@ -243,11 +276,32 @@ class EdgeRosNode:
         t_ns = time.monotonic_ns()  # stamped on arrival, before any processing
         self.supervisor.joint_state(msg.name, msg.position, t_ns)
 
+    def _refresh_joint_state(self) -> None:
+        """Hand the newest on-demand /joint_states sample, if a new one came, to the supervisor.
+
+        Takes at most one sample (the reader holds one); about 0.1-0.3 ms, never blocks.
+        """
+        sub = self._joint_sub
+        if sub is None:
+            return
+        with self._take_lock:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        if taken is None:
+            return  # nothing new since the last take: the supervisor's sample stands
+        msg, info = taken
+        # The reader stamped the arrival with the system clock; the supervisor's clock is
+        # monotonic, so carry the age over. A wall-clock step while the sample waited shifts
+        # the age by the step (clamped at zero).
+        age_ns = max(0, time.time_ns() - int(info["received_timestamp"]))
+        self.supervisor.joint_state(msg.name, msg.position, time.monotonic_ns() - age_ns)
+
     def _on_program_running(self, msg: Bool) -> None:
         self.supervisor.program_running(bool(msg.data))
 
     @property
     def joint_positions(self) -> tuple[float, ...] | None:
+        """The newest UR3 joint positions (any age); None before the first /joint_states."""
+        self._refresh_joint_state()
         return self.supervisor.joint_positions
 
     @property
@@ -273,10 +327,23 @@ class EdgeRosNode:
             and self._gripper_client.server_is_ready()
         )
         with self._command_lock:
+            self._refresh_joint_state()
             outcome, actions = self.supervisor.command(command, gripper_ready=ready)
             self._send(actions)
+            self._wake_timers()
         self._after_stop(actions)
         return outcome
+
+    def _wake_timers(self) -> None:
+        """Start the watchdog and the base timer if a motion needs them (_command_lock held).
+
+        They sleep otherwise: nothing wakes the executor while the robots stand still.
+        """
+        if self._watchdog_timer.is_canceled() and self.supervisor.needs_watchdog():
+            self._watchdog_timer.reset()
+        if (self.config.base and self._base_timer.is_canceled()
+                and self.supervisor.base_in_force()):
+            self._base_timer.reset()
 
     def _send(self, actions: Actions) -> None:
         """Send what the supervisor decided (called with _command_lock held)."""
@@ -287,7 +354,11 @@ class EdgeRosNode:
         if actions.gripper_goal is not None:
             with self._lock:
                 self._gripper_pending = actions.gripper_goal
-            self._gripper_wake.trigger()
+            # Goals are sent from the executor thread: ActionClient.send_goal_async records
+            # its pending request only after sending it, racing a fast reply from another thread.
+            # A task, not a guard condition: the EventsExecutor has no guard conditions.
+            assert self._executor is not None
+            self._executor.create_task(self._on_gripper_wake)
 
     def _after_stop(self, actions: Actions, wait_s: float = 0.0) -> None:
         """For a stop: wait up to ``wait_s`` for the robots' acks, then tell the listeners."""
@@ -382,15 +453,22 @@ class EdgeRosNode:
 
     def _carry_out(self, decide: Callable[[], Actions], wait_s: float = 0.0) -> None:
         with self._command_lock:
+            self._refresh_joint_state()  # a hold holds where the arm is now
             actions = decide()
             self._send(actions)
         self._after_stop(actions, wait_s)
 
     def _on_watchdog(self) -> None:
-        self._carry_out(self.supervisor.watchdog)
+        with self._command_lock:
+            self._carry_out(self.supervisor.watchdog)
+            if not self.supervisor.needs_watchdog():
+                self._watchdog_timer.cancel()
 
     def _on_base_timer(self) -> None:
-        self._carry_out(self.supervisor.base_tick)
+        with self._command_lock:
+            self._carry_out(self.supervisor.base_tick)
+            if not self.supervisor.base_in_force():
+                self._base_timer.cancel()
 
     # ----------------------------------------------------------------- messages
     def _send_twist(self, v: float, w: float) -> None:
@@ -461,7 +539,9 @@ class EdgeRosNode:
         """Publish a DiagnosticArray: sensor link, pipeline drops and latency, model, robots.
 
         ``sensor`` adds the armband's counters (lost notifications, reconnects, ...) to the
-        sensor status. Any thread; does not block.
+        sensor status. The pipeline status also carries this process's CPU since the previous
+        call, from /proc: ``cpu.process_percent`` and ``cpu.<thread name>`` (percent of one
+        core, Python thread names). Any thread; does not block (reads one /proc file a thread).
         """
         ok, warn, error = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
@@ -478,19 +558,25 @@ class EdgeRosNode:
             error if sensor_link == SensorState.DISCONNECTED else warn
         )
         counts = self.counts()
+        self._refresh_joint_state()
         age_s = self.supervisor.joint_state_age_s()
         robots = {
             "program_running": self.program_running,
             "joint_state_age_ms": None if age_s is None else round(age_s * 1000),
             "last_stop": self.supervisor.last_stop_reason,
         }
+        report = self._cpu_meter.sample() if self._cpu_meter is not None else None
+        cpu = {} if report is None else {
+            "cpu.process_percent": round(report.total_percent, 1),
+            **{f"cpu.{name}": pct for name, pct in report.by_name().items() if pct > 0},
+        }
         msg = DiagnosticArray()
         msg.header.stamp = self.node.get_clock().now().to_msg()
         msg.status = [
             status("sensor", link_level, sensor_link, {"state": sensor_link, **(sensor or {})}),
-            status("pipeline", warn if any(drops.values()) else ok, "drops and latency",
+            status("pipeline", warn if any(drops.values()) else ok, "drops, latency, CPU",
                    {**{f"drops.{k}": v for k, v in drops.items()},
-                    **{f"latency_ms.{k}": v for k, v in latency_ms.items()}}),
+                    **{f"latency_ms.{k}": v for k, v in latency_ms.items()}, **cpu}),
             status("model", ok, model, {"model": model, **(extra or {})}),
             status("robots", ok, "commands", {**counts, **robots}),
         ]

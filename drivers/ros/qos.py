@@ -39,6 +39,15 @@ ROBOT_STATUS_LATCHED = QoSProfile(
 # subscription matches both reliable and best-effort publishers.
 SENSOR_DATA: QoSProfile = qos_profile_sensor_data
 
+# /joint_states read on demand: the reader holds only the newest sample, so a take returns it
+# and nothing older; best effort matches both reliable and best-effort publishers.
+LATEST_STATE = QoSProfile(
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+)
+
 # Publishers of high-rate state in the simulators (the real joint_state_broadcaster is reliable
 # with the default depth of 10).
 STATE_PUBLISHER = QoSProfile(

@@ -184,6 +184,11 @@ class MotionSupervisor:
         with self._lock:
             return self._base_target is not None or self.clock() < self._arm_motion_end_ns
 
+    def base_in_force(self) -> bool:
+        """Whether a base velocity is being re-sent (the node's base timer runs only then)."""
+        with self._lock:
+            return self._base_target is not None and self.clock() < self._base_deadline_ns
+
     # ----------------------------------------------------------------- commands
     def heartbeat(self) -> None:
         """The decision layer produced a valid decision now (it keeps an arm motion alive)."""
