@@ -20,9 +20,13 @@ the robots (zero twist; a trajectory holding the current positions) when that ti
 once when the sensor's state is anything but ``SensorState.STREAMING``, on ``Stop``, on
 SIGINT/SIGTERM (``install_signal_handlers``) and on ``close``.
 
-Threads: one SingleThreadedExecutor spins in its own thread (the measured fastest and most
-predictable choice on these 2-core machines); ``publish`` and the other public methods may be
-called from any plain Python thread. Recognition never lives here.
+Threads: one executor spins in its own thread, ``ros-executor``: rclpy's EventsExecutor by
+default (``RosNodeConfig.executor``), which queues callbacks from C++ instead of rebuilding a
+wait set in Python on every wake-up. Nothing wakes it while the robots stand still: /joint_states
+is taken on demand from a reader that keeps the newest sample (``joint_states_read``), and the
+watchdog and base timers run only while a motion can expire (docs/ros.md has the measured CPU).
+``publish`` and the other public methods may be called from any plain Python thread.
+Recognition never lives here.
 """
 
 from __future__ import annotations
