@@ -220,8 +220,8 @@ class EdgeRosNode:
         if self._context is not None and self._context.ok():
             self.stop("node closing", wait_s=stop_wait_s)
         self._closing = True
-        if self._executor is not None:
-            self._executor.wake()
+        if self._executor is not None and self._context is not None and self._context.ok():
+            self._executor.wake()  # out of spin_once now, not at its timeout
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         if self._executor is not None:
@@ -288,16 +288,18 @@ class EdgeRosNode:
         sub = self._joint_sub
         if sub is None:
             return
+        # Held until the supervisor has the sample: two threads taking at once must not hand
+        # it an older sample after a newer one.
         with self._take_lock:
             taken = sub.handle.take_message(sub.msg_type, sub.raw)
-        if taken is None:
-            return  # nothing new since the last take: the supervisor's sample stands
-        msg, info = taken
-        # The reader stamped the arrival with the system clock; the supervisor's clock is
-        # monotonic, so carry the age over. A wall-clock step while the sample waited shifts
-        # the age by the step (clamped at zero).
-        age_ns = max(0, time.time_ns() - int(info["received_timestamp"]))
-        self.supervisor.joint_state(msg.name, msg.position, time.monotonic_ns() - age_ns)
+            if taken is None:
+                return  # nothing new since the last take: the supervisor's sample stands
+            msg, info = taken
+            # The reader stamped the arrival with the system clock; the supervisor's clock is
+            # monotonic, so carry the age over. A wall-clock step while the sample waited
+            # shifts the age by the step (clamped at zero).
+            age_ns = max(0, time.time_ns() - int(info["received_timestamp"]))
+            self.supervisor.joint_state(msg.name, msg.position, time.monotonic_ns() - age_ns)
 
     def _on_program_running(self, msg: Bool) -> None:
         self.supervisor.program_running(bool(msg.data))
