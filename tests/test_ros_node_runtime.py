@@ -62,6 +62,9 @@ def test_joint_states_from_a_publisher_reach_the_supervisor(executor: str,
             while not stop.is_set():
                 positions = [0.001 * k, *HOME[1:]]
                 pub.publish(JointState(name=list(UR3_JOINTS), position=positions))
+                # A gripper's own broadcaster on the same topic, after every arm message: it
+                # must not hide the arm's state (JointState has no key; one reader queue).
+                pub.publish(JointState(name=["robotiq_85_left_knuckle_joint"], position=[0.1]))
                 k += 1
                 time.sleep(0.008)
 

@@ -150,8 +150,8 @@ class EdgeRosNode:
                     JointState, cfg.joint_states_topic, self._on_joint_state, qos.SENSOR_DATA
                 )
             else:
-                # Its reader keeps the newest sample (depth 1) and nothing runs per message:
-                # the executor never sees this node; _refresh_joint_state takes the sample.
+                # Its reader keeps the newest samples (qos.LATEST_STATE) and nothing runs per
+                # message: no executor sees this node; _refresh_joint_state takes the samples.
                 self._state_node = Node(f"{cfg.node_name}_joint_states",
                                         namespace=cfg.namespace, context=self._context)
                 self._joint_sub = self._state_node.create_subscription(
@@ -281,25 +281,25 @@ class EdgeRosNode:
         self.supervisor.joint_state(msg.name, msg.position, t_ns)
 
     def _refresh_joint_state(self) -> None:
-        """Hand the newest on-demand /joint_states sample, if a new one came, to the supervisor.
+        """Hand the on-demand /joint_states samples that came since the last read to the supervisor.
 
-        Takes at most one sample (the reader holds one); about 0.1-0.3 ms, never blocks.
+        Takes what the reader holds, oldest first (at most ``qos.LATEST_STATE.depth``, about
+        0.1-0.3 ms each); the supervisor keeps the newest of the UR3's. Never blocks.
         """
         sub = self._joint_sub
         if sub is None:
             return
-        # Held until the supervisor has the sample: two threads taking at once must not hand
+        # Held until the supervisor has the samples: two threads reading at once must not hand
         # it an older sample after a newer one.
         with self._take_lock:
-            taken = sub.handle.take_message(sub.msg_type, sub.raw)
-            if taken is None:
-                return  # nothing new since the last take: the supervisor's sample stands
-            msg, info = taken
-            # The reader stamped the arrival with the system clock; the supervisor's clock is
-            # monotonic, so carry the age over. A wall-clock step while the sample waited
-            # shifts the age by the step (clamped at zero).
-            age_ns = max(0, time.time_ns() - int(info["received_timestamp"]))
-            self.supervisor.joint_state(msg.name, msg.position, time.monotonic_ns() - age_ns)
+            while (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+                msg, info = taken
+                # The reader stamped the arrival with the system clock; the supervisor's clock
+                # is monotonic, so carry the age over. A wall-clock step while the sample
+                # waited shifts the age by the step (clamped at zero).
+                age_ns = max(0, time.time_ns() - int(info["received_timestamp"]))
+                self.supervisor.joint_state(msg.name, msg.position,
+                                            time.monotonic_ns() - age_ns)
 
     def _on_program_running(self, msg: Bool) -> None:
         self.supervisor.program_running(bool(msg.data))

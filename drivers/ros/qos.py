@@ -39,13 +39,16 @@ ROBOT_STATUS_LATCHED = QoSProfile(
 # subscription matches both reliable and best-effort publishers.
 SENSOR_DATA: QoSProfile = qos_profile_sensor_data
 
-# /joint_states read on demand: the reader holds only the newest sample, so a take returns it
-# and nothing older; best effort matches both reliable and best-effort publishers.
+# /joint_states read on demand: the reader holds only the newest few samples, and a read takes
+# them all and keeps the newest of the arm's. Not depth 1: JointState has no key, so another
+# robot publishing on the topic (a gripper's own broadcaster) would push the arm's only sample
+# out; 4 leaves room for such a publisher interleaving. Best effort matches both reliable and
+# best-effort publishers.
 LATEST_STATE = QoSProfile(
     reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,
     history=HistoryPolicy.KEEP_LAST,
-    depth=1,
+    depth=4,
 )
 
 # Publishers of high-rate state in the simulators (the real joint_state_broadcaster is reliable
