@@ -5,11 +5,14 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.ros.config import RosNodeConfig
-from drivers.ros.limits import BaseLimits
+from drivers.ros.limits import BaseLimits, trajectory_violations
 from drivers.ros.supervisor import NOTHING, Actions, MotionSupervisor
 from edge.commands import (
     UR3_JOINTS,
@@ -335,3 +338,71 @@ def test_the_supervisor_imports_no_ros() -> None:
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=False)
     assert result.returncode == 0, result.stderr
+
+
+def test_base_in_force_only_until_the_dead_man_time(clock: FakeClock) -> None:
+    sup = make(clock)
+    assert not sup.base_in_force()
+    sup.command(BaseVelocity(0.2, 0.0))
+    assert sup.base_in_force()
+    clock.advance_ms(300)
+    assert not sup.base_in_force()  # the base timer may sleep; the watchdog still stops it
+    assert sup.watchdog().twist == (0.0, 0.0)
+
+
+wild = st.floats(allow_nan=True, allow_infinity=True, width=64) | st.floats(-10, 10)
+any_command = st.one_of(
+    st.builds(JointJog, st.sampled_from((*UR3_JOINTS, "elbow")), wild),
+    st.builds(JointTarget, st.tuples(*[wild] * 6)),
+    st.builds(BaseVelocity, wild, wild),
+    st.builds(GripperCommand, wild, wild),
+    st.just(Stop()),
+)
+events = st.one_of(
+    st.tuples(st.just("command"), any_command),
+    st.tuples(st.just("tick"), st.integers(0, 400)),  # ms, then watchdog + base tick
+    st.tuples(st.just("link"), st.sampled_from(list(SensorState))),
+)
+
+
+@given(stream=st.lists(events, min_size=1, max_size=40))
+@settings(max_examples=150, deadline=None)
+def test_whatever_happens_nothing_sent_leaves_the_limits(stream: list[tuple[str, Any]]) -> None:
+    """Random commands, clock jumps and sensor changes, no ROS: every twist and trajectory the
+    supervisor returns is inside the base's and the arm's limits."""
+    clock = FakeClock()
+    sup = make(clock)
+    cfg = sup.config
+    lim, arm = cfg.base_limits, cfg.arm_limits
+    v_prev, w_prev, t_prev = 0.0, 0.0, None
+    for kind, value in stream:
+        if kind == "command":
+            _, out = sup.command(value, gripper_ready=True)
+            actions = [out]
+        elif kind == "tick":
+            clock.advance_ms(value)
+            actions = [sup.watchdog(), sup.base_tick()]
+        else:
+            actions = [sup.set_sensor_link(value)]
+        for a in actions:
+            if a.twist is not None:
+                v, w = a.twist
+                assert abs(v) <= lim.max_linear and abs(w) <= lim.max_angular
+                dt = lim.max_step_s if t_prev is None else min(
+                    (clock.t_ns - t_prev) / 1e9, lim.max_step_s)
+                if a.stop_reason is None:  # speeding up is ramped; a stop may jump to zero
+                    assert abs(v - v_prev) <= lim.max_linear_accel * dt + 1e-9
+                    assert abs(w - w_prev) <= lim.max_angular_accel * dt + 1e-9
+                v_prev, w_prev, t_prev = v, w, clock.t_ns
+            if a.trajectory is not None:
+                start = sup.joint_positions
+                assert start is not None
+                assert trajectory_violations(start, a.trajectory.positions, [0.0] * 6,
+                                             a.trajectory.duration_s) == []
+                assert all(abs(p - q) <= arm.max_step_rad + 1e-9
+                           for p, q in zip(a.trajectory.positions, start, strict=True))
+                sup.joint_state(UR3_JOINTS, a.trajectory.positions)  # the arm arrives
+            if a.gripper_goal is not None:
+                position, effort = a.gripper_goal
+                assert 0.0 <= position <= cfg.gripper_limits.closed_position_rad
+                assert 0.0 <= effort <= cfg.gripper_limits.max_effort
