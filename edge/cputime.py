@@ -197,6 +197,12 @@ def machine_busy_ticks() -> tuple[int, int]:
     return sum(fields) - idle, sum(fields)
 
 
+def machine_busy_percent(before: tuple[int, int], after: tuple[int, int]) -> float | None:
+    """Percent of all CPUs busy between two ``machine_busy_ticks`` readings (None if no tick)."""
+    total = after[1] - before[1]
+    return round(100.0 * (after[0] - before[0]) / total, 1) if total else None
+
+
 def measure_window(
     pid: int | None, seconds: float, names: Callable[[], Mapping[int, str]] | None,
     sleep: Callable[[float], None] = time.sleep,
@@ -211,9 +217,7 @@ def measure_window(
     load_before, busy_before = machine_load(), machine_busy_ticks()
     sleep(seconds)
     report = meter.sample()
-    busy_after = machine_busy_ticks()
-    total = busy_after[1] - busy_before[1]
-    machine = 100.0 * (busy_after[0] - busy_before[0]) / total if total else float("nan")
+    machine = machine_busy_percent(busy_before, machine_busy_ticks())
     assert report is not None
     return {
         "pid": os.getpid() if pid is None else pid,
@@ -221,7 +225,7 @@ def measure_window(
         "table": report.table(),
         "load_before": load_before,
         "load_after": machine_load(),
-        "machine_busy_percent_of_all_cpus": round(machine, 1),
+        "machine_busy_percent_of_all_cpus": machine,
     }
 
 

@@ -25,7 +25,13 @@ from pathlib import Path
 from typing import Any
 
 from edge.commands import GripperCommand, JointJog
-from edge.cputime import ThreadCpuMeter, machine_busy_ticks, machine_load, python_thread_names
+from edge.cputime import (
+    ThreadCpuMeter,
+    machine_busy_percent,
+    machine_busy_ticks,
+    machine_load,
+    python_thread_names,
+)
 from edge.errors import DeviceTimeoutError
 
 # Plain strings, not the config's Literal types: the bench also runs against older trees
@@ -105,8 +111,7 @@ def run(seconds: float, executor: str | None, joint_states: str | None) -> dict[
     finally:
         robots.terminate()
         robots.wait(10)
-    busy_after = machine_busy_ticks()
-    total = busy_after[1] - busy_before[1]
+    busy = machine_busy_percent(busy_before, machine_busy_ticks())
     assert report is not None
     return {
         "executor": executor,
@@ -116,8 +121,7 @@ def run(seconds: float, executor: str | None, joint_states: str | None) -> dict[
         "counts": counts,
         "load_before": load_before,
         "load_after": machine_load(),
-        "machine_busy_percent_of_all_cpus":
-            round(100.0 * (busy_after[0] - busy_before[0]) / total, 1) if total else None,
+        "machine_busy_percent_of_all_cpus": busy,
     }
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -178,7 +179,8 @@ class EdgeRosNode:
         self._diag_pub = node.create_publisher(DiagnosticArray, cfg.diagnostics_topic, qos.EVENTS)
         self._watchdog_timer = node.create_timer(cfg.watchdog_period_s, self._on_watchdog)
         self._watchdog_timer.cancel()  # runs only while something can expire
-        self._cpu_meter = ThreadCpuMeter()
+        # Per-thread CPU for the diagnostics, where the kernel has /proc (Linux: every device).
+        self._cpu_meter = ThreadCpuMeter() if os.path.isdir("/proc/self/task") else None
         if cfg.executor == "events":
             from rclpy.experimental import EventsExecutor
 
