@@ -40,6 +40,7 @@ from app.profile import Profile, check_model_fits_sensor, load_profile
 from app.report import Reporter
 from app.signals import Interrupted, signals_raise
 from drivers.ros.config import node_config
+from drivers.ros.supervisor import CommandOutcome
 from edge.acquisition import RingWindows
 from edge.commands import CartesianStep, Command
 from edge.decision import Decision, DecisionLayer
@@ -98,8 +99,6 @@ class RosSink:
                         raise SafetyError(f"{command} refused: no /joint_states received yet")
                     command = cartesian_step_target(joints, command, self.step_limits)
                 except SafetyError as exc:
-                    from drivers.ros.node import CommandOutcome
-
                     # The refusal and its reason go into the events like the node's own.
                     outcome = CommandOutcome(command, "refused", str(exc), time.monotonic_ns())
                     raise

@@ -6,8 +6,7 @@ The runtime produces these; only ``drivers.ros`` turns them into messages. Units
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 UR3_JOINTS: tuple[str, ...] = (
@@ -68,7 +67,7 @@ Command = GripperCommand | JointJog | JointTarget | CartesianStep | BaseVelocity
 
 
 def command_to_dict(command: Command | None) -> dict[str, Any] | None:
-    """A JSON-ready form of a command: ``{"type": name, **fields}``, or None."""
+    """A JSON-ready form of a command: ``{"type": class name, **fields}``, or None for None."""
     if command is None:
         return None
-    return {"type": type(command).__name__, **dataclasses.asdict(command)}
+    return {"type": type(command).__name__, **asdict(command)}
