@@ -1,0 +1,306 @@
+"""Sentence accuracy on held-out people: ``python -m export.sentences_eval`` (the function
+``evaluate_sentences_per_user`` is what ``edge-eval --pipeline sentences`` is to call).
+
+For each person: calibrate the shipped model on the calibration cycles with ``edge-calibrate``'s
+method (as ``edge-eval --protocol per-user`` does), then spell every sentence of a script by
+concatenating that person's *test-cycle* recordings of the gestures the profile maps to the
+code's signs (sign segments back to back, then rest from a neutral recording), cut the stream
+into the runtime's windows, and run them through ``edge.inference.Classifier`` (the runtime's
+onnxruntime path), the profile's ``DecisionLayer`` and the ``SentenceLayer``, in process.
+
+The recogniser's substitution probabilities come from the person's calibration data only
+(never from the test cycles): by default cross-validated inside it (calibrate on all
+calibration cycles but one, count the confusions on the held-out one, for each one in turn).
+
+Reports sentence accuracy, repeat rate, wrong-command rate and missed rate, with per-sign
+accuracy, per person and pooled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edge.config import load_profile, read_toml
+from edge.decision import DecisionLayer
+from edge.errors import ConfigError, DatasetError, GestureEdgeError
+from edge.inference import Classifier
+from edge.manifest import load_manifest
+from edge.preprocess import sliding_windows
+from edge.sentences import (
+    Codebook,
+    Confusion,
+    ScriptedSentence,
+    SentenceSettings,
+    build_layer,
+    load_codebook,
+    replay_sentences,
+    score_sentences,
+    sentence_settings_from_dict,
+)
+from export.calibrate import CalibrationConfig, calibrate
+from export.data import Dataset, Recording, load_dataset
+from export.evaluate import eval_persons, predict_recordings, split_for_person
+from export.train import Log
+
+NS_PER_SAMPLE = 5_000_000  # 200 Hz
+CONFUSION_SOURCES = ("calibration-cv", "calibration-fit", "uniform")
+
+
+@dataclass(frozen=True)
+class SentenceScript:
+    """What to spell: sentences in their states, how long each sign and rest lasts, passes."""
+
+    sentences: tuple[tuple[str, str], ...]  # (command, state)
+    sign_s: float
+    rest_s: float
+    lead_s: float
+    passes: int
+    # Each pass starts every sign this much later into its recording (variety, not replicas).
+    offset_step_s: float
+
+
+def load_script(path: Path, codebook: Codebook) -> SentenceScript:
+    """Read an evaluation script (``profiles/sentences/eval-script.toml``) and check it."""
+    doc = read_toml(path, "sentence script")
+    allowed = {"sentence", "sign_s", "rest_s", "lead_s", "passes", "offset_step_s"}
+    unknown = sorted(set(doc) - allowed)
+    if unknown:
+        raise ConfigError(f"sentence script {path}: unknown field {unknown[0]!r}; allowed: "
+                          f"{sorted(allowed)}")
+    rows = doc.get("sentence")
+    if not isinstance(rows, list) or not rows:
+        raise ConfigError(f"sentence script {path}: needs [[sentence]] tables")
+    out = []
+    for i, row in enumerate(rows):
+        cmd, state = row.get("command"), row.get("state", codebook.initial_state)
+        if cmd not in codebook.commands:
+            raise ConfigError(f"sentence script {path}: sentence {i} command {cmd!r} is not in "
+                              f"the codebook; allowed: {sorted(codebook.commands)}")
+        if cmd not in codebook.prior(state):
+            raise ConfigError(f"sentence script {path}: sentence {i} {cmd!r} is not expected "
+                              f"in state {state!r}; that state expects "
+                              f"{sorted(codebook.prior(state))}")
+        out.append((cmd, state))
+    script = SentenceScript(tuple(out), float(doc.get("sign_s", 1.5)),
+                            float(doc.get("rest_s", 2.0)), float(doc.get("lead_s", 2.0)),
+                            int(doc.get("passes", 1)), float(doc.get("offset_step_s", 0.5)))
+    if script.sign_s <= 0 or script.rest_s <= 0 or script.lead_s <= 0 or script.passes < 1:
+        raise ConfigError(f"sentence script {path}: sign_s, rest_s, lead_s must be > 0 and "
+                          f"passes >= 1; got {script}")
+    return script
+
+
+def _segment(rec: Recording, n: int, offset: int) -> np.ndarray:
+    """``n`` samples of ``rec`` from ``offset`` on, looping the file as the simulator does."""
+    data = rec.data
+    idx = (offset + np.arange(n)) % len(data)
+    return data[idx]
+
+
+def spell(script: SentenceScript, codebook: Codebook, settings: SentenceSettings,
+          recordings: Sequence[Recording], classes: Sequence[str]
+          ) -> tuple[np.ndarray, list[ScriptedSentence]]:
+    """The sample stream spelling every sentence of ``script`` from ``recordings``.
+
+    Sign j of a sentence in pass k comes from the ``(k + j)``-th recording (cyclically) of its
+    gesture, starting ``k * offset_step_s`` into it; rest is the neutral recordings in turn.
+    Returns samples ``(N, C)`` int16 and the sentences' intervals (sample times at 200 Hz).
+    """
+    gesture_of = {sign: label for label, sign in settings.signs.items()}
+    rest_labels = settings.rest or ("neutral",)
+    by_label: dict[str, list[Recording]] = {}
+    for r in recordings:
+        by_label.setdefault(classes[r.label], []).append(r)
+    rests = [r for label in rest_labels for r in by_label.get(label, [])]
+    for sign in codebook.symbols:
+        if not by_label.get(gesture_of[sign]):
+            raise DatasetError(f"no test recording of {gesture_of[sign]!r} (sign {sign})")
+    if not rests:
+        raise DatasetError(f"no test recording of rest {list(rest_labels)}")
+    rate = 1e9 / NS_PER_SAMPLE
+    n_sign, n_rest, n_lead = (round(s * rate) for s in (script.sign_s, script.rest_s,
+                                                        script.lead_s))
+    blocks = [_segment(rests[0], n_lead, 0)]
+    pos = n_lead
+    out: list[ScriptedSentence] = []
+    k_rest = 1
+    for k in range(script.passes):
+        offset = round(k * script.offset_step_s * rate)
+        for cmd, state in script.sentences:
+            start = pos
+            for j, sign in enumerate(codebook.commands[cmd].signs):
+                recs = by_label[gesture_of[sign]]
+                blocks.append(_segment(recs[(k + j) % len(recs)], n_sign, offset))
+                pos += n_sign
+            blocks.append(_segment(rests[k_rest % len(rests)], n_rest, offset))
+            k_rest += 1
+            pos += n_rest
+            out.append(ScriptedSentence(cmd, state, start * NS_PER_SAMPLE, pos * NS_PER_SAMPLE))
+    return np.concatenate(blocks), out
+
+
+def stream_probabilities(clf: Classifier, samples: np.ndarray, batch: int = 4096
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Every runtime window of ``samples`` (manifest window and stride), its newest sample's
+    time and its class probabilities."""
+    pre = clf.preprocessing
+    x = sliding_windows(samples, pre.window, pre.stride)
+    t = (np.arange(len(x), dtype=np.int64) * pre.stride + pre.window - 1) * NS_PER_SAMPLE
+    probs = np.concatenate([clf.predict_batch(x[i:i + batch]) for i in range(0, len(x), batch)])
+    return t, probs
+
+
+def calibration_confusion(manifest_path: Path, cal: Sequence[Recording], classes: Sequence[str],
+                          tmp: Path, variant: str, threads: int) -> Confusion:
+    """Confusions counted by cross-validation inside the calibration recordings only."""
+    manifest = load_manifest(manifest_path)
+    cycles = sorted({(r.session, r.cycle) for r in cal})
+    if len(cycles) < 2:
+        raise DatasetError("calibration-cv needs at least two calibration cycles")
+    counts = np.zeros((len(classes), len(classes)))
+    for held in cycles:
+        fit = [r for r in cal if (r.session, r.cycle) != held]
+        test = [r for r in cal if (r.session, r.cycle) == held]
+        folder = calibrate(manifest, fit, tuple(classes), tmp / f"cv-{held[0]}-{held[1]}",
+                           CalibrationConfig(threads=threads), log=lambda s: None)
+        clf = Classifier.from_manifest(folder.out, variant, threads=threads, force=True)
+        pred, y, _ = predict_recordings(clf, test)
+        np.add.at(counts, (y, pred), 1.0)
+    return Confusion(tuple(classes), counts, "cross-validation inside the calibration cycles")
+
+
+def evaluate_sentences_per_user(model: str | Path, ds: Dataset, persons: Sequence[str],
+                                settings: SentenceSettings, settings_base: Path,
+                                profile_path: Path, script_path: Path, *,
+                                calibration_cycles: Sequence[int] = (0, 1),
+                                calibration_session: str | None = None,
+                                variant: str = "int8", confusion_source: str = "calibration-cv",
+                                threads: int = 2, log: Log = print) -> dict[str, Any]:
+    """Calibrate per person, spell the script from their test recordings, score sentences.
+
+    Blocks for the whole evaluation (about a minute per person on two cores: three
+    calibrations and onnxruntime over every window).
+    """
+    if confusion_source not in CONFUSION_SOURCES:
+        raise ConfigError(f"confusion source {confusion_source!r}; allowed: "
+                          f"{list(CONFUSION_SOURCES)}")
+    manifest = load_manifest(model)
+    classes = tuple(ds.classes)
+    profile = load_profile(profile_path)
+    decision_cfg = profile.decision_config(classes)
+    codebook = load_codebook(settings.resolve(settings.codebook, settings_base))
+    script = load_script(script_path, codebook)
+    per_person: dict[str, Any] = {}
+    pooled_script: list[ScriptedSentence] = []
+    pooled_events = []
+    shift = 0
+    with tempfile.TemporaryDirectory(prefix="sentences-eval-") as tmpdir:
+        tmp = Path(tmpdir)
+        for person in persons:
+            cal, test, protocol = split_for_person(ds, person, calibration_session,
+                                                   calibration_cycles)
+            folder = calibrate(manifest, cal, classes, tmp / person,
+                               CalibrationConfig(threads=threads), log=lambda s: None)
+            clf = Classifier.from_manifest(folder.out, variant, threads=threads, force=True)
+            if confusion_source == "calibration-cv":
+                confusion: Confusion | None = calibration_confusion(
+                    manifest.path, cal, classes, tmp / f"{person}-cv", variant, threads)
+            elif confusion_source == "calibration-fit":
+                pred, y, _ = predict_recordings(clf, cal)
+                confusion = Confusion.from_predictions(y, pred, classes, "calibration fit")
+            else:
+                confusion = None
+            layer = build_layer(settings, classes, base=settings_base, decision=decision_cfg,
+                                confusion=confusion)
+            samples, sentences = spell(script, codebook, settings, test, classes)
+            t, probs = stream_probabilities(clf, samples)
+            events = replay_sentences(t, probs, layer, DecisionLayer(decision_cfg), sentences)
+            score = score_sentences(sentences, events, codebook)
+            score["protocol"] = protocol
+            per_person[person] = score
+            log(f"  {person}: sentences {score['sentence_accuracy'] * 100:.1f} % right, "
+                f"{score['repeat_rate'] * 100:.1f} % repeat, "
+                f"{score['wrong_command_rate'] * 100:.1f} % wrong, "
+                f"{score['missed_rate'] * 100:.1f} % missed; signs "
+                f"{score['sign_accuracy'] * 100:.1f} % ({score['sentences']} sentences, "
+                f"{score['corrected_right']} right after correction)")
+            # Pool on one time line so intervals of different persons never overlap.
+            pooled_script += [ScriptedSentence(s.command, s.state, s.t_start_ns + shift,
+                                               s.t_end_ns + shift) for s in sentences]
+            from dataclasses import replace
+            pooled_events += [replace(e, t_ns=e.t_ns + shift, t_start_ns=e.t_start_ns + shift)
+                              for e in events]
+            shift += int(t[-1]) + 10**12
+    pooled = score_sentences(pooled_script, pooled_events, codebook)
+    pooled.pop("rows")
+    for p in per_person.values():
+        p.pop("rows")
+    return {"pooled": pooled, "per_person": per_person, "variant": variant,
+            "confusion_source": confusion_source, "script": str(script_path),
+            "profile": str(profile_path), "model": str(model)}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m export.sentences_eval",
+                                 description=__doc__.split("\n")[0])
+    ap.add_argument("--model", required=True, help="model folder or its manifest.json")
+    ap.add_argument("--dataset", required=True, type=Path,
+                    help="root laid out as <person>/<session>/classe_<i>.dat")
+    ap.add_argument("--sentences", required=True, type=Path,
+                    help="TOML file with the [sentences] section (profiles/sentences/"
+                         "emg-signs.toml)")
+    ap.add_argument("--profile", required=True, type=Path,
+                    help="device profile whose [decision] settings to use")
+    ap.add_argument("--script", required=True, type=Path, help="sentence script TOML")
+    ap.add_argument("--persons", help="comma-separated persons (default: the model's test "
+                                      "persons on its own root, else all)")
+    ap.add_argument("--include-training-persons", action="store_true",
+                    help="also score people the model was trained on: for choosing the "
+                         "sentence settings without looking at test people, never a figure")
+    ap.add_argument("--calibration-cycles", default="0,1")
+    ap.add_argument("--calibration-session")
+    ap.add_argument("--variant", default="int8", choices=["int8", "fp32", "baseline"])
+    ap.add_argument("--confusion", default="calibration-cv", choices=list(CONFUSION_SOURCES))
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, help="also write the result as JSON here")
+    args = ap.parse_args(argv)
+    try:
+        manifest = load_manifest(args.model)
+        ds = load_dataset(args.dataset, channels=manifest.preprocessing.channels)
+        persons = eval_persons(manifest, ds, args.persons.split(",") if args.persons else None,
+                               args.include_training_persons, print)
+        table = read_toml(args.sentences, "sentences settings")
+        if "sentences" not in table:
+            raise ConfigError(f"{args.sentences} has no [sentences] table")
+        settings = sentence_settings_from_dict(table["sentences"])
+        cycles = [int(c) for c in args.calibration_cycles.split(",") if c.strip()]
+        print(f"sentences: {len(persons)} person(s) of {ds.root}, {args.variant}, "
+              f"confusion from {args.confusion}")
+        result = evaluate_sentences_per_user(
+            args.model, ds, persons, settings, args.sentences.parent, args.profile,
+            args.script, calibration_cycles=cycles, calibration_session=args.calibration_session,
+            variant=args.variant, confusion_source=args.confusion, threads=args.threads)
+    except (GestureEdgeError, ValueError) as exc:
+        print(f"sentences_eval: {exc}", file=sys.stderr)
+        return 2
+    p = result["pooled"]
+    print(f"pooled: {p['sentences']} sentences: {p['sentence_accuracy'] * 100:.1f} % right, "
+          f"{p['repeat_rate'] * 100:.1f} % repeat, {p['wrong_command_rate'] * 100:.2f} % wrong "
+          f"command, {p['missed_rate'] * 100:.1f} % missed; per-sign accuracy "
+          f"{p['sign_accuracy'] * 100:.1f} %; spurious events {p['spurious']}")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
