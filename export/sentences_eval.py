@@ -23,7 +23,7 @@ import json
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -236,7 +236,6 @@ def evaluate_sentences_per_user(model: str | Path, ds: Dataset, persons: Sequenc
             # Pool on one time line so intervals of different persons never overlap.
             pooled_script += [ScriptedSentence(s.command, s.state, s.t_start_ns + shift,
                                                s.t_end_ns + shift) for s in sentences]
-            from dataclasses import replace
             pooled_events += [replace(e, t_ns=e.t_ns + shift, t_start_ns=e.t_start_ns + shift)
                               for e in events]
             shift += int(t[-1]) + 10**12
@@ -249,18 +248,40 @@ def evaluate_sentences_per_user(model: str | Path, ds: Dataset, persons: Sequenc
             "profile": str(profile_path), "model": str(model)}
 
 
+def shipped_confusion(model: str | Path, ds: Dataset, persons: Sequence[str], variant: str,
+                      threads: int = 2) -> Confusion:
+    """The confusion counts of the model as shipped on every window of ``persons`` (the
+    numbers behind the export report's cross-subject confusion matrix)."""
+    clf = Classifier.from_manifest(model, variant, threads=threads, force=True)
+    pred, y, _ = predict_recordings(clf, ds.select(persons))
+    return Confusion.from_predictions(
+        y, pred, ds.classes, f"{Path(model).name} {variant} as shipped, every window of "
+                             f"{', '.join(persons)} ({ds.root.name})")
+
+
+def confusion_text(conf: Confusion) -> str:
+    """JSON with one matrix row per line, so a diff of the file shows which row changed."""
+    doc = conf.to_json()
+    rows = ",\n".join("    " + json.dumps(r) for r in doc["counts"])
+    return (f'{{\n  "labels": {json.dumps(doc["labels"])},\n  "source": '
+            f'{json.dumps(doc["source"])},\n  "counts": [\n{rows}\n  ]\n}}\n')
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m export.sentences_eval",
                                  description=__doc__.split("\n")[0])
     ap.add_argument("--model", required=True, help="model folder or its manifest.json")
     ap.add_argument("--dataset", required=True, type=Path,
                     help="root laid out as <person>/<session>/classe_<i>.dat")
-    ap.add_argument("--sentences", required=True, type=Path,
+    ap.add_argument("--write-confusion", type=Path, metavar="OUT",
+                    help="only write the confusion counts of the model as shipped on the "
+                         "persons (JSON for sentences.confusion) and exit")
+    ap.add_argument("--sentences", type=Path,
                     help="TOML file with the [sentences] section (profiles/sentences/"
                          "emg-signs.toml)")
-    ap.add_argument("--profile", required=True, type=Path,
+    ap.add_argument("--profile", type=Path,
                     help="device profile whose [decision] settings to use")
-    ap.add_argument("--script", required=True, type=Path, help="sentence script TOML")
+    ap.add_argument("--script", type=Path, help="sentence script TOML")
     ap.add_argument("--persons", help="comma-separated persons (default: the model's test "
                                       "persons on its own root, else all)")
     ap.add_argument("--include-training-persons", action="store_true",
@@ -278,6 +299,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         ds = load_dataset(args.dataset, channels=manifest.preprocessing.channels)
         persons = eval_persons(manifest, ds, args.persons.split(",") if args.persons else None,
                                args.include_training_persons, print)
+        if args.write_confusion is not None:
+            conf = shipped_confusion(args.model, ds, persons, args.variant, args.threads)
+            args.write_confusion.write_text(confusion_text(conf))
+            print(f"wrote {args.write_confusion}: {conf.source}")
+            return 0
+        missing = [f"--{n}" for n in ("sentences", "profile", "script")
+                   if getattr(args, n) is None]
+        if missing:
+            raise ConfigError(f"{', '.join(missing)} required (unless --write-confusion)")
         table = read_toml(args.sentences, "sentences settings")
         if "sentences" not in table:
             raise ConfigError(f"{args.sentences} has no [sentences] table")

@@ -409,3 +409,58 @@ def test_settings_is_a_plain_dataclass_for_the_profile_loader() -> None:
     # edge.config builds sections from dataclass fields and their types.
     names = {f.name for f in dataclasses.fields(SentenceSettings)}
     assert {"codebook", "signs", "end", "rest", "end_rest_s", "actions"} <= names
+
+
+# ---- real recordings ----------------------------------------------------------------------
+
+
+def replay_demo(myo_root: Path, tmp_path: Path) -> tuple[list[SentenceEvent], list[Any],
+                                                         list[dict[str, Any]]]:
+    """Play demo-sentences.toml's real recordings through the shipped int8 model, the
+    dev-2core decision layer and the EMG sentence section, in process; return the events,
+    the decisions the sink sent on, and the script's expectations."""
+    from edge.config import load_profile
+    from edge.inference import Classifier
+    from edge.preprocess import sliding_windows
+    from firmware_sim.myo.sources import load_script
+
+    script = SENTENCES / "demo-sentences.toml"
+    doc = tomllib.loads(script.read_text(encoding="utf-8"))
+    local = tmp_path / "demo.toml"
+    text = script.read_text(encoding="utf-8").replace(f'root = "{doc["root"]}"',
+                                                      f'root = "{myo_root}"')
+    local.write_text(text, encoding="utf-8")
+    samples, _ = load_script(local)
+
+    clf = Classifier.from_manifest(ROOT / "models" / "emg-raw" / "manifest.json", "int8")
+    profile = load_profile(ROOT / "profiles" / "dev-2core.toml")
+    labels = tuple(clf.manifest.classes)
+    decision_cfg = profile.decision_config(labels)
+    table = tomllib.loads((SENTENCES / "emg-signs.toml").read_text(encoding="utf-8"))
+    lay = build_layer(sentence_settings_from_dict(table["sentences"]), labels, base=SENTENCES,
+                      decision=decision_cfg)
+    pre = clf.preprocessing
+    windows = sliding_windows(samples, pre.window, pre.stride)
+    probs = clf.predict_batch(windows)
+    inner = _Inner()
+    mapper = profile.mapper()
+    sink = SentenceSink(inner, lay, command_for=lambda g, t: mapper.command(g, t))
+    decision = DecisionLayer(decision_cfg)
+    for k, p in enumerate(probs):
+        t = (k * pre.stride + pre.window - 1) * 5 * MS  # newest sample, 200 Hz
+        v = decision.update(t, p)
+        command = mapper.command(v.fire, t) if v.fire else None
+        sink.send(Decision(t, v.label, v.confidence, command, {"sample": t}, v.reason))
+    sink.finish(t)
+    return sink.events, inner.decisions, doc["expect"]
+
+
+def test_real_recordings_spell_the_demo_sentences(myo_root: Path, tmp_path: Path) -> None:
+    events, decisions, expected = replay_demo(myo_root, tmp_path)
+    got = [{k: e.to_json()[k] for k in ex if k != "command"}
+           for e, ex in zip(events, expected, strict=False)]
+    assert got == [{k: v for k, v in ex.items() if k != "command"} for ex in expected]
+    assert len(events) == len(expected)
+    # The sign gestures moved nothing; "place it in my hand" opened the gripper.
+    sent = [(d.gesture, type(d.command).__name__) for d in decisions if d.command is not None]
+    assert sent == [("sentence:place_hand", "GripperCommand")]
