@@ -303,26 +303,32 @@ class Confusion:
                               f"[[...]]}} ({exc})") from None
 
 
+#: The observed symbol of an accepted gesture that is neither a sign nor rest (e.g. a hand
+#: open where the profile has no end sign): something was signed, but no sign was read.
+UNKNOWN = "?"
+
+
 class SignChannel:
     """P(observed signs | code): substitutions, insertions and deletions (a pair HMM).
 
-    ``substitution[i, j]`` = P(sign j is observed | sign i was made, and not deleted); rows
-    sum to 1. Each code sign is deleted with ``deletion_p``; before each observed sign an
-    extra one is inserted with ``insertion_p`` (uniform over the signs).
+    ``substitution[i, j]`` = P(observed symbol j | sign i was made and not deleted), over the
+    signs and then ``UNKNOWN``; rows sum to 1. Each code sign is deleted with
+    ``deletion_p``; before each observed symbol one more is inserted with ``insertion_p``
+    (uniform over the observable symbols).
     """
 
     def __init__(self, symbols: Sequence[str], substitution: np.ndarray,
                  insertion_p: float, deletion_p: float) -> None:
         k = len(symbols)
         s = np.asarray(substitution, dtype=np.float64)
-        if s.shape != (k, k) or np.any(s <= 0) or not np.allclose(s.sum(axis=1), 1.0):
+        if s.shape != (k, k + 1) or np.any(s <= 0) or not np.allclose(s.sum(axis=1), 1.0):
             raise ConfigError(f"substitution matrix of shape {s.shape} for signs {list(symbols)}"
-                              f"; need {k}x{k} positive rows summing to 1")
+                              f"; need {k}x{k + 1} positive rows summing to 1")
         for name, p in (("insertion_p", insertion_p), ("deletion_p", deletion_p)):
             if not 0.0 < p < 0.5:
                 raise ConfigError(f"sentences.{name} = {p}; allowed: a probability in (0, 0.5)")
         self.symbols = tuple(symbols)
-        self.index = {s: i for i, s in enumerate(self.symbols)}
+        self.index = {sym: i for i, sym in enumerate((*self.symbols, UNKNOWN))}
         self.substitution = s
         self.insertion_p = insertion_p
         self.deletion_p = deletion_p
@@ -330,49 +336,54 @@ class SignChannel:
     @classmethod
     def from_confusion(cls, confusion: Confusion, sign_of: Mapping[str, str],
                        symbols: Sequence[str], insertion_p: float, deletion_p: float,
-                       pseudo_count: float = 1.0) -> SignChannel:
+                       pseudo_count: float = 1.0, rest: Sequence[str] = ()) -> SignChannel:
         """Substitutions from the recogniser's confusion counts, mapped to signs.
 
-        Only labels mapped to signs count (a sign recognised as rest is a deletion, which
-        ``deletion_p`` models); ``pseudo_count`` is added to every cell so a confusion never
-        seen in the data is unlikely, not impossible.
+        Rows are the labels mapped to signs; a prediction of another sign's label is that
+        substitution, of a label that is neither a sign nor ``rest`` is ``UNKNOWN``, and of
+        rest is not counted (a sign read as rest is a deletion, which ``deletion_p`` models).
+        ``pseudo_count`` is added to every cell so a confusion never seen in the data is
+        unlikely, not impossible.
         """
         if pseudo_count <= 0:
             raise ConfigError(f"sentences.confusion_pseudo_count = {pseudo_count}; allowed: > 0")
         k = len(symbols)
-        pos = {s: i for i, s in enumerate(symbols)}
-        missing = [s for s in symbols if s not in sign_of.values()]
+        pos = {sym: i for i, sym in enumerate(symbols)}
+        missing = [sym for sym in symbols if sym not in sign_of.values()]
         if missing:
             raise ConfigError(f"signs {missing} have no recogniser label; map one to each")
-        counts = np.zeros((k, k))
-        lab = {label: i for i, label in enumerate(confusion.labels)}
-        for lt, st in sign_of.items():
-            for lp, sp in sign_of.items():
-                if lt not in lab or lp not in lab:
-                    unknown = lt if lt not in lab else lp
-                    raise ConfigError(f"label {unknown!r} is not in the confusion matrix's "
-                                      f"labels {list(confusion.labels)}")
-                if st in pos and sp in pos:
-                    counts[pos[st], pos[sp]] += confusion.counts[lab[lt], lab[lp]]
+        unknown = [lb for lb in (*sign_of, *rest) if lb not in confusion.labels]
+        if unknown:
+            raise ConfigError(f"labels {unknown} are not in the confusion matrix's labels "
+                              f"{list(confusion.labels)} ({confusion.source})")
+        counts = np.zeros((k, k + 1))
+        for ti, lt in enumerate(confusion.labels):
+            if lt not in sign_of or sign_of[lt] not in pos:
+                continue
+            for pi, lp in enumerate(confusion.labels):
+                if lp in rest:
+                    continue
+                col = pos[sign_of[lp]] if lp in sign_of and sign_of[lp] in pos else k
+                counts[pos[sign_of[lt]], col] += confusion.counts[ti, pi]
         counts += pseudo_count
         return cls(symbols, counts / counts.sum(axis=1, keepdims=True), insertion_p, deletion_p)
 
     @classmethod
     def uniform(cls, symbols: Sequence[str], accuracy: float, insertion_p: float,
                 deletion_p: float) -> SignChannel:
-        """Every sign right with ``accuracy``, every wrong sign equally likely."""
+        """Every sign right with ``accuracy``, every other observable symbol equally likely."""
         k = len(symbols)
         if k < 2 or not 0.0 < accuracy < 1.0:
             raise ConfigError(f"sentences.default_accuracy = {accuracy}; allowed: (0, 1)")
-        s = np.full((k, k), (1.0 - accuracy) / (k - 1))
-        np.fill_diagonal(s, accuracy)
+        s = np.full((k, k + 1), (1.0 - accuracy) / k)
+        s[np.arange(k), np.arange(k)] = accuracy
         return cls(symbols, s, insertion_p, deletion_p)
 
     def likelihood(self, observed: Sequence[str], code: Sequence[str]) -> float:
         """P(observed | code), summed over every alignment (forward algorithm)."""
-        w = [self.index[s] for s in observed]
-        c = [self.index[s] for s in code]
-        ins = self.insertion_p / len(self.symbols)
+        w = [self.index[sym] for sym in observed]
+        c = [self.index[sym] for sym in code]
+        ins = self.insertion_p / len(self.index)
         keep = 1.0 - self.deletion_p
         f = np.zeros((len(w) + 1, len(c) + 1))
         f[0, 0] = 1.0
@@ -388,12 +399,12 @@ class SignChannel:
                 if i:
                     total += f[i - 1, j] * ins
                 f[i, j] = total
-        # No insertion after the last observed sign: the sentence ended there.
+        # No insertion after the last observed symbol: the sentence ended there.
         return float(f[len(w), len(c)] * (1.0 - self.insertion_p))
 
     def garbage_likelihood(self, observed: Sequence[str]) -> float:
-        """P(observed | none of the commands): uniformly random signs."""
-        return float((1.0 / len(self.symbols)) ** len(observed))
+        """P(observed | none of the commands): uniformly random observable symbols."""
+        return float((1.0 / len(self.index)) ** len(observed))
 
 
 # ---- correction and verification ----------------------------------------------------------
@@ -738,8 +749,9 @@ class SentenceLayer:
         s = self.settings
         if accepted is not None and accepted == s.end:
             return self._feed(t_ns, None, confidence, rest=False, end=True)
-        sign = s.signs.get(accepted) if accepted is not None else None
-        return self._feed(t_ns, sign, confidence, rest=accepted in self._rest)
+        if accepted is None or accepted in self._rest:
+            return self._feed(t_ns, None, confidence, rest=accepted is not None)
+        return self._feed(t_ns, s.signs.get(accepted, UNKNOWN), confidence, rest=False)
 
     def _feed(self, t_ns: int, sign: str | None, confidence: float, *, rest: bool,
               end: bool = False) -> SentenceEvent | None:
@@ -803,16 +815,17 @@ def build_layer(settings: SentenceSettings, labels: Sequence[str], *,
         except (OSError, ValueError) as exc:
             raise ConfigError(f"sentences.confusion {path} cannot be read: {exc}") from None
         confusion = Confusion.from_json(doc, str(path))
+    rest = settings.rest or (decision.rest if decision is not None else ())
     if confusion is not None:
         channel = SignChannel.from_confusion(confusion, settings.signs, codebook.symbols,
                                              settings.insertion_p, settings.deletion_p,
-                                             settings.confusion_pseudo_count)
+                                             settings.confusion_pseudo_count,
+                                             settings.rest or rest)
     else:
         channel = SignChannel.uniform(codebook.symbols, settings.default_accuracy,
                                       settings.insertion_p, settings.deletion_p)
     corrector = Corrector(codebook, channel, posterior_threshold=settings.posterior_threshold,
                           min_ratio=settings.min_ratio, garbage_prior=settings.garbage_prior)
-    rest = decision.rest if decision is not None else ()
     return SentenceLayer(settings, codebook, corrector, labels, rest)
 
 

@@ -61,9 +61,9 @@ def codebook() -> Codebook:
 
 def paper_confusion() -> Confusion:
     """A recogniser that mixes signs 2 and 3 (as the paper's CNN did) and little else."""
-    counts = np.eye(len(LABELS)) * 90.0
+    counts = np.eye(len(LABELS)) * 900.0
     i2, i3 = LABELS.index("wrist_flexion"), LABELS.index("ulnar_deviation")
-    counts[i2, i3] = counts[i3, i2] = 8.0
+    counts[i2, i3] = counts[i3, i2] = 80.0
     return Confusion(LABELS, counts, "test")
 
 
@@ -464,3 +464,13 @@ def test_real_recordings_spell_the_demo_sentences(myo_root: Path, tmp_path: Path
     # The sign gestures moved nothing; "place it in my hand" opened the gripper.
     sent = [(d.gesture, type(d.command).__name__) for d in decisions if d.command is not None]
     assert sent == [("sentence:place_hand", "GripperCommand")]
+
+
+def test_an_accepted_gesture_that_is_no_sign_is_an_unknown_sign(codebook: Codebook) -> None:
+    """Without an end sign, hand open is no sign; accepted, it is a sign the layer could not
+    read, so "? 3" is not "get me the next piece" (3) but a sentence to repeat."""
+    lay = layer(codebook, end=None)
+    out, _ = feed(lay, [("neutral", 4), ("hand_open", 20), ("ulnar_deviation", 20),
+                        ("neutral", 60)])
+    (e,) = out
+    assert e.signs == ("?", "3") and e.repeat
