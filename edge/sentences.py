@@ -336,15 +336,20 @@ class SignChannel:
     @classmethod
     def from_confusion(cls, confusion: Confusion, sign_of: Mapping[str, str],
                        symbols: Sequence[str], insertion_p: float, deletion_p: float,
-                       pseudo_count: float = 1.0, rest: Sequence[str] = ()) -> SignChannel:
+                       pseudo_count: float = 1.0, rest: Sequence[str] = (),
+                       power: float = 1.0) -> SignChannel:
         """Substitutions from the recogniser's confusion counts, mapped to signs.
 
         Rows are the labels mapped to signs; a prediction of another sign's label is that
         substitution, of a label that is neither a sign nor ``rest`` is ``UNKNOWN``, and of
         rest is not counted (a sign read as rest is a deletion, which ``deletion_p`` models).
         ``pseudo_count`` is added to every cell so a confusion never seen in the data is
-        unlikely, not impossible.
+        unlikely, not impossible. Rows are raised to ``power`` before normalising: a sign is
+        the decision layer's vote and counter over many windows, so it is read wrong less
+        often than a single window is (``power`` > 1 sharpens the window counts).
         """
+        if not (math.isfinite(power) and power > 0):
+            raise ConfigError(f"sentences.confusion_power = {power}; allowed: a number > 0")
         if pseudo_count <= 0:
             raise ConfigError(f"sentences.confusion_pseudo_count = {pseudo_count}; allowed: > 0")
         k = len(symbols)
@@ -365,7 +370,8 @@ class SignChannel:
                     continue
                 col = pos[sign_of[lp]] if lp in sign_of and sign_of[lp] in pos else k
                 counts[pos[sign_of[lt]], col] += confusion.counts[ti, pi]
-        counts += pseudo_count
+        counts = (counts + pseudo_count) / (counts.sum(axis=1, keepdims=True) + pseudo_count)
+        counts = counts ** power
         return cls(symbols, counts / counts.sum(axis=1, keepdims=True), insertion_p, deletion_p)
 
     @classmethod
@@ -578,6 +584,9 @@ class SentenceSettings:
     # JSON confusion counts of the recogniser ({"labels", "counts"}); None: default_accuracy.
     confusion: str | None = None
     confusion_pseudo_count: float = 1.0
+    # Window confusions raised to this power (SignChannel.from_confusion): > 1 because a sign
+    # is voted and counted over many windows.
+    confusion_power: float = 1.0
     default_accuracy: float = 0.9
     insertion_p: float = 0.03
     deletion_p: float = 0.03
@@ -820,7 +829,7 @@ def build_layer(settings: SentenceSettings, labels: Sequence[str], *,
         channel = SignChannel.from_confusion(confusion, settings.signs, codebook.symbols,
                                              settings.insertion_p, settings.deletion_p,
                                              settings.confusion_pseudo_count,
-                                             settings.rest or rest)
+                                             settings.rest or rest, settings.confusion_power)
     else:
         channel = SignChannel.uniform(codebook.symbols, settings.default_accuracy,
                                       settings.insertion_p, settings.deletion_p)
