@@ -474,3 +474,30 @@ def test_an_accepted_gesture_that_is_no_sign_is_an_unknown_sign(codebook: Codebo
                         ("neutral", 60)])
     (e,) = out
     assert e.signs == ("?", "3") and e.repeat
+
+
+def test_the_evaluator_spells_a_script_from_recordings(codebook: Codebook,
+                                                       tmp_path: Path) -> None:
+    from export.data import Recording
+    from export.sentences_eval import load_script, spell
+
+    script_file = tmp_path / "script.toml"
+    script_file.write_text('sign_s = 1.0\nrest_s = 2.0\nlead_s = 1.0\npasses = 2\n'
+                           '[[sentence]]\ncommand = "get_T"\nstate = "idle"\n'
+                           '[[sentence]]\ncommand = "yes"\nstate = "offered"\n',
+                           encoding="utf-8")
+    script = load_script(script_file, codebook)
+    recs = [Recording("P", "s", i, i % 7, i // 7,
+                      np.full((300, 8), i, dtype=np.int16), tmp_path) for i in range(14, 28)]
+    samples, sentences = spell(script, codebook, settings(), recs, LABELS)
+    # lead 1 s, then per pass: T (2 signs + rest = 4 s), yes (1 sign + rest = 3 s).
+    assert len(samples) == 200 * (1 + 2 * (4 + 3))
+    assert [(s.command, s.t_start_ns // 10**9, s.t_end_ns // 10**9) for s in sentences] == [
+        ("get_T", 1, 5), ("yes", 5, 8), ("get_T", 8, 12), ("yes", 12, 15)]
+    # Sign 2 (wrist flexion) of pass 0 is the first flexion recording (classe_16), of pass 1
+    # the second (classe_23); rest is neutral (classe_14 / classe_21).
+    assert samples[200, 0] == 16 and samples[200 * 8, 0] == 23 and samples[0, 0] == 14
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[sentence]]\ncommand = "yes"\nstate = "idle"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match="not expected in state 'idle'"):
+        load_script(bad, codebook)
