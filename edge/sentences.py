@@ -4,13 +4,18 @@ Pure and deterministic like ``edge.decision``: no clock, no threads, no device. 
 of the decision layer and works with any recogniser whose labels a profile maps to sign
 symbols (EMG gestures today, camera hand shapes later).
 
-1. **Segmentation** (``Segmenter``). The input is the decision layer's *accepted* gesture of
-   every window (``Verdict.accepted``: it has already passed the confidence interval counter,
-   gamma = min{gamma : (1 - p)^gamma <= P}, P = ``ci_alpha`` = 0.05, ``edge.decision.gamma_for``).
-   A sentence starts with the first sign after rest (rest stands in for the paper's "hand
-   lowered"), and ends after ``end_rest_s`` without a sign or at once on the explicit end sign.
-   A held sign counts once, and so does a sign re-accepted after a flicker: no code has the
-   same sign twice in a row (``Codebook`` refuses one), so a doubled sign can only be a hold.
+1. **Segmentation** (``Segmenter``). The input is the decision layer's accepted gesture of
+   every window. A gesture is a sign once the layer has accepted it (it passed the confidence
+   interval counter, gamma = min{gamma : (1 - p)^gamma <= P}, P = ``ci_alpha`` = 0.05,
+   ``edge.decision.gamma_for``) *and* fires or holds it (past the onset hold, the newest
+   window agreeing): the reasons "accepted", "held", "repeat", "refractory"; and once it has
+   been held ``min_sign_s``. An accepted label the profile maps to no sign and not to rest is
+   the unreadable sign ``UNKNOWN`` ("?"). A sentence starts with the first sign after rest
+   (rest stands in for the paper's "hand lowered"), and ends after ``end_rest_s`` without a
+   sign, at once on the explicit end sign (if the profile has one), or when it grows longer
+   than ``max_signs``. A held sign counts once, and so does a sign re-accepted after a
+   flicker: no code has the same sign twice in a row (``Codebook`` refuses one), so a
+   doubled sign can only be a hold.
 2. **Word correction** (``Corrector``). The observed sequence w is corrected to
    argmax_c P(c) P(w | c). P(w | c) is a pair hidden Markov model (``SignChannel``): each code
    sign is recognised as sign s with the recogniser's confusion probability (so a likely
@@ -22,12 +27,14 @@ symbols (EMG gestures today, camera hand shapes later).
 4. **Output** (``SentenceEvent``): one record per sentence, JSON-ready for the events topic and
    the ``--events`` file. ``SentenceSink`` adapts the layer to the pipeline's ``CommandSink``.
 
-``score_sentences`` is the evaluator behind ``edge-eval --pipeline sentences``: sentence
-accuracy, repeat rate and wrong-command rate on top of per-sign accuracy.
+``replay_sentences`` + ``score_sentences`` are the evaluator behind ``edge-eval --pipeline
+sentences`` (``export.sentences_eval``): sentence accuracy, repeat rate and wrong-command rate
+on top of per-sign accuracy.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import subprocess
@@ -120,7 +127,7 @@ class Codebook:
 
 
 def _check_keys(where: str, table: Mapping[str, Any], allowed: set[str],
-                required: set[str] = frozenset()) -> None:  # type: ignore[assignment]
+                required: set[str]) -> None:
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise ConfigError(f"{where}: unknown field {unknown[0]!r}; allowed: {sorted(allowed)}")
@@ -480,9 +487,9 @@ class ObservedSentence:
 class Segmenter:
     """Cuts the stream of accepted signs into sentences; see the module docstring.
 
-    ``update`` takes, per window, the sign symbol the decision layer holds accepted (None
-    for no sign: rest, nothing accepted, or a label the profile does not map), whether that
-    window is an accepted rest, and whether it is the end sign.
+    ``update`` takes, per window, the sign symbol the decision layer holds (None for no sign:
+    rest or nothing accepted), whether that window is an accepted rest, and whether it is the
+    end sign.
     """
 
     def __init__(self, end_rest_s: float, max_signs: int, min_sign_s: float = 0.0) -> None:
@@ -819,7 +826,6 @@ def build_layer(settings: SentenceSettings, labels: Sequence[str], *,
     if confusion is None and settings.confusion is not None:
         path = settings.resolve(settings.confusion, base)
         try:
-            import json
             doc = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise ConfigError(f"sentences.confusion {path} cannot be read: {exc}") from None
