@@ -40,7 +40,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -50,16 +50,15 @@ from drivers.ros.config import QosConfig, RobotsConfig, TopicsConfig
 from edge.commands import Command
 from edge.config import build, read_toml
 from edge.config import require as _require
-from edge.decision import DecisionConfig
+from edge.decision import DecisionConfig, DecisionSettings
 from edge.errors import ConfigError
 from edge.kinematics import REACH_M, StepLimits
 from edge.mapping import (
-    DEFAULT_MAPS,
     PRESET_LABELS,
     DriveLimits,
     GestureMapper,
-    parse_action,
-    stop_gestures,
+    MapConfig,
+    decision_config,
 )
 from edge.sensor import sensor_config_type
 
@@ -108,30 +107,6 @@ class PipelineConfig:
         _require("pipeline.queue_depth", self.queue_depth >= 1, self.queue_depth, ">= 1")
         _require("pipeline.ring_s", self.ring_s >= 1.0, self.ring_s, "seconds >= 1")
         _require("pipeline.join_timeout_s", self.join_timeout_s > 0, self.join_timeout_s, "> 0")
-
-
-@dataclass(frozen=True)
-class DecisionSettings:
-    """The profile's ``[decision]`` table; see ``edge.decision.DecisionConfig`` for the why."""
-
-    labels: tuple[str, ...] = ()  # empty: the map preset's labels (then the model's)
-    threshold: float = 0.6
-    vote_window: int = 5
-    ci_counter: bool = True
-    ci_alpha: float = 0.05
-    ci_max: int = 10
-    rest: tuple[str, ...] = ("neutral",)
-    stop_threshold: float = 0.8
-    repeat_s: float = 0.5
-    refractory_s: float = 0.175
-    min_hold_s: float = 0.2
-    require_agreement: bool = True
-
-
-@dataclass(frozen=True)
-class MapConfig:
-    preset: Literal["myo10", "shared7", "shared7_cartesian", "shared7_base", "none"] = "shared7"
-    gestures: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -216,46 +191,18 @@ class Profile:
 
     def actions(self) -> dict[str, Command | None]:
         """The gesture map: the preset's, overridden by ``[map.gestures]``."""
-        actions: dict[str, Command | None] = dict(DEFAULT_MAPS.get(self.map.preset, {}))
-        for gesture, table in self.map.gestures.items():
-            actions[gesture] = parse_action(f"map.gestures.{gesture}", table)
-        return actions
+        return self.map.actions()
 
     def decision_config(self, labels: tuple[str, ...] | None = None) -> DecisionConfig:
         """The decision layer's settings for a model with class names ``labels``.
 
         Raises ``ConfigError`` if the map or rest gestures name classes the model lacks.
         """
-        labels = tuple(labels) if labels is not None else self.labels
-        check_labels(self, labels)
-        d = self.decision
-        stops = stop_gestures(self.actions())
-        return DecisionConfig(
-            labels=labels, threshold=d.threshold, vote_window=d.vote_window,
-            ci_counter=d.ci_counter, ci_alpha=d.ci_alpha, ci_max=d.ci_max, rest=d.rest,
-            stop=stops, stop_threshold=d.stop_threshold, repeat_s=d.repeat_s,
-            refractory_s=d.refractory_s, min_hold_s=d.min_hold_s,
-            require_agreement=d.require_agreement,
-        )
+        return decision_config(self.decision, self.map,
+                               tuple(labels) if labels is not None else self.labels)
 
     def mapper(self) -> GestureMapper:
         return GestureMapper(self.actions(), DriveLimits(**dataclasses.asdict(self.drive)))
-
-
-def check_labels(profile: Profile, labels: tuple[str, ...]) -> None:
-    """Raise ``ConfigError`` if the profile names gestures outside ``labels``."""
-    if not labels:
-        raise ConfigError("no class labels known; set decision.labels or a map.preset")
-    for where, names in (("map.gestures", list(profile.actions())),
-                         ("decision.rest", list(profile.decision.rest))):
-        unknown = [g for g in names if g not in labels]
-        if unknown:
-            raise ConfigError(
-                f"{where} names {unknown}, which the model does not know;"
-                f" allowed: {list(labels)}"
-            )
-
-
 
 
 def load_profile(path: str | Path) -> Profile:

@@ -326,3 +326,25 @@ class DecisionLayer:
         self._probs.clear()
         self._run_label, self._run_length = None, 0
         self._end_hold()
+
+
+@dataclass(frozen=True)
+class DecisionSettings:
+    """A profile's ``[decision]`` table; see ``DecisionConfig`` for the why of each field.
+
+    It lives beside the layer it configures so that every caller (``edge-run``, the
+    evaluators in ``export``) reads the same table the same way.
+    """
+
+    labels: tuple[str, ...] = ()  # empty: the map preset's labels (then the model's)
+    threshold: float = 0.6
+    vote_window: int = 5
+    ci_counter: bool = True
+    ci_alpha: float = 0.05
+    ci_max: int = 10
+    rest: tuple[str, ...] = ("neutral",)
+    stop_threshold: float = 0.8
+    repeat_s: float = 0.5
+    refractory_s: float = 0.175
+    min_hold_s: float = 0.2
+    require_agreement: bool = True

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Literal
 
 from edge.commands import (
     UR3_JOINTS,
@@ -31,7 +31,7 @@ from edge.commands import (
     JointJog,
     Stop,
 )
-from edge.decision import NS_PER_S
+from edge.decision import NS_PER_S, DecisionConfig, DecisionSettings
 from edge.errors import ConfigError
 
 #: The shared dataset's seven gestures in model output order (file ``classe_<i>.dat`` is i % 7).
@@ -277,3 +277,43 @@ class GestureMapper:
         if isinstance(action, Stop):
             self.limiter.reset(t_ns)
         return action
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    preset: Literal["myo10", "shared7", "shared7_cartesian", "shared7_base", "none"] = "shared7"
+    gestures: dict[str, Any] = field(default_factory=dict)
+
+    def actions(self) -> dict[str, Command | None]:
+        """The gesture map: the preset's, overridden by ``gestures``."""
+        actions: dict[str, Command | None] = dict(DEFAULT_MAPS.get(self.preset, {}))
+        for gesture, table in self.gestures.items():
+            actions[gesture] = parse_action(f"map.gestures.{gesture}", table)
+        return actions
+
+
+def decision_config(settings: DecisionSettings, map_: MapConfig,
+                    labels: tuple[str, ...]) -> DecisionConfig:
+    """The decision layer's settings for a model with class names ``labels``: the profile's
+    ``[decision]`` table, with the stop gestures of its ``[map]``.
+
+    Raises ``ConfigError`` if the map or rest gestures name classes the model lacks.
+    """
+    if not labels:
+        raise ConfigError("no class labels known; set decision.labels or a map.preset")
+    actions = map_.actions()
+    for where, names in (("map.gestures", list(actions)), ("decision.rest", list(settings.rest))):
+        unknown = [g for g in names if g not in labels]
+        if unknown:
+            raise ConfigError(
+                f"{where} names {unknown}, which the model does not know;"
+                f" allowed: {list(labels)}"
+            )
+    d = settings
+    return DecisionConfig(
+        labels=labels, threshold=d.threshold, vote_window=d.vote_window,
+        ci_counter=d.ci_counter, ci_alpha=d.ci_alpha, ci_max=d.ci_max, rest=d.rest,
+        stop=stop_gestures(actions), stop_threshold=d.stop_threshold, repeat_s=d.repeat_s,
+        refractory_s=d.refractory_s, min_hold_s=d.min_hold_s,
+        require_agreement=d.require_agreement,
+    )

@@ -29,11 +29,12 @@ from typing import Any
 
 import numpy as np
 
-from edge.config import load_profile, read_toml
-from edge.decision import DecisionLayer
+from edge.config import build, read_toml
+from edge.decision import DecisionConfig, DecisionLayer, DecisionSettings
 from edge.errors import ConfigError, DatasetError, GestureEdgeError
 from edge.inference import Classifier
 from edge.manifest import load_manifest
+from edge.mapping import MapConfig, decision_config
 from edge.preprocess import sliding_windows
 from edge.sentences import (
     Codebook,
@@ -195,8 +196,7 @@ def evaluate_sentences_per_user(model: str | Path, ds: Dataset, persons: Sequenc
                           f"{list(CONFUSION_SOURCES)}")
     manifest = load_manifest(model)
     classes = tuple(ds.classes)
-    profile = load_profile(profile_path)
-    decision_cfg = profile.decision_config(classes)
+    decision_cfg = profile_decision_config(profile_path, classes)
     codebook = load_codebook(settings.resolve(settings.codebook, settings_base))
     script = load_script(script_path, codebook)
     per_person: dict[str, Any] = {}
@@ -334,3 +334,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def profile_decision_config(profile_path: Path, classes: tuple[str, ...]) -> DecisionConfig:
+    """The decision layer's settings a device profile gives for a model with ``classes``:
+    its ``[decision]`` and ``[map]`` tables, read as ``edge-run`` reads them."""
+    table = read_toml(profile_path, "profile")
+    try:
+        settings = build("decision", DecisionSettings, table.get("decision", {}))
+        map_ = build("map", MapConfig, table.get("map", {}))
+        return decision_config(settings, map_, classes)
+    except ConfigError as exc:
+        raise ConfigError(f"profile {profile_path}: {exc}") from None

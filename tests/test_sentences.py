@@ -419,7 +419,7 @@ def replay_demo(myo_root: Path, tmp_path: Path) -> tuple[list[SentenceEvent], li
     """Play demo-sentences.toml's real recordings through the shipped int8 model, the
     dev-2core decision layer and the EMG sentence section, in process; return the events,
     the decisions the sink sent on, and the script's expectations."""
-    from edge.config import load_profile
+    from app.profile import load_profile
     from edge.inference import Classifier
     from edge.preprocess import sliding_windows
     from firmware_sim.myo.sources import load_script
