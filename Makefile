@@ -9,7 +9,7 @@ PROFILE ?= profiles/dev-2core.toml
 STAMP   := $(VENV)/.installed
 EXTRAS  := edge,ros,ros-build,ble,export,dev
 
-.PHONY: venv run test export profile lint clean-venv
+.PHONY: venv run test export export-hands profile lint clean-venv
 
 venv: $(STAMP)
 
@@ -31,6 +31,18 @@ test: $(STAMP)
 
 export: $(STAMP)
 	$(BIN)/edge-export --data $(DATA)
+
+# MediaPipe's hand networks to ONNX (models/hands/), in a conversion-only venv that holds
+# tensorflow; the default venv never does. Then the hand classifiers in the default venv.
+HANDS_VENV ?= .venv-hands-convert
+$(HANDS_VENV)/.installed: pyproject.toml
+	@test -x $(HANDS_VENV)/bin/python || python3 -m venv $(HANDS_VENV)
+	$(HANDS_VENV)/bin/python -m pip install -q --disable-pip-version-check ".[hands-convert]"
+	@touch $@
+
+export-hands: $(HANDS_VENV)/.installed $(STAMP)
+	PYTHONPATH=$(CURDIR) $(HANDS_VENV)/bin/python -m export.hands_convert --out models/hands
+	$(BIN)/edge-export --pipeline hands --data $(DATA)
 
 profile: $(STAMP)
 	$(BIN)/edge-profile --profile $(PROFILE)
