@@ -125,7 +125,9 @@ class PalmDetection:
 
 
 def sigmoid_scores(logits: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-np.clip(logits, -SCORE_CLIP, SCORE_CLIP)))
+    # float64: exp(100) overflows float32, and a clipped logit must still give a finite score.
+    x = np.clip(np.asarray(logits, dtype=np.float64), -SCORE_CLIP, SCORE_CLIP)
+    return 1.0 / (1.0 + np.exp(-x))
 
 
 def decode_boxes(raw: np.ndarray, anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,212 @@
+"""Hand-shape and trajectory classifiers and their manifests (schema version 2).
+
+A hand model folder (``models/hand-shape``, ``models/hand-fingers``, ``models/hand-trajectory``)
+holds ``classifier.onnx`` and a ``manifest.json`` in the version-2 shape: a ``kind`` and a
+``chain`` of onnxruntime sessions, each with its file and sha256, so the runtime can verify
+every file it loads and a model-kind registry can build the whole chain from the manifest::
+
+    schema_version   2
+    kind             "landmarks" (static hand shape from 21 landmarks) | "trajectory"
+                     (16 index-fingertip points)
+    classes          [name, ...]
+    preprocessing    {features: "keypoint-42" | "point-history-32", ...constants}
+    pipeline         the tracker's constants (input sizes, thresholds, ROI scales)
+    chain            [{role, file, sha256, size_bytes, input {name, shape, dtype}, outputs}]
+                     roles in order: palm_detection, hand_landmark, classifier; ``file`` is
+                     relative to the manifest's folder (the two MediaPipe networks are shared
+                     in ``../hands/``)
+    accuracy         held-out figures (test split), per class
+    training         data file sha256, split, cross-validation, chosen hyper-parameters
+
+``LandmarkClassifier.from_manifest(folder)`` verifies every chain file and returns the
+classifier; ``tracker_from_manifest(folder)`` the ``HandTracker`` of the same chain.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from edge.errors import ModelError
+from edge.hands import HandTracker, keypoint_features, point_history_features
+
+SCHEMA_VERSION = 2
+MANIFEST_NAME = "manifest.json"
+KINDS = {"landmarks": "keypoint-42", "trajectory": "point-history-32"}
+FEATURE_SIZES = {"keypoint-42": 42, "point-history-32": 32}
+CHAIN_ROLES = ("palm_detection", "hand_landmark", "classifier")
+TRAJECTORY_POINTS = 16
+_SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+
+
+@dataclass(frozen=True)
+class ChainEntry:
+    role: str
+    path: Path
+    sha256: str
+    input_name: str
+    input_shape: tuple[int | str, ...]
+    outputs: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class HandManifest:
+    path: Path
+    kind: str
+    classes: tuple[str, ...]
+    features: str
+    chain: dict[str, ChainEntry]
+    raw: dict[str, Any]
+
+    @property
+    def folder(self) -> Path:
+        return self.path.parent
+
+
+def _fail(path: Path, where: str, message: str) -> ModelError:
+    return ModelError(f"manifest {path}: field {where!r} {message}")
+
+
+def parse_hand_manifest(data: Any, path: Path) -> HandManifest:
+    """Validate a decoded version-2 hand manifest (``path`` for messages and files)."""
+    if not isinstance(data, Mapping):
+        raise ModelError(f"manifest {path}: must be a JSON object, got {type(data).__name__}")
+    if data.get("schema_version") != SCHEMA_VERSION:
+        raise _fail(path, "schema_version", f"is {data.get('schema_version')!r}; hand models "
+                    f"use version {SCHEMA_VERSION} (re-export with edge-export --pipeline hands)")
+    kind = data.get("kind")
+    if kind not in KINDS:
+        raise _fail(path, "kind", f"is {kind!r}; expected one of {sorted(KINDS)}")
+    classes = data.get("classes")
+    if not isinstance(classes, list) or len(classes) < 2 or len(set(classes)) != len(classes) \
+            or not all(isinstance(c, str) and c for c in classes):
+        raise _fail(path, "classes", f"must list at least 2 distinct names, got {classes!r}")
+    pre = data.get("preprocessing")
+    if not isinstance(pre, Mapping) or pre.get("features") != KINDS[kind]:
+        raise _fail(path, "preprocessing.features", f"must be {KINDS[kind]!r} for kind {kind!r}, "
+                    f"got {pre!r}")
+    chain_obj = data.get("chain")
+    if not isinstance(chain_obj, list) or [c.get("role") for c in chain_obj
+                                           if isinstance(c, Mapping)] != list(CHAIN_ROLES):
+        raise _fail(path, "chain", f"must list the roles {list(CHAIN_ROLES)} in order, got "
+                    f"{chain_obj!r}")
+    chain: dict[str, ChainEntry] = {}
+    for i, c in enumerate(chain_obj):
+        where = f"chain[{i}]"
+        file, sha = c.get("file"), c.get("sha256")
+        if not isinstance(file, str) or not file:
+            raise _fail(path, f"{where}.file", f"must be a path, got {file!r}")
+        if not isinstance(sha, str) or not _SHA_RE.match(sha):
+            raise _fail(path, f"{where}.sha256", f"must be 64 lower-case hex digits, got {sha!r}")
+        inp = c.get("input")
+        if not isinstance(inp, Mapping) or not isinstance(inp.get("name"), str) \
+                or not isinstance(inp.get("shape"), list):
+            raise _fail(path, f"{where}.input", f"must be {{name, shape, dtype}}, got {inp!r}")
+        outs = c.get("outputs")
+        if not isinstance(outs, list) or not outs:
+            raise _fail(path, f"{where}.outputs", f"must list output names, got {outs!r}")
+        chain[c["role"]] = ChainEntry(c["role"], (path.parent / file).resolve(), sha,
+                                      inp["name"], tuple(inp["shape"]), tuple(outs))
+    n_feat = FEATURE_SIZES[KINDS[kind]]
+    cls = chain["classifier"]
+    if list(cls.input_shape) != ["batch", n_feat]:
+        raise _fail(path, "chain[2].input.shape", f"is {list(cls.input_shape)}, expected "
+                    f"['batch', {n_feat}] for {KINDS[kind]}")
+    if "probs" not in cls.outputs:
+        raise _fail(path, "chain[2].outputs", f"is {list(cls.outputs)}; the classifier must "
+                    "output 'probs' (skl2onnx with zipmap=False)")
+    return HandManifest(path, kind, tuple(classes), KINDS[kind], chain, dict(data))
+
+
+def load_hand_manifest(path: str | Path) -> HandManifest:
+    """Read and validate a hand model's ``manifest.json`` (or the one in folder ``path``)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / MANIFEST_NAME
+    if not p.is_file():
+        raise ModelError(f"hand manifest {p} not found; pass a folder such as models/hand-shape "
+                         "(edge-export --pipeline hands writes them)")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"manifest {p} is not valid JSON ({exc})") from exc
+    return parse_hand_manifest(data, p)
+
+
+def verified(entry: ChainEntry, manifest: HandManifest) -> Path:
+    """The entry's file, after checking it exists and has the manifest's sha256."""
+    from edge.inference import sha256_file
+
+    if not entry.path.is_file():
+        raise ModelError(f"{entry.path} ({entry.role} of {manifest.path}) not found")
+    got = sha256_file(entry.path)
+    if got != entry.sha256:
+        raise ModelError(f"{entry.path} has sha256 {got} but {manifest.path} says "
+                         f"{entry.sha256}: the file was changed or belongs to another export")
+    return entry.path
+
+
+def tracker_from_manifest(path: str | Path, **kwargs: Any) -> HandTracker:
+    """The ``HandTracker`` of a hand model's chain (files verified); ``kwargs`` go to it."""
+    m = load_hand_manifest(path)
+    return HandTracker(verified(m.chain["palm_detection"], m),
+                       verified(m.chain["hand_landmark"], m), **kwargs)
+
+
+class LandmarkClassifier:
+    """The chain's last stage: features of one hand (or one trajectory) -> class probabilities.
+
+    ``predict`` blocks for one onnxruntime run of a small SVM (tens of microseconds).
+    """
+
+    def __init__(self, manifest: HandManifest, threads: int = 1) -> None:
+        from edge.inference import session_options
+
+        self.manifest = manifest
+        self.classes = manifest.classes
+        entry = manifest.chain["classifier"]
+        self.session = ort.InferenceSession(str(verified(entry, manifest)),
+                                            session_options(threads),
+                                            providers=["CPUExecutionProvider"])
+        self.input_name = entry.input_name
+
+    @classmethod
+    def from_manifest(cls, path: str | Path, threads: int = 1) -> LandmarkClassifier:
+        return cls(load_hand_manifest(path), threads)
+
+    @property
+    def kind(self) -> str:
+        return self.manifest.kind
+
+    def predict_features(self, features: np.ndarray) -> np.ndarray:
+        """``(n, F)`` feature rows (the manifest's layout) -> ``(n, classes)`` probabilities."""
+        x = np.ascontiguousarray(np.atleast_2d(features), dtype=np.float32)
+        n_feat = FEATURE_SIZES[self.manifest.features]
+        if x.shape[1] != n_feat:
+            raise ValueError(f"expected {n_feat} features per row ({self.manifest.features}), "
+                             f"got shape {x.shape}")
+        (probs,) = self.session.run(["probs"], {self.input_name: x})
+        return np.asarray(probs, dtype=np.float32)
+
+    def predict(self, landmarks: np.ndarray) -> np.ndarray:
+        """Probabilities ``(classes,)`` for one hand's ``(21, 2|3)`` landmarks (pixels)."""
+        if self.kind != "landmarks":
+            raise ValueError(f"{self.manifest.path} is a {self.kind} model: use "
+                             "predict_trajectory(points, width, height)")
+        return self.predict_features(keypoint_features(landmarks))[0]
+
+    def predict_trajectory(self, points: np.ndarray, width: int, height: int) -> np.ndarray:
+        """Probabilities for the last 16 index-fingertip positions (pixels) of a frame size."""
+        if self.kind != "trajectory":
+            raise ValueError(f"{self.manifest.path} is a {self.kind} model: use predict()")
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if len(pts) != TRAJECTORY_POINTS:
+            raise ValueError(f"expected {TRAJECTORY_POINTS} points, got {len(pts)}")
+        return self.predict_features(point_history_features(pts, width, height))[0]
