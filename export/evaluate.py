@@ -219,7 +219,17 @@ def _parse_cycles(text: str) -> list[int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--pipeline", choices=["emg", "landmarks", "photos"], default="emg")
+    known, _ = pre.parse_known_args(argv)
+    if known.pipeline != "emg":  # the hand models: export.hands_eval
+        from export.hands_eval import main as hands_main
+
+        return hands_main(argv)
     ap = argparse.ArgumentParser(prog="edge-eval", description=__doc__.split("\n")[0])
+    ap.add_argument("--pipeline", choices=["emg", "landmarks", "photos"], default="emg",
+                    help="emg (default); landmarks or photos evaluate a hand model "
+                         "(export.hands_eval)")
     ap.add_argument("--model", required=True, help="model folder or its manifest.json")
     ap.add_argument("--dataset", required=True, type=Path,
                     help="root laid out as <person>/<session>/classe_<i>.dat")
