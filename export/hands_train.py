@@ -141,6 +141,7 @@ def to_onnx(model: Any, n_features: int, input_name: str, path: Path) -> None:
         node.output[:] = ["probs" if o == old else o for o in node.output]
     onx.graph.output[1].name = "probs"
     onx.producer_version = ""  # no library-version noise in the bytes beyond the manifest
+    onx.graph.name = path.parent.name  # skl2onnx names the graph with a random uuid
     path.write_bytes(onx.SerializeToString())
 
 
@@ -276,6 +277,10 @@ def write_report(out: Path, r: dict[str, Any], command: str, notes: Sequence[str
               "|---|" + "---:|" * len(classes)]
     for c, row in zip(classes, t["confusion"], strict=True):
         lines.append(f"| {c} | " + " | ".join(str(v) for v in row) + " |")
+    lines += ["", "Per-frame latency of the whole chain on 2 pinned cores (tracking and detection "
+              "frames, p50 / p99): [../hands/latency.md](../hands/latency.md), from "
+              "`taskset -c 0,1 python -m export.hands_bench --photos ../shared/data/hand-photos "
+              "--out models/hands/latency.md`."]
     (out / "report.md").write_text("\n".join(lines) + "\n")
 
 
