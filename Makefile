@@ -43,6 +43,7 @@ $(HANDS_VENV)/.installed: pyproject.toml
 export-hands: $(HANDS_VENV)/.installed $(STAMP)
 	PYTHONPATH=$(CURDIR) $(HANDS_VENV)/bin/python -m export.hands_convert --out models/hands
 	$(BIN)/edge-export --pipeline hands --data $(DATA)
+	$(PY) -m export.hands_int8 --photos $(DATA)/hand-photos
 
 profile: $(STAMP)
 	$(BIN)/edge-profile --profile $(PROFILE)

@@ -36,6 +36,7 @@ import onnxruntime as ort
 
 from edge.errors import ModelError
 from edge.hands import HandTracker, keypoint_features, point_history_features
+from edge.inference import session_options, sha256_file
 
 SCHEMA_VERSION = 2
 MANIFEST_NAME = "manifest.json"
@@ -142,8 +143,6 @@ def load_hand_manifest(path: str | Path) -> HandManifest:
 
 def verified(entry: ChainEntry, manifest: HandManifest) -> Path:
     """The entry's file, after checking it exists and has the manifest's sha256."""
-    from edge.inference import sha256_file
-
     if not entry.path.is_file():
         raise ModelError(f"{entry.path} ({entry.role} of {manifest.path}) not found")
     got = sha256_file(entry.path)
@@ -167,8 +166,6 @@ class LandmarkClassifier:
     """
 
     def __init__(self, manifest: HandManifest, threads: int = 1) -> None:
-        from edge.inference import session_options
-
         self.manifest = manifest
         self.classes = manifest.classes
         entry = manifest.chain["classifier"]

@@ -18,15 +18,15 @@ comes from). One frame goes:
 4. tracking: the next frame's region comes from these landmarks (scale 2.0, shift -0.1), so
    the detector, the expensive half, runs again only when presence drops below 0.5.
 
-Coordinates in results are pixels of the frame given (``z`` in the same scale as ``x``,
-relative to the wrist's depth, as MediaPipe's ``normalize_z``-free projection).
+Coordinates in results are pixels of the frame given; ``z`` is MediaPipe's (the network's
+value / 224 / ``normalize_z`` 0.4, scaled as x) in pixels, relative to the wrist's depth.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -34,6 +34,7 @@ import numpy as np
 import onnxruntime as ort
 
 from edge.errors import ModelError
+from edge.inference import session_options
 
 # --- palm_detection_cpu.pbtxt: ImageToTensorCalculator, SsdAnchorsCalculator,
 # TensorsToDetectionsCalculator, NonMaxSuppressionCalculator -------------------------------
@@ -70,6 +71,7 @@ NUM_LANDMARKS = 21
 #: Below this presence the landmarks are not a hand: tracking is lost (ThresholdingCalculator,
 #: and the solution's min_tracking_confidence default).
 PRESENCE_THRESHOLD = 0.5
+LANDMARK_NORMALIZE_Z = 0.4  # TensorsToLandmarksCalculator's normalize_z
 
 # --- hand_landmark_landmarks_to_roi.pbtxt (tracking) --------------------------------------
 #: The landmarks the tracking region is fitted to: wrist, thumb base, and the two lower joints
@@ -78,12 +80,6 @@ TRACK_LANDMARKS = (0, 1, 2, 3, 5, 6, 9, 10, 13, 14, 17, 18)
 TRACK_ROI_SCALE = 2.0
 TRACK_ROI_SHIFT_Y = -0.1
 WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP = 0, 5, 9, 13
-
-
-@dataclass(frozen=True)
-class Anchor:
-    x: float
-    y: float
 
 
 def ssd_anchors() -> np.ndarray:
@@ -292,7 +288,7 @@ def project_landmarks(raw: np.ndarray, rect: RotatedRect) -> np.ndarray:
     out = np.empty((NUM_LANDMARKS, 3))
     out[:, 0] = (x * c - y * s) * rect.width + rect.cx
     out[:, 1] = (x * s + y * c) * rect.height + rect.cy
-    out[:, 2] = lm[:, 2] * rect.width
+    out[:, 2] = lm[:, 2] / LANDMARK_NORMALIZE_Z * rect.width
     return out
 
 
@@ -326,8 +322,6 @@ class HandResult:
 
 
 def _session(path: Path, threads: int) -> ort.InferenceSession:
-    from edge.inference import session_options
-
     if not path.is_file():
         raise ModelError(f"{path} not found; the hand networks are committed under models/hands/ "
                          "(regenerate with `make export-hands`)")
@@ -341,7 +335,6 @@ class TrackerStats:
     detections_run: int = 0  # frames on which the palm detector ran
     hands: int = 0  # hands returned, summed over frames
     lost: int = 0  # tracked hands whose presence fell below the threshold
-    history: list[str] = field(default_factory=list)
 
 
 class PalmDetector:

@@ -26,7 +26,13 @@ import cv2
 import numpy as np
 
 from edge.hand_models import LandmarkClassifier
-from edge.hands import HandTracker, keypoint_features, letterbox_rect, warp_to_tensor
+from edge.hands import (
+    MODELS_DIR,
+    HandTracker,
+    keypoint_features,
+    letterbox_rect,
+    warp_to_tensor,
+)
 from export.hands_data import load_photos
 
 DEFAULT_MODEL = Path("models/hand-shape")
@@ -74,18 +80,23 @@ def bench(frames: Sequence[np.ndarray], model: Path, threads: int, repeats: int
 
     tracker = HandTracker(threads=threads)
     static = HandTracker(static=True, threads=threads)
+    trackers = {"tracking": tracker, "detection": static}
+    int8_path = MODELS_DIR / "hand_landmark_full_int8.onnx"
+    if int8_path.is_file():
+        trackers["tracking, int8 landmarks"] = HandTracker(landmark_model=int8_path,
+                                                           threads=threads)
+        res["tracking, int8 landmarks"] = []
     for _ in range(2):  # warm-up pass
         for img in frames[:10]:
-            frame_cost(tracker, img)
-            frame_cost(static, img)
+            for t in trackers.values():
+                frame_cost(t, img)
     for _ in range(repeats):
-        tracker.reset()
-        for img in frames:
-            ns, tracked = frame_cost(tracker, img)
-            if tracked:
-                res["tracking"].append(ns)
-            ns, _ = frame_cost(static, img)
-            res["detection"].append(ns)
+        for name, t in trackers.items():
+            t.reset()
+            for img in frames:
+                ns, tracked = frame_cost(t, img)
+                if tracked or name == "detection":
+                    res[name].append(ns)
     img = frames[0]
     rect, _ = letterbox_rect(img.shape[1], img.shape[0])
     palm_in, _ = warp_to_tensor(img, rect, 192, cv2.BORDER_CONSTANT)
@@ -98,6 +109,10 @@ def bench(frames: Sequence[np.ndarray], model: Path, threads: int, repeats: int
         lambda: d.session.run(None, {d.input_name: palm_in}), n)
     res["landmark network alone"] = timed(
         lambda: lm.session.run(None, {lm.input_name: lm_in}), n)
+    if "tracking, int8 landmarks" in trackers:
+        lm8 = trackers["tracking, int8 landmarks"].landmarks
+        res["landmark network int8 alone"] = timed(
+            lambda: lm8.session.run(None, {lm8.input_name: lm_in}), n)
     feats = keypoint_features(hand.landmarks)
     res["classifier alone"] = timed(lambda: clf.predict_features(feats), n)
     return {k: percentiles(v) for k, v in res.items()}
@@ -119,7 +134,9 @@ def main(argv: Sequence[str] | None = None) -> int:
              f"{args.photos} --out {args.out}` on {platform.machine()} "
              f"({platform.processor() or 'cpu'}), {len(cores)} pinned core(s), "
              f"{len(frames)} consecutive 640x480 frames x {args.repeats}, "
-             "onnxruntime spinning off. Milliseconds.", "",
+             "onnxruntime spinning off. Milliseconds. Load average at the start "
+             f"{os.getloadavg()[0]:.1f}, at the end {{load_end}} (other processes share these "
+             "cores: on a loaded machine the tails are the machine's, not the pipeline's).", "",
              "Tracking frame: landmark network on the ROI from the previous landmarks + the "
              "hand-shape SVM. Detection frame: palm detector + landmark network + SVM (first "
              "frame, or tracking lost).", ""]
@@ -131,7 +148,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             lines.append(f"| {k} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} | "
                          f"{v['n']} |")
         lines.append("")
-    text = "\n".join(lines)
+    text = "\n".join(lines).replace("{load_end}", f"{os.getloadavg()[0]:.1f}")
     print(text)
     if args.out:
         args.out.write_text(text)

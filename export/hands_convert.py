@@ -102,6 +102,8 @@ def write_notice(out: Path, sources: dict[str, Path]) -> None:
         "Modification: the networks were converted with tf2onnx "
         f"(`python -m tf2onnx.convert --tflite X --output Y --opset {OPSET}`, run by",
         "`make export-hands`); weights and structure are otherwise unchanged.",
+        "hand_landmark_full_int8.onnx is hand_landmark_full.onnx quantised to int8 by",
+        "`python -m export.hands_int8` (static QDQ, per-channel; see int8_gate.json).",
         "",
         "source file (inside the wheel)                         sha256 of the .tflite",
     ]

@@ -20,7 +20,7 @@ def test_landmarks_agree_with_mediapipe(shared_data: Path) -> None:
     with open(root / "labels.csv", newline="") as f:
         names = sorted({r["filename"] for r in csv.DictReader(f)})[::40][:20]
     ours = HandTracker(static=True)
-    errors, both = [], 0
+    errors, z_errors, both = [], [], 0
     with mp.solutions.hands.Hands(static_image_mode=True, max_num_hands=1,
                                   model_complexity=1) as theirs:
         for name in names:
@@ -31,11 +31,14 @@ def test_landmarks_agree_with_mediapipe(shared_data: Path) -> None:
             if hand is None:
                 continue
             both += 1
-            ref = np.array([[p.x * img.shape[1], p.y * img.shape[0]]
+            # MediaPipe normalises x by the width, y by the height and z as x
+            ref = np.array([[p.x * img.shape[1], p.y * img.shape[0], p.z * img.shape[1]]
                             for p in r.multi_hand_landmarks[0].landmark])
-            errors.append(np.linalg.norm(ref - hand.landmarks[:, :2], axis=1).mean())
+            errors.append(np.linalg.norm(ref[:, :2] - hand.landmarks[:, :2], axis=1).mean())
+            z_errors.append(np.abs(ref[:, 2] - hand.landmarks[:, 2]).mean())
             # MediaPipe labels a mirrored image; these photos are not mirrored
             label = r.multi_handedness[0].classification[0].label.lower()
             assert hand.handedness != label, name
     assert both >= 15
     assert float(np.mean(errors)) < 0.5  # pixels, 640x480
+    assert float(np.mean(z_errors)) < 0.5
