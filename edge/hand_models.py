@@ -35,7 +35,7 @@ import numpy as np
 import onnxruntime as ort
 
 from edge.errors import ModelError
-from edge.hands import HandTracker, keypoint_features, point_history_features
+from edge.hands import MODELS_DIR, HandTracker, keypoint_features, point_history_features
 from edge.inference import session_options, sha256_file
 
 SCHEMA_VERSION = 2
@@ -44,6 +44,7 @@ KINDS = {"landmarks": "keypoint-42", "trajectory": "point-history-32"}
 FEATURE_SIZES = {"keypoint-42": 42, "point-history-32": 32}
 CHAIN_ROLES = ("palm_detection", "hand_landmark", "classifier")
 TRAJECTORY_POINTS = 16
+INT8_GATE_NAME = "int8_gate.json"
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 
 
@@ -152,11 +153,38 @@ def verified(entry: ChainEntry, manifest: HandManifest) -> Path:
     return entry.path
 
 
-def tracker_from_manifest(path: str | Path, **kwargs: Any) -> HandTracker:
-    """The ``HandTracker`` of a hand model's chain (files verified); ``kwargs`` go to it."""
+def int8_landmark_model(folder: Path = MODELS_DIR) -> Path:
+    """The int8 landmark network, when its gate (``int8_gate.json``, written by
+    ``python -m export.hands_int8``) passed and the file is the one gated; else ModelError."""
+    gate_path = folder / INT8_GATE_NAME
+    if not gate_path.is_file():
+        raise ModelError(f"{gate_path} not found: run `python -m export.hands_int8 --photos "
+                         "DIR` to quantise and gate the landmark network")
+    gate = json.loads(gate_path.read_text())
+    path = folder / gate["int8_file"]
+    if not gate.get("fit"):
+        raise ModelError(f"{path} failed its gate ({gate_path}: mean {gate.get('mean_px')} px, "
+                         f"loss {gate.get('loss_points')} points); use the fp32 network")
+    if not path.is_file() or sha256_file(path) != gate["sha256"]:
+        raise ModelError(f"{path} is missing or not the file {gate_path} gated; rerun "
+                         "`python -m export.hands_int8`")
+    return path
+
+
+def tracker_from_manifest(path: str | Path, landmark_variant: str = "fp32",
+                          **kwargs: Any) -> HandTracker:
+    """The ``HandTracker`` of a hand model's chain (files verified); ``kwargs`` go to it.
+
+    ``landmark_variant="int8"`` swaps in the gated int8 landmark network that lies beside
+    the chain's fp32 one (about 0.6 of its CPU time; 1.5 px mean landmark shift).
+    """
     m = load_hand_manifest(path)
-    return HandTracker(verified(m.chain["palm_detection"], m),
-                       verified(m.chain["hand_landmark"], m), **kwargs)
+    if landmark_variant not in ("fp32", "int8"):
+        raise ValueError(f"landmark_variant must be 'fp32' or 'int8', got {landmark_variant!r}")
+    landmarks = verified(m.chain["hand_landmark"], m)
+    if landmark_variant == "int8":
+        landmarks = int8_landmark_model(landmarks.parent)
+    return HandTracker(verified(m.chain["palm_detection"], m), landmarks, **kwargs)
 
 
 class LandmarkClassifier:

@@ -199,7 +199,7 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--pipeline", choices=["emg", "hands"], default="emg")
     known, rest = pre.parse_known_args(argv)
     if known.pipeline == "hands":

@@ -219,7 +219,7 @@ def _parse_cycles(text: str) -> list[int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--pipeline", choices=["emg", "landmarks", "photos"], default="emg")
     known, _ = pre.parse_known_args(argv)
     if known.pipeline != "emg":  # the hand models: export.hands_eval

@@ -49,34 +49,48 @@ def consecutive_frames(root: Path, limit: int) -> list[np.ndarray]:
     return [cv2.cvtColor(cv2.imread(str(root / "images" / n)), cv2.COLOR_BGR2RGB) for n in names]
 
 
-def percentiles(ns: Sequence[int]) -> dict[str, float]:
-    a = np.asarray(ns, dtype=np.float64) / 1e6
-    return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
-            "p99": float(np.percentile(a, 99)), "n": int(len(a))}
+def percentiles(samples: Sequence[tuple[int, int]]) -> dict[str, float]:
+    """p50 / p90 / p99 of wall time and p50 / p99 of this thread's CPU time, ms."""
+    a = np.asarray(samples, dtype=np.float64).reshape(-1, 2) / 1e6
+    return {"p50": float(np.percentile(a[:, 0], 50)), "p90": float(np.percentile(a[:, 0], 90)),
+            "p99": float(np.percentile(a[:, 0], 99)), "cpu_p50": float(np.percentile(a[:, 1], 50)),
+            "cpu_p99": float(np.percentile(a[:, 1], 99)), "n": int(len(a))}
 
 
-def timed(fn: Callable[[], object], n: int, warmup: int = 10) -> list[int]:
+def clocks() -> tuple[int, int]:
+    # Wall time is the latency; the calling thread's CPU time excludes the time other
+    # processes held the core, which on a shared machine is most of the tail. With one
+    # onnxruntime thread the whole computation runs on the calling thread.
+    return time.perf_counter_ns(), time.thread_time_ns()
+
+
+def since(t: tuple[int, int]) -> tuple[int, int]:
+    now = clocks()
+    return now[0] - t[0], now[1] - t[1]
+
+
+def timed(fn: Callable[[], object], n: int, warmup: int = 10) -> list[tuple[int, int]]:
     for _ in range(warmup):
         fn()
     out = []
     for _ in range(n):
-        t0 = time.perf_counter_ns()
+        t0 = clocks()
         fn()
-        out.append(time.perf_counter_ns() - t0)
+        out.append(since(t0))
     return out
 
 
 def bench(frames: Sequence[np.ndarray], model: Path, threads: int, repeats: int
           ) -> dict[str, dict[str, float]]:
     clf = LandmarkClassifier.from_manifest(model, threads=1)
-    res: dict[str, list[int]] = {"tracking": [], "detection": []}
+    res: dict[str, list[tuple[int, int]]] = {"tracking": [], "detection": []}
 
-    def frame_cost(tracker: HandTracker, img: np.ndarray) -> tuple[int, bool]:
-        t0 = time.perf_counter_ns()
+    def frame_cost(tracker: HandTracker, img: np.ndarray) -> tuple[tuple[int, int], bool]:
+        t0 = clocks()
         hand = tracker.process_one(img)
         if hand is not None:
             clf.predict_features(keypoint_features(hand.landmarks))
-        return time.perf_counter_ns() - t0, hand is not None and hand.tracked
+        return since(t0), hand is not None and hand.tracked
 
     tracker = HandTracker(threads=threads)
     static = HandTracker(static=True, threads=threads)
@@ -139,13 +153,17 @@ def main(argv: Sequence[str] | None = None) -> int:
              "cores: on a loaded machine the tails are the machine's, not the pipeline's).", "",
              "Tracking frame: landmark network on the ROI from the previous landmarks + the "
              "hand-shape SVM. Detection frame: palm detector + landmark network + SVM (first "
-             "frame, or tracking lost).", ""]
+             "frame, or tracking lost). CPU: the calling thread's CPU time (1 thread only: "
+             "all of the work runs on it), which leaves out time other processes held the "
+             "core.", ""]
     for threads in (1, 2):
         r = bench(frames, args.model, threads, args.repeats)
         lines += [f"## onnxruntime intra-op threads = {threads}", "",
-                  "| stage | p50 | p90 | p99 | frames |", "|---|---:|---:|---:|---:|"]
+                  "| stage | p50 | p90 | p99 | CPU p50 | CPU p99 | frames |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
         for k, v in r.items():
-            lines.append(f"| {k} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} | "
+            cpu = (f"{v['cpu_p50']:.2f} | {v['cpu_p99']:.2f}" if threads == 1 else "- | -")
+            lines.append(f"| {k} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} | {cpu} | "
                          f"{v['n']} |")
         lines.append("")
     text = "\n".join(lines).replace("{load_end}", f"{os.getloadavg()[0]:.1f}")

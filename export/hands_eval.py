@@ -123,7 +123,8 @@ def evaluate_landmarks(model: str | Path, dataset: Path, include_training: bool 
 
 
 def evaluate_photos(model: str | Path, dataset: Path, include_training: bool = False,
-                    log: Log = print, threads: int = 1) -> dict[str, Any]:
+                    log: Log = print, threads: int = 1, landmark_variant: str = "fp32"
+                    ) -> dict[str, Any]:
     clf = LandmarkClassifier.from_manifest(model)
     if clf.kind != "landmarks":
         raise ConfigError(f"{model} is a {clf.kind} model; --pipeline photos needs a hand-shape "
@@ -137,7 +138,7 @@ def evaluate_photos(model: str | Path, dataset: Path, include_training: bool = F
     seed = int(clf.manifest.raw.get("training", {}).get("seed", 0))
     rows = _honest_rows(clf.manifest.raw, file_sha256(dataset / "labels.csv"), len(y),
                         lambda: photo_split(photos, seed), include_training, log)
-    tracker = tracker_from_manifest(model, static=True, threads=threads)
+    tracker = tracker_from_manifest(model, landmark_variant, static=True, threads=threads)
     sel = [photos[i] for i in rows]
     lms, found = photo_landmarks(tracker, dataset, sel, log)
     pred = np.full(len(sel), -1)
@@ -160,6 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--include-training-rows", action="store_true",
                     help="also score rows the model was trained on (not an honest figure)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--landmark-variant", choices=["fp32", "int8"], default="fp32",
+                    help="photos: the landmark network to run (int8: the gated int8 one)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     log: Log = (lambda s: print(s, file=sys.stderr)) if args.json else print
@@ -168,11 +171,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             result = evaluate_landmarks(args.model, args.dataset, args.include_training_rows, log)
         else:
             result = evaluate_photos(args.model, args.dataset, args.include_training_rows, log,
-                                     args.threads)
+                                     args.threads, args.landmark_variant)
     except GestureEdgeError as exc:
         print(f"edge-eval: {exc}", file=sys.stderr)
         return 2
     result.update(pipeline=args.pipeline, dataset=str(args.dataset), model=str(args.model))
+    if args.pipeline == "photos":
+        result["landmark_variant"] = args.landmark_variant
     if args.json:
         print(json.dumps(result, indent=2, sort_keys=True))
     else:

@@ -138,3 +138,22 @@ def test_eval_photos_json_counts_missed_hands_as_wrong(
 def test_tracker_from_manifest_uses_the_chain() -> None:
     t = tracker_from_manifest(FINGERS, static=True)
     assert t.static and t.max_hands == 1
+
+
+def test_int8_landmarks_only_when_gated(tmp_path: Path) -> None:
+    from edge.hand_models import INT8_GATE_NAME, int8_landmark_model
+    from edge.hands import MODELS_DIR
+
+    assert int8_landmark_model().name == "hand_landmark_full_int8.onnx"
+    t = tracker_from_manifest(FINGERS, "int8", static=True)
+    assert t.landmarks.session is not None
+    gate = json.loads((MODELS_DIR / INT8_GATE_NAME).read_text())
+    (tmp_path / gate["int8_file"]).write_bytes(b"not the gated file")
+    (tmp_path / INT8_GATE_NAME).write_text(json.dumps(gate))
+    with pytest.raises(ModelError, match="not the file"):
+        int8_landmark_model(tmp_path)
+    (tmp_path / INT8_GATE_NAME).write_text(json.dumps({**gate, "fit": False}))
+    with pytest.raises(ModelError, match="failed its gate"):
+        int8_landmark_model(tmp_path)
+    with pytest.raises(ModelError, match="not found"):
+        int8_landmark_model(tmp_path / "nowhere")
