@@ -4,12 +4,16 @@
 
 Static QDQ quantisation, per-channel int8 weights (per-tensor breaks this network: tens of
 pixels of error), uint8 activations, calibrated on the 224x224 regions our pipeline cuts from
-the *training* photos of the finger-count split. The gate runs on the *validation* photos: the
-int8 landmarks against fp32's, in pixels of the 640x480 frame, and the shipped finger-count
-classifier's accuracy on both. ``hand_landmark_full_int8.onnx`` and ``int8_gate.json`` are
-written; the int8 network passes when its mean error is at most ``MAX_MEAN_PX`` and the
-classifier loses at most ``MAX_LOSS_POINTS``; which one to run is then the faster one on the
-device (``export.hands_bench`` measures both).
+the *training* photos of the finger-count split, and on as many regions without a hand (the
+same regions moved sideways by 1.2 of their width, and a black frame): calibrated on hands
+only, the presence logit never goes below zero in int8, so presence floors at 0.5 and tracking
+is never lost. The gate runs on the *validation* photos: the int8 landmarks against fp32's, in
+pixels of the 640x480 frame; the shipped finger-count classifier's accuracy on both; and
+presence on the hand and off it (the share of no-hand regions int8 calls a hand, where fp32
+does not). ``hand_landmark_full_int8.onnx`` and ``int8_gate.json`` are written; the int8
+network passes when its mean error is at most ``MAX_MEAN_PX``, the classifier loses at most
+``MAX_LOSS_POINTS`` and presence flips on at most ``MAX_PRESENCE_FLIPS`` of the regions; which
+one to run is then the faster one on the device (``export.hands_bench`` measures both).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import argparse
 import json
 import tempfile
 import time
+from dataclasses import replace
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -25,7 +30,13 @@ import cv2
 import numpy as np
 
 from edge.hand_models import LandmarkClassifier
-from edge.hands import HandTracker, LandmarkNet, RotatedRect, warp_to_tensor
+from edge.hands import (
+    PRESENCE_THRESHOLD,
+    HandTracker,
+    LandmarkNet,
+    RotatedRect,
+    warp_to_tensor,
+)
 from edge.inference import sha256_file
 from export.hands_data import Photo, load_photos
 from export.hands_eval import in_box, photo_split
@@ -35,6 +46,11 @@ from export.hands_eval import in_box, photo_split
 MAX_MEAN_PX = 2.0
 #: The downstream classifier may lose this many accuracy points, as the EMG int8 gate.
 MAX_LOSS_POINTS = 1.0
+#: A hand seen where there is none keeps tracking a phantom (and a robot commanded by it):
+#: int8 may disagree with fp32 about presence on at most this share of regions.
+MAX_PRESENCE_FLIPS = 0.01
+#: Regions moved sideways by this many widths hold no hand (used as negatives).
+OFF_HAND_SHIFT = 1.2
 CALIBRATION_REGIONS = 200
 
 
@@ -50,6 +66,13 @@ def _regions(root: Path, photos: Sequence[Photo]) -> list[tuple[np.ndarray, Rota
                 out.append((img, hand.roi, ph.fingers))
                 break
     return out
+
+
+def off_hand(img: np.ndarray, roi: RotatedRect) -> list[tuple[np.ndarray, RotatedRect]]:
+    """Regions without a hand beside one with: moved sideways both ways, and a black frame."""
+    w = img.shape[1]
+    return [(img, replace(roi, cx=min(max(roi.cx + d * roi.width, 0.0), float(w))))
+            for d in (-OFF_HAND_SHIFT, OFF_HAND_SHIFT)] + [(np.zeros_like(img), roi)]
 
 
 class _Reader:
@@ -114,7 +137,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     fp32_path = args.out / "hand_landmark_full.onnx"
     int8_path = args.out / "hand_landmark_full_int8.onnx"
     fp32 = LandmarkNet(fp32_path)
-    tensors = [warp_to_tensor(img, roi, 224, cv2.BORDER_REPLICATE)[0] for img, roi, _ in cal]
+    tensors = [warp_to_tensor(im, r, 224, cv2.BORDER_REPLICATE)[0]
+               for img, roi, _ in cal for im, r in [(img, roi)] + off_hand(img, roi)]
     print(f"calibrating on {len(tensors)} regions of training photos", flush=True)
     quantise(fp32_path, int8_path, tensors, fp32.input_name)
     int8 = LandmarkNet(int8_path)
@@ -122,11 +146,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     clf = LandmarkClassifier.from_manifest(args.fingers)
     truth = np.array([clf.classes.index(str(f)) for _, _, f in val])
     errs: list[float] = []
+    flips: list[bool] = []
     preds: dict[str, list[int]] = {"fp32": [], "int8": []}
     for img, roi, _ in val:
         a, _, _ = fp32.run(img, roi)
         b, _, _ = int8.run(img, roi)
         errs.append(float(np.linalg.norm(a[:, :2] - b[:, :2], axis=1).mean()))
+        for im, r in [(img, roi)] + off_hand(img, roi):
+            pa, pb = fp32.run(im, r)[1], int8.run(im, r)[1]
+            flips.append((pa >= PRESENCE_THRESHOLD) != (pb >= PRESENCE_THRESHOLD))
         preds["fp32"].append(int(clf.predict(a).argmax()))
         preds["int8"].append(int(clf.predict(b).argmax()))
     acc = {k: float((np.array(v) == truth).mean()) for k, v in preds.items()}
@@ -140,7 +168,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             "max_mean_px": MAX_MEAN_PX, "fingers_accuracy_fp32": round(acc["fp32"], 4),
             "fingers_accuracy_int8": round(acc["int8"], 4),
             "loss_points": round(loss, 2), "max_loss_points": MAX_LOSS_POINTS,
-            "fit": bool(np.mean(errs) <= MAX_MEAN_PX and loss <= MAX_LOSS_POINTS),
+            "presence_flips": round(float(np.mean(flips)), 4),
+            "presence_regions": len(flips), "max_presence_flips": MAX_PRESENCE_FLIPS,
+            "fit": bool(np.mean(errs) <= MAX_MEAN_PX and loss <= MAX_LOSS_POINTS
+                        and np.mean(flips) <= MAX_PRESENCE_FLIPS),
             "median_ms_one_thread_here": {"fp32": round(t32, 2), "int8": round(t8, 2)},
             "command": "python -m export.hands_int8 --photos " + str(args.photos)}
     (args.out / "int8_gate.json").write_text(json.dumps(gate, indent=2, sort_keys=True) + "\n")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -14,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from edge.hands import (
+    MODELS_DIR,
     NUM_ANCHORS,
     PALM_ROI_SCALE,
     HandTracker,
@@ -204,10 +206,12 @@ def test_real_photo_hand_found_where_its_box_says(photo: tuple[np.ndarray, tuple
     assert hand.handedness in ("left", "right")
 
 
+@pytest.mark.parametrize("landmark_file", ["hand_landmark_full.onnx",
+                                           "hand_landmark_full_int8.onnx"])
 def test_tracking_skips_the_detector_and_recovers_after_loss(
-        photo: tuple[np.ndarray, tuple]) -> None:
+        photo: tuple[np.ndarray, tuple], landmark_file: str) -> None:
     image, _ = photo
-    tracker = HandTracker()
+    tracker = HandTracker(landmark_model=MODELS_DIR / landmark_file)
     first = tracker.process_one(image)
     second = tracker.process_one(image)
     assert first is not None and second is not None
@@ -217,6 +221,9 @@ def test_tracking_skips_the_detector_and_recovers_after_loss(
     assert np.abs(second.landmarks[:, :2] - first.landmarks[:, :2]).mean() < 5.0
     assert tracker.process_one(np.zeros_like(image)) is None  # hand gone
     assert tracker.stats.lost == 1
+    # a region beside the hand holds none: presence must drop there too
+    off = replace(second.roi, cx=second.roi.cx + 1.2 * second.roi.width)
+    assert tracker.landmarks.run(image, off)[1] < 0.5
     again = tracker.process_one(image)
     assert again is not None and not again.tracked
     assert tracker.stats.detections_run == 3
