@@ -32,11 +32,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import onnxruntime as ort
 
 from edge.errors import ModelError
-from edge.hands import MODELS_DIR, HandTracker, keypoint_features, point_history_features
-from edge.inference import session_options, sha256_file
+from edge.hands import (
+    MODELS_DIR,
+    HandTracker,
+    cpu_session,
+    keypoint_features,
+    point_history_features,
+)
+from edge.inference import sha256_file
 
 SCHEMA_VERSION = 2
 MANIFEST_NAME = "manifest.json"
@@ -197,9 +202,7 @@ class LandmarkClassifier:
         self.manifest = manifest
         self.classes = manifest.classes
         entry = manifest.chain["classifier"]
-        self.session = ort.InferenceSession(str(verified(entry, manifest)),
-                                            session_options(threads),
-                                            providers=["CPUExecutionProvider"])
+        self.session = cpu_session(verified(entry, manifest), threads)
         self.input_name = entry.input_name
 
     @classmethod

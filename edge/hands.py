@@ -321,7 +321,8 @@ class HandResult:
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
-def _session(path: Path, threads: int) -> ort.InferenceSession:
+def cpu_session(path: Path, threads: int) -> ort.InferenceSession:
+    """An onnxruntime CPU session of ``path`` with the runtime's low-latency options."""
     if not path.is_file():
         raise ModelError(f"{path} not found; the hand networks are committed under models/hands/ "
                          "(regenerate with `make export-hands`)")
@@ -343,7 +344,7 @@ class PalmDetector:
 
     def __init__(self, model: str | Path, threads: int = 1,
                  score_threshold: float = PALM_SCORE_THRESHOLD) -> None:
-        self.session = _session(Path(model), threads)
+        self.session = cpu_session(Path(model), threads)
         inp = self.session.get_inputs()[0]
         if list(inp.shape[1:]) != [PALM_INPUT_SIZE, PALM_INPUT_SIZE, 3]:
             raise ModelError(f"{model}: input {inp.name} has shape {inp.shape}, expected "
@@ -387,7 +388,7 @@ class LandmarkNet:
     4-8 ms on one x86 core for the full model)."""
 
     def __init__(self, model: str | Path, threads: int = 1) -> None:
-        self.session = _session(Path(model), threads)
+        self.session = cpu_session(Path(model), threads)
         inp = self.session.get_inputs()[0]
         if list(inp.shape[1:]) != [LANDMARK_INPUT_SIZE, LANDMARK_INPUT_SIZE, 3]:
             raise ModelError(f"{model}: input {inp.name} has shape {inp.shape}, expected "

@@ -17,7 +17,6 @@ version, so a rerun writes the same ONNX bytes.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import importlib.util
 import subprocess
 import sys
@@ -25,6 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from edge.errors import GestureEdgeError, ModelError
+from edge.inference import sha256_file
 
 DEFAULT_OUT = Path("models/hands")
 SOURCE_WHEEL = "mediapipe==0.10.21"
@@ -43,14 +43,6 @@ TFLITE_SHA256 = {
         "048edd3645c9bf7397d19a9f6e3a42957d6e414c9bea6598030a2e9b624156e6",
 }
 OPSET = 13
-
-
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 16), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def find_mediapipe_dir() -> Path:
@@ -72,7 +64,7 @@ def check_sources(mp_dir: Path) -> dict[str, Path]:
         if not path.is_file():
             raise ModelError(f"{path} is missing: {SOURCE_WHEEL} ships it; later mediapipe "
                              "versions (1.x) do not. Install that exact version.")
-        got = sha256_of(path)
+        got = sha256_file(path)
         if got != want:
             raise ModelError(f"{path} has sha256 {got}, expected {want} (the {SOURCE_WHEEL} "
                              "file the pipeline's constants were read for)")
@@ -109,10 +101,10 @@ def write_notice(out: Path, sources: dict[str, Path]) -> None:
     ]
     for name, path in sources.items():
         rel = next(r for r in TFLITE_SHA256 if Path(r).stem == name)
-        lines.append(f"mediapipe/{rel:<50} {sha256_of(path)}")
+        lines.append(f"mediapipe/{rel:<50} {sha256_file(path)}")
     lines += ["", "converted file                  sha256 of the .onnx"]
     for name in sources:
-        lines.append(f"{name + '.onnx':<31} {sha256_of(out / (name + '.onnx'))}")
+        lines.append(f"{name + '.onnx':<31} {sha256_file(out / (name + '.onnx'))}")
     (out / "NOTICE").write_text("\n".join(lines) + "\n")
 
 

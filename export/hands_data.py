@@ -14,7 +14,6 @@ a near copy of a training photo. Who is in which session is not known.
 from __future__ import annotations
 
 import csv
-import hashlib
 import re
 from collections import defaultdict
 from dataclasses import dataclass
@@ -31,10 +30,6 @@ FINGER_CLASSES = ("0", "1", "2", "3", "4", "5")
 #: video at the photos' rate): near-duplicate neighbours must not straddle train and test.
 PHOTO_BLOCK_FRAMES = 20
 SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def load_feature_csv(path: str | Path, n_values: int, n_classes: int

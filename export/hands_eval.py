@@ -28,9 +28,9 @@ import numpy as np
 from edge.errors import ConfigError, GestureEdgeError
 from edge.hand_models import FEATURE_SIZES, LandmarkClassifier, tracker_from_manifest
 from edge.hands import HandResult, HandTracker, keypoint_features
+from edge.inference import sha256_file
 from export.hands_data import (
     Photo,
-    file_sha256,
     load_feature_csv,
     load_photos,
     photo_group,
@@ -115,7 +115,7 @@ def evaluate_landmarks(model: str | Path, dataset: Path, include_training: bool 
     clf = LandmarkClassifier.from_manifest(model)
     x, y = load_feature_csv(dataset, FEATURE_SIZES[clf.manifest.features], len(clf.classes))
     seed = int(clf.manifest.raw.get("training", {}).get("seed", 0))
-    rows = _honest_rows(clf.manifest.raw, file_sha256(dataset), len(y),
+    rows = _honest_rows(clf.manifest.raw, sha256_file(dataset), len(y),
                         lambda: stratified_split(y, row_groups(len(y)), seed),
                         include_training, log)
     pred = clf.predict_features(x[rows]).argmax(1)
@@ -136,7 +136,7 @@ def evaluate_photos(model: str | Path, dataset: Path, include_training: bool = F
                           f"classifies {list(clf.classes)}")
     y = np.array([clf.classes.index(str(v)) for v in labels])
     seed = int(clf.manifest.raw.get("training", {}).get("seed", 0))
-    rows = _honest_rows(clf.manifest.raw, file_sha256(dataset / "labels.csv"), len(y),
+    rows = _honest_rows(clf.manifest.raw, sha256_file(dataset / "labels.csv"), len(y),
                         lambda: photo_split(photos, seed), include_training, log)
     tracker = tracker_from_manifest(model, landmark_variant, static=True, threads=threads)
     sel = [photos[i] for i in rows]

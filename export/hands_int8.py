@@ -22,8 +22,8 @@ import argparse
 import json
 import tempfile
 import time
-from dataclasses import replace
 from collections.abc import Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import cv2

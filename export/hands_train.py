@@ -52,7 +52,6 @@ from export.hands_data import (
     FINGER_CLASSES,
     KEYPOINT_CLASSES,
     TRAJECTORY_CLASSES,
-    file_sha256,
     load_feature_csv,
     load_photos,
     photo_group,
@@ -299,7 +298,7 @@ def run_hands_export(data: Path, models: Path = Path("models"), seed: int = 0,
                          KEYPOINT_CLASSES, x, y, row_groups(len(y)),
                          stratified_split(y, row_groups(len(y)), seed),
                          models / "hand-shape", {"data": "hand-landmarks/keypoint.csv",
-                                                 "data_sha256": file_sha256(path)},
+                                                 "data_sha256": sha256_file(path)},
                          seed, True, log)
         write_report(models / "hand-shape", r, command, [
             "Real MediaPipe landmarks (hand-landmarks/keypoint.csv), 60/20/20 stratified by "
@@ -317,7 +316,7 @@ def run_hands_export(data: Path, models: Path = Path("models"), seed: int = 0,
                          stratified_split(y, row_groups(len(y)), seed),
                          models / "hand-trajectory",
                          {"data": "hand-landmarks/point_history.csv",
-                          "data_sha256": file_sha256(path)}, seed, False, log)
+                          "data_sha256": sha256_file(path)}, seed, False, log)
         write_report(models / "hand-trajectory", r, command, [
             "16 index-fingertip points (hand-landmarks/point_history.csv), 60/20/20 "
             "stratified, blocks of 20 consecutive rows kept together. "
@@ -344,7 +343,7 @@ def run_hands_export(data: Path, models: Path = Path("models"), seed: int = 0,
                          x, y_all, groups_all, (keep_tr, keep_va, te[found[te]]),
                          models / "hand-fingers",
                          {"data": "hand-photos/labels.csv",
-                          "data_sha256": file_sha256(root / "labels.csv"),
+                          "data_sha256": sha256_file(root / "labels.csv"),
                           "photos": {"one_hand": len(photos), "hand_found": int(found.sum())}},
                          seed, True, log,
                          extra_eval={"test_photos": {"detection_rate": round(det_test, 4)}})
