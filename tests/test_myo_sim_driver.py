@@ -101,13 +101,22 @@ class SimProcess:
     def json_line(self, prefix: str, timeout_s: float) -> dict[str, Any]:
         return json.loads(self.expect(prefix, timeout_s).split(" ", 1)[1])
 
+    def kill(self) -> None:
+        """SIGKILL: the process vanishes without closing anything (no STATS line)."""
+        self.proc.kill()
+        self.proc.wait(10)
+        self._close()
+
+    def _close(self) -> None:
+        self._stderr.close()
+        assert self.proc.stdout is not None
+        self.proc.stdout.close()
+
     def stop(self) -> dict[str, Any]:
         self.proc.send_signal(signal.SIGTERM)
         stats = self.json_line("STATS", 10.0)
         self.proc.wait(10)
-        self._stderr.close()
-        assert self.proc.stdout is not None
-        self.proc.stdout.close()
+        self._close()
         return stats
 
 
@@ -787,3 +796,50 @@ def test_gesture_recording_prompts_name_countdown_and_progress(tmp_path: Path) -
     assert text.index("get ready: 2") < text.index("get ready: 1") < text.index("GO: hold 'fist'")
     assert "recording 'fist'" in text and "[#" in text  # progress bar while it records
     assert read_dat(folder / "classe_0.dat").shape == (120, 8)
+
+
+# --------------------------------------------------------------------------- transport restart
+
+
+def test_driver_recovers_when_the_simulator_process_is_killed_and_restarted(
+        myo_root: Path, tmp_path: Path) -> None:
+    """The armband's process (the HCI controller) dies and a new one comes up on the same
+    TCP port, as a Bluetooth adapter reset or a re-plugged dongle: the driver closes the dead
+    transport, reopens it and streams again; stop() ends within its timeout even while the
+    adapter is gone."""
+    rec = ["--replay", str(myo_root / PERSON / "classe_0.dat"), "--loop"]
+    first = SimProcess(rec, tmp_path / "first.log")
+    port = first.hci.rsplit(":", 1)[1]
+    states: list[tuple[float, str, str]] = []
+    driver = MyoDriver(make_transport("bumble", hci=first.hci), imu=True, ring_seconds=30)
+    driver.add_state_listener(lambda old, new: states.append((time.monotonic(), old, new)))
+    second: SimProcess | None = None
+    try:
+        driver.start(timeout_s=20)
+        first.kill()  # no goodbye: the controller and its TCP server vanish
+        assert driver.wait_for_state("disconnected", 10.0), driver.stats()
+        head_before = driver.emg_ring.head
+        second = SimProcess([*rec, "--hci", f"tcp-server:127.0.0.1:{port}"],
+                            tmp_path / "second.log")
+        ready_t = time.monotonic()
+        assert driver.wait_for_state("streaming", 15.0), driver.stats()
+        back_s = time.monotonic() - ready_t
+        assert driver.emg_ring.wait_for(head_before + 200, 5.0)  # a second of new data
+        stats = driver.stats()
+        print(f"\nstreaming again {back_s * 1e3:.0f} ms after the restarted simulator printed"
+              f" READY; {stats['connect_failures']} failed attempts while it was gone")
+        assert stats["reconnects"] == 1
+        second.kill()  # gone again, and stop() is asked while the driver retries
+        assert driver.wait_for_state("disconnected", 10.0), driver.stats()
+        thread = driver._thread
+        assert thread is not None
+        t0 = time.monotonic()
+        driver.stop(timeout_s=5.0)
+        print(f"stop() with the adapter gone took {(time.monotonic() - t0) * 1e3:.0f} ms")
+        assert not thread.is_alive()
+        assert driver.state == "disconnected"
+    finally:
+        driver.stop()
+        for sim in (first, second):
+            if sim is not None and sim.proc.poll() is None:
+                sim.stop()

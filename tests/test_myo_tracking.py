@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import random
+import threading
+import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -348,3 +351,161 @@ def test_bleak_backend_chooses_one_armband_among_several(monkeypatch: pytest.Mon
         pick()
     with pytest.raises(DeviceNotFoundError, match="named 'Myo Middle'.*Myo Left"):
         pick(name="Myo Middle")
+
+
+class FakeBlueZ:
+    """bleak's scanner and client as BlueZ drives them, with an adapter that can be dropped
+    (its device objects then vanish: a BLEDevice found before can never connect again)."""
+
+    def __init__(self) -> None:
+        self.adapter_up = True
+        self.generation = 0  # bumped when the adapter comes back: new D-Bus objects
+        self.scans = 0
+        self.connects: list[int] = []  # generation of the device each connect was given
+        self.clients: list[Any] = []
+
+    def device(self) -> Any:
+        from bleak.backends.device import BLEDevice
+
+        return BLEDevice("C4:EF:50:4D:79:6F", "Myo", {"path": f"/gen{self.generation}"})
+
+    async def discover(self, **_kw: object) -> dict[str, Any]:
+        from bleak.backends.scanner import AdvertisementData
+        from bleak.exc import BleakError
+
+        self.scans += 1
+        if not self.adapter_up:
+            raise BleakError("No Bluetooth adapters found.")
+        adv = AdvertisementData(local_name="Myo", manufacturer_data={}, service_data={},
+                                service_uuids=[p.CONTROL_SERVICE], tx_power=None, rssi=-60,
+                                platform_data=())
+        dev = self.device()
+        return {dev.address: (dev, adv)}
+
+    def drop_adapter(self, *, callback: bool) -> None:
+        self.adapter_up = False
+        for client in self.clients:
+            client.connected = False
+            if callback:
+                client.on_disconnect(client)
+        self.clients.clear()
+
+    def restore_adapter(self) -> None:
+        self.generation += 1
+        self.adapter_up = True
+
+    def client_class(self) -> type:
+        from bleak.exc import BleakError
+
+        bluez = self
+
+        class Client:
+            def __init__(self, device: Any, disconnected_callback: Any, **_kw: object) -> None:
+                self.device, self.on_disconnect = device, disconnected_callback
+                self.connected = False
+                self.notify: dict[str, Any] = {}
+
+            @property
+            def is_connected(self) -> bool:
+                return self.connected
+
+            async def connect(self) -> None:
+                bluez.connects.append(int(self.device.details["path"][4:]))
+                if not bluez.adapter_up or self.device.details["path"] != f"/gen{bluez.generation}":
+                    raise BleakError(f"Device with address {self.device.address} was not found.")
+                self.connected = True
+                bluez.clients.append(self)
+
+            async def disconnect(self) -> None:
+                if not bluez.adapter_up:
+                    raise BleakError("org.freedesktop.DBus.Error.UnknownObject")
+                self.connected = False
+                self.on_disconnect(self)
+
+            async def read_gatt_char(self, uuid: str) -> bytearray:
+                return bytearray({p.FIRMWARE_VERSION: bytes.fromhex("01000500b2070200"),
+                                  p.BATTERY_LEVEL: b"\x50"}[uuid])
+
+            async def write_gatt_char(self, uuid: str, data: bytes, response: bool) -> None:
+                pass
+
+            async def start_notify(self, uuid: str, callback: Any) -> None:
+                self.notify[uuid] = callback
+
+        return Client
+
+
+@pytest.mark.parametrize("callback", [True, False], ids=["bluez-reports-it", "silent"])
+def test_bleak_backend_reconnects_after_bluez_drops_the_adapter(
+        monkeypatch: pytest.MonkeyPatch, callback: bool) -> None:
+    """The adapter goes away (with or without BlueZ reporting the link down) and comes back
+    with new device objects: the driver retries with its backoff, scans again instead of
+    reusing the vanished device, and streams again; stop() ends promptly throughout."""
+    from drivers.myo import bleak_backend
+
+    bluez = FakeBlueZ()
+    monkeypatch.setattr(bleak_backend.BleakScanner, "discover", staticmethod(bluez.discover))
+    monkeypatch.setattr(bleak_backend, "BleakClient", bluez.client_class())
+    transport = bleak_backend.BleakTransport()
+    driver = MyoDriver(transport, emg_mode="raw", imu=False, backoff_initial_s=0.02,
+                       backoff_max_s=0.05, stall_timeout_s=0.1, stall_reconnect_s=0.2)
+    pair = bytearray(p.encode_emg([1] * 8, [2] * 8))
+
+    async def until(condition: Any, timeout_s: float = 5.0) -> None:
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while not condition():
+            assert asyncio.get_running_loop().time() < deadline, driver.stats()
+            await asyncio.sleep(0.005)
+
+    async def scenario() -> None:
+        task = asyncio.create_task(driver.run())
+        try:
+            await until(lambda: driver._configured and bluez.clients)
+            bluez.clients[0].notify[p.EMG_DATA[0]](None, pair)
+            assert driver.state == "streaming"
+            bluez.drop_adapter(callback=callback)
+            await until(lambda: driver.state == "disconnected")
+            await until(lambda: driver.stats()["connect_failures"] >= 3)
+            assert not transport.is_connected
+            bluez.restore_adapter()
+            await until(lambda: driver._configured and bluez.clients)
+            bluez.clients[0].notify[p.EMG_DATA[1]](None, pair)
+            assert driver.state == "streaming"
+        finally:
+            driver.request_stop()
+            await asyncio.wait_for(task, 2.0)
+
+    asyncio.run(scenario())
+    stats = driver.stats()
+    assert stats["reconnects"] == 1 and stats["samples"] == 4
+    assert "No Bluetooth adapters found" in stats["last_error"]
+    assert bluez.connects[-1] == 1  # connected with the device found after the adapter came back
+    assert bluez.scans >= 4  # every failed attempt scanned again
+    assert driver.state == "disconnected"
+
+
+def test_send_command_times_out_with_a_device_timeout_error() -> None:
+    """An unacknowledged command raises DeviceTimeoutError after its timeout (on Python 3.10
+    concurrent.futures.TimeoutError is not the builtin TimeoutError: both are caught)."""
+    from edge.errors import DeviceTimeoutError
+
+    class SilentCommands(FakeTransport):
+        async def write(self, uuid: str, data: bytes, *, response: bool = True) -> None:
+            await super().write(uuid, data, response=response)
+            if len(self.writes) > 2:  # the two set-up writes are answered, later ones never
+                await asyncio.Event().wait()
+
+    driver = MyoDriver(SilentCommands(), emg_mode="raw", imu=False)
+    runner = threading.Thread(target=lambda: asyncio.run(driver.run()), daemon=True)
+    runner.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while not driver._configured_ns:
+            assert time.monotonic() < deadline, driver.stats()
+            time.sleep(0.005)
+        with pytest.raises(DeviceTimeoutError, match="did not acknowledge command 0301"):
+            driver.send_command(p.encode_vibrate(p.VibrationType.SHORT), timeout_s=0.2)
+    finally:
+        driver.request_stop()
+        runner.join(5.0)
+    assert not runner.is_alive()

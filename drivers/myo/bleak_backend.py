@@ -20,6 +20,10 @@ from edge.errors import ConfigError, DeviceError, DeviceNotFoundError, DeviceTim
 
 logger = logging.getLogger(__name__)
 
+# BlueZ confirms a disconnect in about 100 ms; one that takes longer has lost its adapter,
+# and waiting on it would hold up the driver's reconnect and stop().
+DISCONNECT_TIMEOUT_S = 2.0
+
 
 class BleakTransport(Transport):
     """A Myo link through bleak. ``adapter`` picks a BlueZ adapter (e.g. ``"hci1"``), so an
@@ -86,6 +90,9 @@ class BleakTransport(Transport):
         return candidates[0][0]
 
     async def connect(self, timeout_s: float = 10.0) -> None:
+        """See :meth:`Transport.connect`. After a failed attempt the armband is scanned for
+        again: when BlueZ dropped the adapter (reset, dongle re-plugged) the device object
+        found before belongs to the adapter that went away and can never connect."""
         if self._device is None:
             self._device = await self._find(timeout_s)
             self._address = self._device.address
@@ -94,14 +101,18 @@ class BleakTransport(Transport):
         try:
             await client.connect()
         except (asyncio.TimeoutError, TimeoutError) as exc:
+            self._device = None
             raise DeviceTimeoutError(
                 f"armband {self._address} did not accept a connection within {timeout_s:g} s"
             ) from exc
-        except BleakError as exc:
+        except (BleakError, OSError) as exc:  # OSError: D-Bus gone with the adapter
+            self._device = None
             raise DeviceError(f"connecting to armband {self._address} failed: {exc}") from exc
         self._client = client
 
-    def _on_disconnect(self, _client: BleakClient) -> None:
+    def _on_disconnect(self, client: BleakClient) -> None:
+        if client is not self._client:
+            return  # a client given up on already (its link was reported down then)
         self._client = None
         self._fire_disconnected()
 
@@ -132,9 +143,15 @@ class BleakTransport(Transport):
             raise DeviceError(f"subscribing to {uuid} on armband {self._address}: {exc}") from exc
 
     async def disconnect(self) -> None:
+        """See :meth:`Transport.disconnect`; at most ``DISCONNECT_TIMEOUT_S``. When BlueZ
+        does not confirm (its adapter is gone, so no disconnected callback will come) the link
+        is reported down here, so the driver goes on to reconnect."""
         client = self._client
-        if client is not None:
-            try:
-                await client.disconnect()
-            except BleakError as exc:  # already gone: the disconnected callback still fires
-                logger.debug("disconnect of %s: %s", self._address, exc)
+        if client is None:
+            return
+        try:
+            await asyncio.wait_for(client.disconnect(), DISCONNECT_TIMEOUT_S)
+        except (BleakError, OSError, asyncio.TimeoutError, TimeoutError) as exc:
+            logger.debug("disconnect of %s: %s: %s", self._address, type(exc).__name__, exc)
+        if self._client is client:  # no callback came: give the client up ourselves
+            self._on_disconnect(client)

@@ -12,11 +12,12 @@ import asyncio
 import logging
 
 from bumble import hci
-from bumble.core import UUID, AdvertisingData
+from bumble.core import UUID, AdvertisingData, CommandTimeoutError
 from bumble.device import Advertisement, Connection, Device, Peer
 from bumble.gatt_client import CharacteristicProxy
 from bumble.transport import open_transport
 from bumble.transport.common import Transport as HciTransport
+from bumble.transport.common import TransportLostError
 
 from drivers.myo import protocol
 from drivers.myo.transport import NotificationCallback, Transport
@@ -25,6 +26,13 @@ from edge.errors import ConfigError, DeviceError, DeviceNotFoundError, DeviceTim
 logger = logging.getLogger(__name__)
 
 _CENTRAL_ADDRESS = "F0:F1:F2:F3:F4:F5"
+# How often a transport that cannot be opened (simulator restarting, dongle re-plugged) is
+# tried again within one connect(): a local open is cheap, and this bounds how long an adapter
+# that is back stays unused.
+ADAPTER_POLL_S = 0.2
+# A controller answers an HCI command in milliseconds; one silent for this long is gone, and
+# waiting longer would hold up stop() (bumble's own command timeout is open-ended).
+HCI_REPLY_TIMEOUT_S = 2.0
 
 
 class BumbleTransport(Transport):
@@ -52,21 +60,57 @@ class BumbleTransport(Transport):
     def address(self) -> str | None:
         return self._address
 
-    async def _open(self) -> Device:
-        if self._device is not None:
+    def _hci_alive(self) -> bool:
+        """Whether the HCI transport is open and its far end has not gone away."""
+        return self._hci is not None and not self._hci.source.terminated.done()
+
+    async def _open(self, timeout_s: float) -> Device:
+        """The powered-on host device, (re)opening the HCI transport when it is not alive.
+
+        A dead transport (the simulator's process or the dongle gone: bumble's source
+        terminated) is closed first; opening is retried every ``ADAPTER_POLL_S`` for up to
+        ``timeout_s``, so an adapter that comes back is in use within that poll period.
+        """
+        if self._device is not None and self._hci_alive():
             return self._device
-        try:
-            self._hci = await open_transport(self.hci_spec)
-        except (OSError, ValueError) as exc:
-            raise DeviceError(
-                f"cannot open HCI transport {self.hci_spec!r}: {exc}; is edge-sim-myo (or the"
-                " dongle) running and printing READY on that port?"
-            ) from exc
+        await self._release()
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while True:
+            try:
+                self._hci = await open_transport(self.hci_spec)
+                break
+            except (OSError, ValueError) as exc:
+                if asyncio.get_running_loop().time() + ADAPTER_POLL_S > deadline:
+                    raise DeviceError(
+                        f"cannot open HCI transport {self.hci_spec!r} within {timeout_s:g} s:"
+                        f" {exc}; is edge-sim-myo (or the dongle) running and printing READY"
+                        " on that port?"
+                    ) from exc
+                await asyncio.sleep(ADAPTER_POLL_S)
         device = Device.with_hci("gesture-edge", hci.Address(_CENTRAL_ADDRESS),
                                  self._hci.source, self._hci.sink)
-        await device.power_on()
+        try:
+            await asyncio.wait_for(device.power_on(), HCI_REPLY_TIMEOUT_S)
+        except Exception as exc:  # a transport that opens but does not answer HCI commands
+            await self._release()
+            raise DeviceError(
+                f"the controller behind {self.hci_spec!r} did not answer its power-on commands"
+                f" ({type(exc).__name__}: {exc}); is it a Bluetooth controller?"
+            ) from exc
         self._device = device
         return device
+
+    async def _release(self) -> None:
+        """Close the HCI transport and forget the host device built on it; a link still
+        recorded is reported down (a dead transport takes its links with it)."""
+        hci_transport, self._hci, self._device = self._hci, None, None
+        if self._connection is not None:
+            self._on_disconnection(0)
+        if hci_transport is not None:
+            try:
+                await hci_transport.close()
+            except Exception as exc:  # closing a dead socket may fail; it is gone either way
+                logger.debug("closing HCI transport %s: %s", self.hci_spec, exc)
 
     async def _scan(self, device: Device, timeout_s: float) -> str:
         """Find the address of a matching armband by its advertised control service."""
@@ -108,7 +152,25 @@ class BumbleTransport(Transport):
             await device.stop_scanning()
 
     async def connect(self, timeout_s: float = 10.0) -> None:
-        device = await self._open()
+        """See :meth:`Transport.connect`. A dead HCI transport is reopened first (waiting up
+        to ``timeout_s`` for it to come back); a failure that shows the transport is dead
+        (closed by its far end, or a command left unanswered) closes it, so the next call
+        opens a fresh one."""
+        try:
+            await self._connect(timeout_s)
+        except BaseException as exc:
+            if not self._hci_alive() or isinstance(exc, (CommandTimeoutError, TransportLostError,
+                                                         asyncio.CancelledError)):
+                await self._release()
+            if isinstance(exc, (CommandTimeoutError, TransportLostError)):
+                raise DeviceError(
+                    f"HCI transport {self.hci_spec!r} stopped answering ({type(exc).__name__}:"
+                    f" {exc}); it was closed and will be reopened on the next attempt"
+                ) from exc
+            raise
+
+    async def _connect(self, timeout_s: float) -> None:
+        device = await self._open(timeout_s)
         # Scan even when the address is known: only an advertising armband can be connected,
         # and bumble's virtual controller never completes a cancelled connection attempt to
         # one that is not advertising (asleep), which would wedge every later attempt.
@@ -122,6 +184,8 @@ class BumbleTransport(Transport):
                 f"armband {self._address} did not accept a connection within {timeout_s:g} s;"
                 " is it awake and in range?"
             ) from exc
+        except (CommandTimeoutError, TransportLostError):
+            raise
         except Exception as exc:  # bumble raises its own ConnectionError/HCI errors here
             raise DeviceError(f"connecting to armband {self._address} failed: {exc}") from exc
         connection.on(connection.EVENT_DISCONNECTION, self._on_disconnection)
@@ -160,16 +224,25 @@ class BumbleTransport(Transport):
         await self._char(uuid).subscribe(callback)
 
     async def disconnect(self) -> None:
+        """See :meth:`Transport.disconnect`; at most ``HCI_REPLY_TIMEOUT_S`` (2 s): a
+        controller that does not confirm by then is taken for dead and its transport closed."""
         connection = self._connection
-        if connection is not None:
-            try:
-                await connection.disconnect()
-            except Exception as exc:  # the link may already be gone; the event still fires
-                logger.debug("disconnect of %s: %s", self._address, exc)
+        if connection is None:
+            return
+        if not self._hci_alive():
+            await self._release()
+            return
+        try:
+            await asyncio.wait_for(connection.disconnect(), HCI_REPLY_TIMEOUT_S)
+        except (asyncio.TimeoutError, TimeoutError, CommandTimeoutError, TransportLostError
+                ) as exc:
+            logger.warning("armband %s: no answer to disconnect (%s); closing HCI transport %s",
+                           self._address, type(exc).__name__, self.hci_spec)
+            await self._release()
+        except Exception as exc:  # the link may already be gone; the event still fires
+            logger.debug("disconnect of %s: %s", self._address, exc)
 
     async def close(self) -> None:
+        """Disconnect and close the HCI transport. At most about 2 s (see disconnect)."""
         await self.disconnect()
-        if self._hci is not None:
-            await self._hci.close()
-            self._hci = None
-            self._device = None
+        await self._release()

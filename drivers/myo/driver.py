@@ -24,11 +24,12 @@ run it in a thread for the synchronous runtime.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from typing import Any, Literal, TypeVar
 
 import numpy as np
@@ -49,6 +50,12 @@ EMG_PERIOD_NS = 10 * _MS  # one EMG notification every 10 ms (all four character
 FV_PERIOD_NS = 20 * _MS
 IMU_PERIOD_NS = 20 * _MS
 SAMPLE_NS = 5 * _MS  # 200 Hz
+# One connection attempt may take the connect timeout (scan plus link) and then discovery,
+# reads and subscriptions, each an ATT round trip of milliseconds; more than this is a hang.
+SETUP_MARGIN_S = 15.0
+# Closing the transport when run() ends: a healthy link closes in ~100 ms and a dead one is
+# abandoned by the backend within 2 s; stop() (5 s by default) must not wait for more.
+CLOSE_TIMEOUT_S = 3.0
 
 
 class ArrivalTracker:
@@ -466,6 +473,26 @@ class MyoDriver:
         except asyncio.TimeoutError:
             pass  # the usual case: the backoff passed without a stop request
 
+    async def _unless_stopped(self, coro: Coroutine[Any, Any, None], timeout_s: float) -> bool:
+        """Await ``coro`` (at most ``timeout_s``, then ``asyncio.TimeoutError``) unless a stop
+        is requested first, which cancels it: returns False then, True when it finished."""
+        assert self._stop is not None
+        task = asyncio.ensure_future(asyncio.wait_for(coro, timeout_s))
+        stop_wait = asyncio.ensure_future(self._stop.wait())
+        try:
+            await asyncio.wait({task, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop_wait.cancel()
+        if task.done():
+            task.result()  # raises what the attempt raised
+            return True
+        task.cancel()
+        try:
+            await task
+        except (asyncio.CancelledError, Exception) as exc:  # it was cancelled; only logged
+            logger.debug("cancelled on stop: %s: %s", type(exc).__name__, exc)
+        return False
+
     async def run(self) -> None:
         """Stream until :meth:`request_stop`; reconnect with backoff when the link drops.
 
@@ -481,14 +508,16 @@ class MyoDriver:
             while not self._stop.is_set():
                 self._set_state("connecting")
                 try:
-                    await asyncio.wait_for(self._setup(), self.connect_timeout_s + 15.0)
+                    if not await self._unless_stopped(self._setup(), self.connect_timeout_s
+                                                      + SETUP_MARGIN_S):
+                        break  # stop() asked during the attempt: it was cancelled
                 except Exception as exc:  # any failure of one attempt: record it and retry
                     self._configured = False
                     self._counters["connect_failures"] += 1
                     self.last_error = f"{type(exc).__name__}: {exc}"
                     logger.warning("armband connection attempt failed: %s", self.last_error)
                     if self.transport.is_connected:
-                        await self.transport.disconnect()
+                        await self._unless_stopped(self.transport.disconnect(), CLOSE_TIMEOUT_S)
                     self._set_state("disconnected")
                     if not self.reconnect:
                         raise
@@ -515,7 +544,10 @@ class MyoDriver:
             watchdog.cancel()
             self._configured = False
             try:
-                await self.transport.close()
+                await asyncio.wait_for(self.transport.close(), CLOSE_TIMEOUT_S)
+            except Exception as exc:  # a transport that cannot close is abandoned, not waited on
+                logger.warning("closing the armband transport failed: %s: %s",
+                               type(exc).__name__, exc)
             finally:
                 self._set_state("disconnected")
 
@@ -540,7 +572,9 @@ class MyoDriver:
             self.transport.write(p.COMMAND, command), loop)
         try:
             future.result(timeout_s)
-        except TimeoutError:
+        # Before Python 3.11 concurrent.futures.TimeoutError is its own class, not the
+        # builtin TimeoutError (Jetson's Ubuntu 22.04 ships 3.10): catch both.
+        except (concurrent.futures.TimeoutError, TimeoutError):
             future.cancel()
             raise DeviceTimeoutError(
                 f"armband did not acknowledge command {command.hex()} within {timeout_s:g} s"
