@@ -843,3 +843,121 @@ def test_driver_recovers_when_the_simulator_process_is_killed_and_restarted(
         for sim in (first, second):
             if sim is not None and sim.proc.poll() is None:
                 sim.stop()
+
+
+# --------------------------------------------------------------------------- GATT permissions
+
+
+def test_gatt_server_refuses_reads_and_writes_its_properties_do_not_allow(
+        myo_root: Path) -> None:
+    """A central on its own host stack over HCI (no project transport): reading the write-only
+    Command characteristic gets ATT error 0x02, writing each read-only characteristic 0x03,
+    both at once; the values stay, the link stays up and the streams go on. A write command
+    to Command (its properties do not declare write without response) is not carried out;
+    imu_mode 4 (send_raw) streams IMU data like imu_mode 1."""
+    from bumble.att import ATT_Error
+    from bumble.transport import open_transport
+
+    config = SimConfig(replay=str(myo_root / PERSON / "classe_0.dat"), loop=True)
+    read_only = [p.FIRMWARE_INFO, p.FIRMWARE_VERSION, p.BATTERY_LEVEL, p.DEVICE_NAME,
+                 p.EMG_DATA[0], p.IMU_DATA]
+
+    async def central(hci_spec: str, sim: SimulatorThread) -> dict[str, Any]:
+        hci_transport = await open_transport(hci_spec)
+        device = Device.with_hci("strict-central", hci.Address("F0:F1:F2:F3:F4:F6"),
+                                 hci_transport.source, hci_transport.sink)
+        await device.power_on()
+        connection = await device.connect(hci.Address(config.address), timeout=10)
+        peer = Peer(connection)
+        await peer.discover_services()
+        for service in peer.services:
+            await service.discover_characteristics()
+        chars = {str(c.uuid).lower(): c for s in peer.services for c in s.characteristics}
+
+        def char(uuid: str) -> Any:
+            return next(c for c in chars.values() if c.uuid == UUID(uuid))
+
+        counts = {"emg": 0, "imu": 0}
+        await char(p.EMG_DATA[0]).subscribe(lambda _v: counts.__setitem__("emg",
+                                                                          counts["emg"] + 1))
+        await char(p.IMU_DATA).subscribe(lambda _v: counts.__setitem__("imu", counts["imu"] + 1))
+        await char(p.COMMAND).write_value(
+            p.encode_set_mode(p.EmgMode.RAW, p.ImuMode.RAW, p.ClassifierMode.DISABLED),
+            with_response=True)
+
+        async def grow(key: str, more: int) -> None:
+            start = counts[key]
+            while counts[key] < start + more:
+                await asyncio.sleep(0.01)
+
+        await asyncio.wait_for(grow("imu", 10), 5.0)  # send_raw streams the IMU
+        before = {u: bytes(await char(u).read_value()) for u in read_only
+                  if u not in (p.EMG_DATA[0], p.IMU_DATA)}
+        codes: dict[str, int] = {}
+        worst_s = 0.0
+
+        async def att_error(op: Any) -> int:
+            nonlocal worst_s
+            t0 = time.monotonic()
+            try:
+                await asyncio.wait_for(op, 1.0)  # an answer, not the 30 s ATT timeout
+            except ATT_Error as exc:
+                worst_s = max(worst_s, time.monotonic() - t0)
+                return int(exc.error_code)
+            raise AssertionError("the operation succeeded")
+
+        codes["read command"] = await att_error(char(p.COMMAND).read_value())
+        for uuid in read_only:
+            if uuid in (p.EMG_DATA[0], p.IMU_DATA):
+                codes[f"read {uuid[4:8]}"] = await att_error(char(uuid).read_value())
+            codes[f"write {uuid[4:8]}"] = await att_error(
+                char(uuid).write_value(b"\x00", with_response=True))
+        after = {u: bytes(await char(u).read_value()) for u in before}
+        vibrations = sim.stats()["vibrations"]
+        await char(p.COMMAND).write_value(p.encode_vibrate(p.VibrationType.LONG),
+                                          with_response=False)
+        await char(p.COMMAND).write_value(p.encode_vibrate(p.VibrationType.SHORT),
+                                          with_response=True)  # the answer orders the two
+        await asyncio.wait_for(grow("emg", 25), 5.0)  # a second more of EMG0
+        await asyncio.wait_for(grow("imu", 25), 5.0)
+        result = {"codes": codes, "before": before, "after": after, "worst_s": worst_s,
+                  "vibrations": sim.stats()["vibrations"] - vibrations,
+                  "connected": connection.handle in device.connections,
+                  "stats": sim.stats()}
+        await connection.disconnect()
+        await hci_transport.close()
+        return result
+
+    with SimulatorThread(config) as sim:
+        result = asyncio.run(central(sim.hci, sim))
+    print(f"\nATT errors {result['codes']}; slowest answer {result['worst_s'] * 1e3:.1f} ms")
+    codes = result["codes"]
+    assert codes.pop("read command") == 0x02
+    assert codes.pop("read 0105") == 0x02 and codes.pop("read 0402") == 0x02
+    assert set(codes.values()) == {0x03} and len(codes) == len(read_only)
+    assert result["after"] == result["before"]  # nothing was overwritten
+    assert result["after"][p.DEVICE_NAME] == b"Myo"
+    assert result["connected"]
+    assert result["vibrations"] == 1  # only the write request buzzed
+    stats = result["stats"]
+    assert stats["att_refused"] == 1 + 2 + len(read_only) + 1
+    assert stats["imu_mode"] == p.ImuMode.RAW and stats["sent_imu"] > 25
+
+
+def test_bumble_transport_names_an_att_error_answer() -> None:
+    from edge.errors import DeviceError
+
+    async def scenario(hci_spec: str) -> None:
+        transport = make_transport("bumble", hci=hci_spec)
+        try:
+            await transport.connect(5.0)
+            with pytest.raises(DeviceError, match=r"refused reading .*0401.*0x02 \(READ_NOT_P"):
+                await transport.read(p.COMMAND)
+            with pytest.raises(DeviceError, match=r"refused writing .*2a19.*0x03 \(WRITE_NOT_P"):
+                await transport.write(p.BATTERY_LEVEL, b"\x01")
+            assert await transport.read(p.BATTERY_LEVEL) == p.encode_battery(87)
+        finally:
+            await transport.close()
+
+    with SimulatorThread(SimConfig()) as sim:
+        asyncio.run(scenario(sim.hci))

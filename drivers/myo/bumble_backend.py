@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import logging
 
-from bumble import hci
+from bumble import att, hci
 from bumble.core import UUID, AdvertisingData, CommandTimeoutError
 from bumble.device import Advertisement, Connection, Device, Peer
 from bumble.gatt_client import CharacteristicProxy
@@ -215,10 +215,28 @@ class BumbleTransport(Transport):
         )
 
     async def read(self, uuid: str) -> bytes:
-        return bytes(await self._char(uuid).read_value())
+        """See :meth:`Transport.read`; an ATT error answer raises ``DeviceError`` naming it."""
+        try:
+            return bytes(await self._char(uuid).read_value())
+        except att.ATT_Error as exc:
+            raise self._refused("reading", uuid, exc) from exc
 
     async def write(self, uuid: str, data: bytes, *, response: bool = True) -> None:
-        await self._char(uuid).write_value(data, with_response=response)
+        """See :meth:`Transport.write`; an ATT error answer raises ``DeviceError`` naming it."""
+        try:
+            await self._char(uuid).write_value(data, with_response=response)
+        except att.ATT_Error as exc:
+            raise self._refused("writing", uuid, exc) from exc
+
+    def _refused(self, what: str, uuid: str, exc: att.ATT_Error) -> DeviceError:
+        try:
+            name = att.ErrorCode(exc.error_code).name
+        except ValueError:
+            name = "unknown"
+        return DeviceError(
+            f"armband {self._address} refused {what} {uuid}: ATT error 0x{exc.error_code:02x}"
+            f" ({name}); is this characteristic's access (read/write) the protocol's?"
+        )
 
     async def subscribe(self, uuid: str, callback: NotificationCallback) -> None:
         await self._char(uuid).subscribe(callback)

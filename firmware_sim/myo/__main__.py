@@ -13,10 +13,12 @@ The JSON holds the simulator's counters: ``sent`` (also ``sent_emg``/``sent_fv``
 ``dropped_emg``/``dropped_fv``/``dropped_imu``), ``dropped_undetectable`` (those of them before
 the first or after the last notification of their stream that was sent, which no client can
 see), ``samples_streamed``, ``connections``, ``disconnections_forced``, ``commands`` (every
-command received, as ``name:payloadhex``), ``emg_mode``, ``imu_mode``, ``sleep_mode``,
-``asleep``, ``deep_sleep`` (asleep by the deep_sleep command), ``wakes`` (woke on motion),
-``stalled``, ``stream_ended``, ``max_lateness_ms`` (how late the pacing loop ever
-woke), ``max_jitter_ms`` (the largest delay the ``--jitter-ms`` fault added to a tick).
+command received, as ``name:payloadhex``), ``bad_commands``, ``att_refused`` (reads and
+writes answered Read/Write Not Permitted, and write commands ignored), ``emg_mode``,
+``imu_mode``, ``sleep_mode``, ``asleep``, ``deep_sleep`` (asleep by the deep_sleep command),
+``wakes`` (woke on motion), ``stalled``, ``stream_ended``, ``max_lateness_ms`` (how late the
+pacing loop ever woke), ``max_jitter_ms`` (the largest delay the ``--jitter-ms`` fault added
+to a tick).
 ``--stats FILE`` writes the same JSON to FILE at exit.
 """
 

@@ -21,6 +21,19 @@ connected (samples of an outage are lost, as with a real armband); a new link st
 streaming off until the central sets the modes again. Smoothed values are the raw signal
 rectified and low-passed (see :class:`firmware_sim.myo.sources.SmoothedEmg`); filtered values
 are high-passed at 2 Hz (:class:`firmware_sim.myo.sources.FilteredEmg`).
+
+GATT behaviour: each characteristic's ATT permissions follow its declared properties, and the
+server answers as a GATT server must: a read of an attribute without READ (the Command
+characteristic 0x0401, EMG0..3, IMU data, ...) gets ATT error 0x02 Read Not Permitted, a write
+to one without WRITE (firmware info 0x0101, firmware version 0x0201, battery level 0x2A19,
+device name 0x2A00, EMG0..3, ...) gets 0x03 Write Not Permitted, at once, with the link and the
+streams left as they were; Command takes write requests only, and a write command (without
+response) to it is ignored (counted in ``att_refused``). ``imu_mode`` 4 (send_raw) streams the
+IMU data characteristic in the header's one IMU layout, as ``imu_mode`` 1 does.
+
+Byte order: ``myohw.h`` says "all values are big-endian"; that does not hold. The armband sends
+every multi-byte value little-endian, every open client decodes it so, and so does this
+simulator (``drivers.myo.protocol`` packs and parses with ``<``).
 """
 
 from __future__ import annotations
@@ -34,9 +47,9 @@ import threading
 import time
 from collections.abc import Callable, Coroutine
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, NoReturn
 
-from bumble import hci
+from bumble import att, hci
 from bumble.controller import Controller
 from bumble.core import UUID, AdvertisingData
 from bumble.device import Connection, Device, DeviceConfiguration
@@ -58,6 +71,11 @@ TICK_S = 0.010  # one EMG notification (two 200 Hz samples) per tick
 # 2 of them the name's header.
 MAX_NAME_BYTES = 8
 SERVICE_CHANGED = "00002a05-0000-1000-8000-00805f9b34fb"
+
+# imu_mode values that stream 0x0402. send_raw (4) is "Send raw IMU data streams" in myohw.h,
+# which defines one IMU data layout (myohw_imu_data_t) and no other, so raw mode streams that
+# layout at 50 Hz like send_data (the simulated arm's values have no calibration to undo).
+_IMU_STREAMING = (p.ImuMode.DATA, p.ImuMode.ALL, p.ImuMode.RAW)
 
 # Pose ids a classifier event reports for script labels (the dataset's gesture names).
 _LABEL_POSES = {
@@ -141,6 +159,7 @@ class SimStats:
     disconnections_forced: int = 0
     commands: list[str] = field(default_factory=list)
     bad_commands: int = 0
+    att_refused: int = 0  # reads/writes answered Read/Write Not Permitted, or ignored
     emg_mode: int = 0
     imu_mode: int = 0
     sleep_mode: int = 0
@@ -154,6 +173,40 @@ class SimStats:
     stream_ended: bool = False
     max_lateness_ms: float = 0.0
     max_jitter_ms: float = 0.0  # the largest delay the jitter fault added to a tick
+
+
+class _GattCharacteristic(Characteristic[Any]):
+    """A characteristic whose ATT permissions follow its properties, answered as a GATT
+    server does: a read where READ is not declared gets ATT error 0x02 (Read Not Permitted), a
+    write where neither WRITE nor WRITE_WITHOUT_RESPONSE is, 0x03 (Write Not Permitted).
+    bumble checks neither: it keeps the bytes of any write and leaves a read of a value
+    without a read function unanswered."""
+
+    refused: Callable[[], None] | None = None  # counts an ATT error answered
+
+    def __init__(self, uuid: str, props: Characteristic.Properties, value: Any) -> None:
+        perms = Characteristic.Permissions(0)
+        if props & Characteristic.Properties.READ:
+            perms |= Characteristic.Permissions.READABLE
+        if props & (Characteristic.Properties.WRITE
+                    | Characteristic.Properties.WRITE_WITHOUT_RESPONSE):
+            perms |= Characteristic.Permissions.WRITEABLE
+        super().__init__(uuid, props, perms, value)
+
+    def _refuse(self, code: att.ErrorCode) -> NoReturn:
+        if self.refused is not None:
+            self.refused()
+        raise att.ATT_Error(error_code=code, att_handle=self.handle)
+
+    async def read_value(self, bearer: att.Bearer) -> bytes:
+        if not self.permissions & Characteristic.Permissions.READABLE:
+            self._refuse(att.ErrorCode.READ_NOT_PERMITTED)
+        return await super().read_value(bearer)
+
+    async def write_value(self, bearer: att.Bearer, value: bytes) -> None:
+        if not self.permissions & Characteristic.Permissions.WRITEABLE:
+            self._refuse(att.ErrorCode.WRITE_NOT_PERMITTED)
+        await super().write_value(bearer, value)
 
 
 class MyoSimulator:
@@ -186,6 +239,11 @@ class MyoSimulator:
         )
         self._chars: dict[str, Characteristic[Any]] = {}
         self.device.add_services(self._services())
+        # bumble's server carries out a write command (write without response) on any
+        # attribute; a GATT server only does so where the properties allow it.
+        self._server_write_command = self.device.gatt_server.on_att_write_command
+        self.device.gatt_server.on_att_write_command = (  # type: ignore[method-assign]
+            self._on_att_write_command)
         self._connection: Connection | None = None
         self._subscribed: set[str] = set()
         self._central_controllers: list[Controller] = []
@@ -209,16 +267,19 @@ class MyoSimulator:
 
     # ----------------------------------------------------------------- GATT table
 
-    def _char(self, uuid: str, props: Characteristic.Properties, value: Any,
-              perms: Characteristic.Permissions = Characteristic.Permissions.READABLE
+    def _char(self, uuid: str, props: Characteristic.Properties, value: Any
               ) -> Characteristic[Any]:
-        char: Characteristic[Any] = Characteristic(uuid, props, perms, value)
+        char = _GattCharacteristic(uuid, props, value)
+        char.refused = self._count_refused
         self._chars[uuid] = char
         if props & (Characteristic.Properties.NOTIFY | Characteristic.Properties.INDICATE):
             char.on(char.EVENT_SUBSCRIPTION,
                     lambda _bearer, notify, indicate, u=uuid: self._on_subscription(
                         u, notify or indicate))
         return char
+
+    def _count_refused(self) -> None:
+        self.stats.att_refused += 1
 
     def _services(self) -> list[Service]:
         """The armband's services in its attribute order (handles in the comments)."""
@@ -252,9 +313,10 @@ class MyoSimulator:
             Service(p.CONTROL_SERVICE, [  # 0x13
                 self._char(p.FIRMWARE_INFO, read, p.encode_firmware_info(info)),  # 0x15
                 self._char(p.FIRMWARE_VERSION, read, p.encode_firmware_version(version)),  # 0x17
+                # write with response only, as on the armband: a write command (without
+                # response) to it is ignored (see _on_att_write_command)
                 self._char(p.COMMAND, props.WRITE,  # 0x19
-                           CharacteristicValue(write=self._on_command_write),
-                           Characteristic.Permissions.WRITEABLE),
+                           CharacteristicValue(write=self._on_command_write)),
             ]),
             Service(p.IMU_SERVICE, [  # 0x1a
                 self._char(p.IMU_DATA, notify, bytes(20)),  # 0x1c, CCCD 0x1d
@@ -380,6 +442,17 @@ class MyoSimulator:
         self._set_lock(p.UnlockType.LOCK, announce=False)
         # A real armband goes back to advertising unless it went to sleep.
         self._background(self._advertise())
+
+    def _on_att_write_command(self, bearer: Any, request: att.ATT_Write_Command) -> None:
+        attribute = self.device.gatt_server.get_attribute(request.attribute_handle)
+        if (isinstance(attribute, Characteristic) and not attribute.properties
+                & Characteristic.Properties.WRITE_WITHOUT_RESPONSE):
+            # A write command has no response to carry an error: it is dropped, and counted.
+            self.stats.att_refused += 1
+            logger.info("ignored write command to 0x%04x (%s): its properties do not allow"
+                        " write without response", request.attribute_handle, attribute.uuid)
+            return
+        self._server_write_command(bearer, request)
 
     def _on_subscription(self, uuid: str, enabled: bool) -> None:
         if enabled:
@@ -564,7 +637,7 @@ class MyoSimulator:
                 for row in self._smoother(block):
                     await self._notify(p.EMG_FV, p.encode_smoothed(row.tolist(),
                                                                    int(self._imu.moving)), "fv")
-            if self.stats.imu_mode in (p.ImuMode.DATA, p.ImuMode.ALL) and k % 2 == 0:
+            if self.stats.imu_mode in _IMU_STREAMING and k % 2 == 0:
                 quat, acc, gyro = self._imu.next()
                 await self._notify(p.IMU_DATA, p.encode_imu(quat, acc, gyro), "imu")
             k += 1
