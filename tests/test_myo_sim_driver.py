@@ -265,13 +265,12 @@ def test_lost_notification_count_equals_the_simulators_dropped_count(
           f"the last delivered); driver counted {run.stats['lost_notifications']}")
     assert end["dropped"] > 40  # about 5 % of 1500 notifications
     # a drop before a stream's first or after its last delivered notification is invisible
-    # to any client; with this seed there are none, so the counts must match exactly
-    assert end["dropped_undetectable"] == 0
-    assert run.stats["lost_notifications"] == end["dropped"]
-    assert run.stats["lost_emg_notifications"] == end["dropped_emg"]
-    assert run.stats["lost_imu_notifications"] == end["dropped_imu"]
+    # to any client; the others are counted exactly
+    assert run.stats["lost_notifications"] == end["dropped_detectable"]
+    assert run.stats["lost_emg_notifications"] == end["dropped_detectable_emg"]
+    assert run.stats["lost_imu_notifications"] == end["dropped_detectable_imu"]
     # every lost EMG notification is a 2-sample gap; everything that arrived is in the ring
-    assert sum(g.lost for g in run.gaps) == 2 * end["dropped_emg"]
+    assert sum(g.lost for g in run.gaps) == 2 * end["dropped_detectable_emg"]
     assert len(run.emg) + 2 * end["dropped_emg"] == end["samples_streamed"]
 
 
@@ -961,3 +960,88 @@ def test_bumble_transport_names_an_att_error_answer() -> None:
 
     with SimulatorThread(SimConfig()) as sim:
         asyncio.run(scenario(sim.hci))
+
+
+# --------------------------------------------------------------------------- loss counts
+
+
+LOSS_SEED = 3
+
+
+def test_driver_and_edge_record_count_exactly_the_detectable_losses_at_20_percent_drop(
+        runs: dict[str, Future[Any]], myo_root: Path, tmp_path: Path) -> None:
+    """Across processes, 20 % of notifications withheld and 3 ms of jitter: the driver (raw
+    EMG + IMU, smoothed EMG + IMU) and edge-record count exactly the losses the simulator
+    counts as detectable (followed by a later notification of their stream), once the
+    counters have settled: after the replay's end the driver reports the silence as stalled,
+    which settles what is still open."""
+    for future in runs.values():  # the module's streams run in the background: let them end
+        future.exception()
+    # 12 s: longer than the tracker's 10 s offset window, whose sliding past the stream's
+    # first arrivals is where losses used to go uncounted
+    script = tmp_path / "twelve.toml"
+    script.write_text(f'root = "{myo_root}"\n' + "".join(
+        f'[[segment]]\nfile = "{PERSON}/{name}"\nseconds = 6\nlabel = "{label}"\n'
+        for name, label in (("classe_0.dat", "rest"), ("classe_5.dat", "hand close"))),
+        encoding="utf-8")
+    faults = ["--replay", str(script), "--drop", "0.2", "--jitter-ms", "3",
+              "--seed", str(LOSS_SEED)]
+
+    def run_driver(name: str, **kw: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        sim = SimProcess(faults, tmp_path / f"{name}.log")
+        driver = MyoDriver(make_transport("bumble", hci=sim.hci), ring_seconds=30, **kw)
+        try:
+            driver.start(timeout_s=20)
+            end = sim.json_line("STREAM-END", 40.0)
+            assert driver.wait_for_state("stalled", 10.0), driver.stats()  # settled
+            stats = driver.stats()
+            stats["imu_t_ns"] = driver.imu_ring.read(0, driver.imu_ring.head).t_ns
+            return stats, end
+        finally:
+            driver.stop()
+            sim.stop()
+
+    def run_record() -> tuple[dict[str, Any], dict[str, Any], Path]:
+        sim = SimProcess(faults, tmp_path / "record.log")
+        out = tmp_path / "rec.npz"
+        try:
+            # longer than the replay: the recording spans the stream's end and the silence
+            proc = subprocess.run(
+                [str(Path(sys.executable).parent / "edge-record"), "--source", "sim", "--hci",
+                 sim.hci, "--seconds", "14", "--out", str(out)],
+                capture_output=True, text=True, timeout=90, cwd=REPO)
+            assert proc.returncode == 0, proc.stderr
+            end = sim.json_line("STREAM-END", 10.0)
+        finally:
+            sim.stop()
+        rec = np.load(out)
+        stats = json.loads(str(rec["stats"]))
+        stats["imu_t_ns"] = rec["imu_t_ns"]
+        return stats, end, out
+
+    # One stream at a time: on a 2-core machine parallel streams delay each other's arrival
+    # stamps by tens of ms, host lag that timing cannot tell from loss (ArrivalTracker), and
+    # not the jitter fault under test.
+    results = {"raw": run_driver("raw", emg_mode="raw", imu=True),
+               "smoothed": run_driver("smoothed", emg_mode="smoothed", imu=True)}
+    rec_stats, rec_end, rec_path = run_record()
+    results["edge-record"] = (rec_stats, rec_end)
+    for name, (stats, end) in results.items():
+        spacing_ms = np.diff(stats["imu_t_ns"]) / 1e6
+        print(f"\n{name}: IMU arrival spacing min {spacing_ms.min():.1f} ms, "
+              f"{int(np.sum(spacing_ms < 10))} under half a period")
+        print(f"\n{name}: simulator dropped {end['dropped']} ({end['dropped_detectable']}"
+              f" detectable: {end['dropped_detectable_emg']} EMG, {end['dropped_detectable_fv']}"
+              f" FV, {end['dropped_detectable_imu']} IMU); driver counted"
+              f" {stats['lost_emg_notifications']} EMG/FV, {stats['lost_imu_notifications']} IMU")
+        # the faults were applied: about a fifth withheld, jitter up to 3 ms
+        assert end["dropped"] > 0.15 * (end["sent"] + end["dropped"])
+        assert 2.0 < end["max_jitter_ms"] <= 3.0
+        assert stats["lost_emg_notifications"] == (end["dropped_detectable_emg"]
+                                                   + end["dropped_detectable_fv"])
+        assert stats["lost_imu_notifications"] == end["dropped_detectable_imu"]
+        assert stats["lost_notifications"] == end["dropped_detectable"]
+    rec = np.load(rec_path)
+    assert int(rec["dropped"]) == rec_end["dropped_detectable"]
+    assert int(rec["gaps"][:, 1].sum()) == 2 * rec_end["dropped_detectable_emg"]
+    assert len(rec["emg"]) + 2 * rec_end["dropped_emg"] == rec_end["samples_streamed"]

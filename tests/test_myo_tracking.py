@@ -75,6 +75,26 @@ def test_random_five_percent_loss_is_counted_exactly(seed: int) -> None:
     assert feed(ArrivalTracker(IMU_PERIOD_NS, 1), imu) == len(lost)
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_every_detectable_loss_is_counted_at_20_percent_with_3_ms_jitter(seed: int) -> None:
+    """What a client can detect (and the simulator counts as detectable): a loss followed by
+    two later arrivals of its stream (one shows it late, the next confirms it was not a late
+    burst), or, on EMG0..3, followed by one (the characteristic order shows it)."""
+    rng = random.Random(100 + seed)
+    n = 1500
+    lost = {i for i in range(1, n - 2) if rng.random() < 0.2} | {n - 3}
+    emg = stream(n, EMG_PERIOD_NS, 4, lost=lost, jitter_ns=3 * MS, seed=seed)
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), emg) == len(lost)
+    imu = stream(n, IMU_PERIOD_NS, 1, lost=lost, jitter_ns=3 * MS, seed=seed)
+    assert feed(ArrivalTracker(IMU_PERIOD_NS, 1), imu) == len(lost)
+    # the last but one lost: only the very last arrival, late by a round, comes after it
+    early = lost - {n - 3}
+    imu = stream(n, IMU_PERIOD_NS, 1, lost=early | {n - 2}, jitter_ns=3 * MS, seed=seed)
+    assert feed(ArrivalTracker(IMU_PERIOD_NS, 1), imu) == len(early)  # not told from a delay
+    emg = stream(n, EMG_PERIOD_NS, 4, lost=early | {n - 2}, jitter_ns=3 * MS, seed=seed)
+    assert feed(ArrivalTracker(EMG_PERIOD_NS, 4), emg) == len(early) + 1  # order shows it
+
+
 def test_a_slowly_drifting_armband_clock_is_not_taken_for_loss() -> None:
     # 200 ppm slow over ten minutes: 120 ms behind the host clock by the end
     arrivals = stream(60_000, EMG_PERIOD_NS, 4, jitter_ns=2 * MS, ppm=200)

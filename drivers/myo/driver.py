@@ -67,12 +67,15 @@ class ArrivalTracker:
     IMU) show only in the timing. Timing alone cannot tell "a round lost" from "a round late":
     a late notification is followed by a burst that catches up, a lost round never is. So the
     tracker counts k rounds lost only once the stream has stayed at least k rounds behind its
-    slots (to the nearest round) without a break for ``confirm_ns`` (0.5 s); a stream that
-    catches up before that was late, not lossy. A loss only the timing shows is therefore
-    reported ``confirm_ns`` after it happened, and a host that falls behind by half a round or
-    more for longer than that is indistinguishable from loss. Slots are
-    measured against the earliest recent arrival offset (a sliding minimum over ``window_ns``),
-    which follows a slow drift of the armband's clock.
+    slots without a break for ``confirm_ns`` (0.5 s); a stream that catches up before that was
+    late, not lossy. Slots are measured against the earliest recent arrival offset (a sliding
+    minimum over ``window_ns``, which follows a slow drift of the armband's clock), so an
+    arrival is never early for its slot: k lost rounds make it k rounds late plus its own
+    jitter, and it counts as k rounds behind from ``k - 1/4`` rounds late (not from
+    ``k - 1/2``: a late host is then taken for loss only from 3/4 of a round on). A loss only
+    the timing shows is therefore reported ``confirm_ns`` after it happened, and a host that
+    falls behind by 3/4 of a round or more for longer than that is indistinguishable from
+    loss.
 
     Not thread-safe: called from the notification callback (and the watchdog) only.
     """
@@ -95,7 +98,8 @@ class ArrivalTracker:
         self._last_char: int | None = None
         self._index = 0
         self._last_t = 0
-        self._offsets: deque[tuple[int, int]] = deque()  # (index, t - index*period), min first
+        # sliding minimum of arrival offsets: [index, t - index*period, t], min first
+        self._offsets: deque[list[int]] = deque()
         # one entry per round the stream is behind: [since when, arrivals at normal spacing]
         self._behind: list[list[int]] = []
 
@@ -103,26 +107,48 @@ class ArrivalTracker:
         off = t - index * self.period
         while self._offsets and self._offsets[-1][1] >= off:
             self._offsets.pop()
-        self._offsets.append((index, off))
+        self._offsets.append([index, off, t])
         while self._offsets[0][0] <= index - self.window:
             self._offsets.popleft()
 
     def _rounds_behind(self, t_ns: int) -> int:
         round_ns = self.n * self.period
         lateness = t_ns - (self._offsets[0][1] + self._index * self.period)
-        return max(0, (lateness + round_ns // 2) // round_ns)
+        return max(0, (lateness + round_ns // 4) // round_ns)
 
     def _take(self, rounds: int) -> int:
+        """Count the first ``rounds`` open rounds as lost."""
+        # Offsets recorded while a round was open were computed with an index short of it;
+        # now that it is known lost, correct them, or once the window slides past the older
+        # (right) ones such a too-late offset becomes the minimum and the stream looks ahead
+        # of its slots by a round, hiding a loss still open.
+        opened = [level[0] for level in self._behind[:rounds]]
+        step = self.n * self.period
+        for entry in self._offsets:
+            k = sum(1 for since in opened if since <= entry[2])
+            if k:
+                entry[0] += k * self.n
+                entry[1] -= k * step
+        kept: deque[list[int]] = deque()
+        for entry in reversed(self._offsets):  # keep it a sliding minimum: min first
+            if not kept or entry[1] < kept[0][1]:
+                kept.appendleft(entry)
+        self._offsets = kept
         del self._behind[:rounds]
         self._index += rounds * self.n
         return rounds * self.n
 
     def flush(self) -> int:
-        """The stream went silent: settle what is still open. Returns the notifications lost.
+        """The stream went silent or its link closed: settle what is still open. Returns the
+        notifications lost.
 
-        A round still behind counts as lost only if a normally spaced arrival followed it; a
-        stream that ends inside a late burst was late, not lossy (so a loss right before the
-        very last arrival of a one-characteristic stream cannot be told from a delay).
+        A round still behind counts as lost only if a normally spaced arrival (at least half
+        a period after the one before) followed the arrival that showed it; a stream that ends
+        inside a late burst was late, not lossy. So a loss that only the timing shows (any
+        loss of a one-characteristic stream, a whole round of EMG0..3) is counted once two
+        arrivals followed it: the very last arrival of a stream, late or after a loss, cannot
+        be told from the host falling behind (a 100 ms scheduling stall on a loaded machine
+        makes the last arrivals late by five IMU periods).
         """
         settled = 0
         while settled < len(self._behind) and self._behind[settled][1] >= 1:
@@ -406,8 +432,9 @@ class MyoDriver:
             return None
 
     def _on_link_down(self) -> None:
-        # An open loss suspicion is not settled here: whatever went missing before the link
-        # dropped is inside the outage, which the first sample after reconnecting marks.
+        # Settle open loss suspicions: they lie before the link's last arrival, so they are
+        # not part of the outage (which the first sample after reconnecting marks).
+        self._settle_trackers()
         self._configured = False
         self._configured_ns = 0
         if self._link_down is not None:
@@ -543,6 +570,7 @@ class MyoDriver:
         finally:
             watchdog.cancel()
             self._configured = False
+            self._settle_trackers()  # the stream ends here, whether the transport reports it
             try:
                 await asyncio.wait_for(self.transport.close(), CLOSE_TIMEOUT_S)
             except Exception as exc:  # a transport that cannot close is abandoned, not waited on

@@ -100,7 +100,8 @@ def _progress(out: TextIO, text: str) -> None:
 
 def record_stream(driver: MyoDriver, seconds: float, sim: object | None, out: TextIO
                   ) -> dict[str, object]:
-    """Collect ``seconds`` of stream (or until a replay ends) from a started driver."""
+    """Collect ``seconds`` of stream (or until a replay ends) from a started driver, then
+    stop it (blocks up to its 5 s stop timeout) and return what arrived until the link closed."""
     ring = driver.emg_ring
     # From the stream's first sample (a replay starts there), not from when start() returned.
     first, imu_first, first_gap = ring.oldest, driver.imu_ring.oldest, 0
@@ -117,6 +118,10 @@ def record_stream(driver: MyoDriver, seconds: float, sim: object | None, out: Te
         _progress(out, f"  {elapsed:5.1f}/{seconds:g} s  {ring.head - first:6d} samples  "
                        f"{stats['lost_notifications']} lost  {stats['state']}")
         time.sleep(0.2)
+    # Stop before taking the window and the stats: closing the link settles the loss
+    # suspicions still open (a loss only the timing shows is known up to 0.5 s later), so
+    # "dropped" counts every loss detectable in what arrived, which is all in the window.
+    driver.stop()
     n = ring.head - first
     window = ring.read(first, n)
     imu_n = driver.imu_ring.head - imu_first

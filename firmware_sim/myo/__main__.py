@@ -10,15 +10,18 @@ stdout contract (one line each, flushed, nothing else is printed on stdout; logs
 
 The JSON holds the simulator's counters: ``sent`` (also ``sent_emg``/``sent_fv``/``sent_imu``),
 ``dropped`` (notifications withheld by the ``--drop`` fault, also split into
-``dropped_emg``/``dropped_fv``/``dropped_imu``), ``dropped_undetectable`` (those of them before
-the first or after the last notification of their stream that was sent, which no client can
-see), ``samples_streamed``, ``connections``, ``disconnections_forced``, ``commands`` (every
-command received, as ``name:payloadhex``), ``bad_commands``, ``att_refused`` (reads and
-writes answered Read/Write Not Permitted, and write commands ignored), ``emg_mode``,
-``imu_mode``, ``sleep_mode``, ``asleep``, ``deep_sleep`` (asleep by the deep_sleep command),
-``wakes`` (woke on motion), ``stalled``, ``stream_ended``, ``max_lateness_ms`` (how late the
-pacing loop ever woke), ``max_jitter_ms`` (the largest delay the ``--jitter-ms`` fault added
-to a tick).
+``dropped_emg``/``dropped_fv``/``dropped_imu``), ``dropped_detectable`` (those a client can
+detect: a run of EMG drops modulo 4 once a later EMG notification was sent, every other drop
+once two later notifications of its stream were sent on the same link; also
+``dropped_detectable_emg``/``_fv``/``_imu``), ``dropped_undetectable`` (the others:
+``dropped_head`` before a link's first notification of their stream, ``dropped_tail`` not
+followed so before their link closed, and those not followed so yet), ``samples_streamed``,
+``connections``, ``disconnections_forced``, ``commands`` (every command received, as
+``name:payloadhex``), ``bad_commands``, ``att_refused`` (reads and writes answered Read/Write
+Not Permitted, and write commands ignored), ``emg_mode``, ``imu_mode``, ``sleep_mode``,
+``asleep``, ``deep_sleep`` (asleep by the deep_sleep command), ``wakes`` (woke on motion),
+``stalled``, ``stream_ended``, ``max_lateness_ms`` (how late the pacing loop ever woke),
+``max_jitter_ms`` (the largest delay the ``--jitter-ms`` fault added to a tick).
 ``--stats FILE`` writes the same JSON to FILE at exit.
 """
 

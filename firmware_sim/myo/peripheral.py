@@ -152,8 +152,20 @@ class SimStats:
     dropped_emg: int = 0
     dropped_fv: int = 0
     dropped_imu: int = 0
-    dropped_head: int = 0  # before the first notification of its stream was sent
-    dropped_undetectable: int = 0  # dropped_head + drops after the last one sent (so far)
+    # What a client can detect, on one link, of the drops of one stream (EMG0..3 together,
+    # FV, IMU): the characteristic order shows a run of EMG drops modulo 4 at the next
+    # notification sent; the rest (whole rounds of EMG0..3, every FV or IMU drop) shows only
+    # in arrival timing, which needs one more notification after that one to tell a loss
+    # from a late arrival (see drivers.myo.driver.ArrivalTracker). Drops before a link's
+    # first notification of their stream, or not yet followed as that needs, are
+    # "undetectable", counted apart so tests compare exactly.
+    dropped_detectable: int = 0
+    dropped_detectable_emg: int = 0
+    dropped_detectable_fv: int = 0
+    dropped_detectable_imu: int = 0
+    dropped_head: int = 0  # before a link's first notification of their stream
+    dropped_tail: int = 0  # not followed as detection needs before their link closed
+    dropped_undetectable: int = 0  # head + tail + those not yet followed (so far)
     samples_streamed: int = 0
     connections: int = 0
     disconnections_forced: int = 0
@@ -258,8 +270,9 @@ class MyoSimulator:
                              else time.monotonic() + config.move_after_s)
         self._last_label: str | None = None
         self._pending: set[asyncio.Task[None]] = set()
-        self._sent_kinds: set[str] = set()
-        self._tail_drops: dict[str, int] = {}
+        self._sent_kinds: set[str] = set()  # streams with a notification sent on this link
+        self._pending_drops: dict[str, int] = {}  # per stream: drops since its last one sent
+        self._awaiting: dict[str, int] = {}  # per stream: timing-only drops shown, unconfirmed
         self.on_stream_end: Callable[[SimStats], None] | None = None
         self._advertising = False
         self._last_activity = time.monotonic()  # for the sleep-after-stillness timer
@@ -420,7 +433,9 @@ class MyoSimulator:
 
     def stats_dict(self) -> dict[str, Any]:
         """The counters as a JSON-ready dict (what ``STREAM-END``/``STATS`` print)."""
-        self.stats.dropped_undetectable = self.stats.dropped_head + sum(self._tail_drops.values())
+        self.stats.dropped_undetectable = (self.stats.dropped_head + self.stats.dropped_tail
+                                           + sum(self._pending_drops.values())
+                                           + sum(self._awaiting.values()))
         return asdict(self.stats)
 
     # ----------------------------------------------------------------- events
@@ -435,6 +450,12 @@ class MyoSimulator:
     def _on_disconnection(self, _reason: int) -> None:
         self._connection = None
         self._subscribed.clear()
+        # drops after the last notification of their stream on this link stay unseen
+        self.stats.dropped_tail += (sum(self._pending_drops.values())
+                                    + sum(self._awaiting.values()))
+        self._pending_drops.clear()
+        self._awaiting.clear()
+        self._sent_kinds.clear()
         # Like an armband, a new link starts with streaming off and the default sleep mode:
         # a central sets them again after connecting (the timeline itself keeps running).
         self.stats.emg_mode = self.stats.imu_mode = self._classifier = 0
@@ -569,18 +590,30 @@ class MyoSimulator:
         if self.config.drop and self._rng.random() < self.config.drop:
             self.stats.dropped += 1
             setattr(self.stats, f"dropped_{kind}", getattr(self.stats, f"dropped_{kind}") + 1)
-            # No client can see a drop before the first or after the last notification it
-            # receives of a stream; count those apart so a test can compare exactly.
-            if kind in self._sent_kinds:
-                self._tail_drops[kind] = self._tail_drops.get(kind, 0) + 1
-            else:
-                self.stats.dropped_head += 1
+            # detectable only once a later notification of the stream is sent (SimStats)
+            self._pending_drops[kind] = self._pending_drops.get(kind, 0) + 1
             return
         await self.device.notify_subscribers(self._chars[uuid], value)
-        self._sent_kinds.add(kind)
-        self._tail_drops[kind] = 0
+        self._count_detectable(kind)
         self.stats.sent += 1
         setattr(self.stats, f"sent_{kind}", getattr(self.stats, f"sent_{kind}") + 1)
+
+    def _count_detectable(self, kind: str) -> None:
+        """A notification of ``kind`` was sent: settle what its stream's drops became."""
+        pending = self._pending_drops.pop(kind, 0)
+        detectable = self._awaiting.pop(kind, 0)  # a second notification confirms them
+        if kind not in self._sent_kinds:
+            self.stats.dropped_head += pending  # before the link's first: no trace at all
+            self._sent_kinds.add(kind)
+        else:
+            by_order = pending % len(p.EMG_DATA) if kind == "emg" else 0
+            detectable += by_order
+            if pending - by_order:
+                self._awaiting[kind] = pending - by_order
+        if detectable:
+            self.stats.dropped_detectable += detectable
+            name = f"dropped_detectable_{kind}"
+            setattr(self.stats, name, getattr(self.stats, name) + detectable)
 
     async def _stream(self) -> None:
         """Tick every 10 ms against absolute deadlines until the source ends."""
