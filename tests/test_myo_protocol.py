@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -200,3 +201,23 @@ def test_emg_mode_names() -> None:
     assert p.EmgMode.from_name("smoothed") == p.EmgMode.SMOOTHED
     with pytest.raises(ValueError, match="none, smoothed, filtered, raw"):
         p.EmgMode.from_name("fast")
+
+
+@given(st.binary(min_size=16, max_size=16), st.binary(min_size=20, max_size=20))
+def test_parsing_into_rows_gives_the_parsers_values(emg: bytes, imu: bytes) -> None:
+    """The driver's per-notification path fills preallocated rows: same values as the
+    parsers that build records (the IMU scales are powers of two, so exactly)."""
+    pair = np.zeros((2, 8), np.int16)
+    p.parse_emg_into(emg, pair)
+    parsed = p.parse_emg(emg)
+    assert pair.tolist() == [list(parsed.sample1), list(parsed.sample2)]
+    row = np.zeros((1, 10), np.float32)
+    p.parse_imu_into(imu, row)
+    assert np.array_equal(row[0], np.array(p.parse_imu(imu).as_row(), np.float32))
+
+
+def test_parsing_into_rows_refuses_a_wrong_length() -> None:
+    with pytest.raises(ProtocolError, match="EMG payload is 15 bytes"):
+        p.parse_emg_into(bytes(15), np.zeros((2, 8), np.int16))
+    with pytest.raises(ProtocolError, match="IMU payload is 21 bytes"):
+        p.parse_imu_into(bytes(21), np.zeros((1, 10), np.float32))

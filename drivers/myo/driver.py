@@ -369,12 +369,11 @@ class MyoDriver:
         if self._resumed:
             self._resume_gap(t, SAMPLE_NS)
         self._lost_emg(self._emg_tracker.arrive(char, t), t)
-        # A malformed notification's two samples are missing from the stream.
-        pair = self._parsed(p.parse_emg, data, "EMG notification", self.emg_ring, 2, t)
-        if pair is None:
+        try:
+            p.parse_emg_into(data, self._pair)
+        except ProtocolError as exc:  # its two samples are missing from the stream
+            self._malformed(exc, "EMG notification", self.emg_ring, 2, t)
             return
-        self._pair[0] = pair.sample1
-        self._pair[1] = pair.sample2
         # older sample 5 ms before the newer, but never before the previous sample: in a
         # catch-up burst pairs arrive closer than 10 ms and times must not run backwards
         self._pair_t[0] = max(t - SAMPLE_NS, self._last_emg_ns or 0)
@@ -401,10 +400,11 @@ class MyoDriver:
         t = time.monotonic_ns()
         self._arrived(t)
         self._lost_imu(self._imu_tracker.arrive(0, t), t)
-        imu = self._parsed(p.parse_imu, data, "IMU notification", self.imu_ring, 1, t)
-        if imu is None:
+        try:
+            p.parse_imu_into(data, self._imu_row)
+        except ProtocolError as exc:
+            self._malformed(exc, "IMU notification", self.imu_ring, 1, t)
             return
-        self._imu_row[0] = imu.as_row()
         self.imu_ring.write(self._imu_row, t)
         self._counters["imu_samples"] += 1
 
@@ -425,11 +425,16 @@ class MyoDriver:
         try:
             return parse(data)
         except ProtocolError as exc:
-            self._counters["malformed"] += 1
-            if ring is not None:
-                ring.mark_gap(lost, t_ns)
-            logger.debug("skipped malformed %s: %s", what, exc)
+            self._malformed(exc, what, ring, lost, t_ns)
             return None
+
+    def _malformed(self, exc: ProtocolError, what: str, ring: SampleRing | None = None,
+                   lost: int = 0, t_ns: int = 0) -> None:
+        """Count and log a malformed payload; for a stream, mark its ``lost`` samples."""
+        self._counters["malformed"] += 1
+        if ring is not None:
+            ring.mark_gap(lost, t_ns)
+        logger.debug("skipped malformed %s: %s", what, exc)
 
     def _on_link_down(self) -> None:
         # Settle open loss suspicions: they lie before the link's last arrival, so they are

@@ -16,6 +16,8 @@ import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from edge.errors import ProtocolError
 
 # --------------------------------------------------------------------------- UUIDs
@@ -368,6 +370,25 @@ def parse_emg(data: bytes) -> EmgPair:
     _need("EMG", data, EMG_PAYLOAD_LEN)
     values = _EMG_STRUCT.unpack(data)
     return EmgPair(values[:8], values[8:])
+
+
+def parse_emg_into(data: bytes, out: np.ndarray) -> None:
+    """Parse an EMG0..3 notification straight into ``out`` (2 x 8, any integer dtype that
+    holds int8): the per-notification path of a 200 Hz stream, no per-sample objects."""
+    _need("EMG", data, EMG_PAYLOAD_LEN)
+    out[...] = np.frombuffer(data, np.int8).reshape(2, EMG_CHANNELS)
+
+
+# The IMU's fixed-point scales in ring column order; powers of two, so the float32 products
+# equal parse_imu's quotients exactly.
+_IMU_SCALES = np.array([1 / ORIENTATION_SCALE] * 4 + [1 / ACCELEROMETER_SCALE] * 3
+                       + [1 / GYROSCOPE_SCALE] * 3, np.float32)
+
+
+def parse_imu_into(data: bytes, out: np.ndarray) -> None:
+    """Parse an IMU notification straight into ``out`` (10 float32, ring column order)."""
+    _need("IMU", data, IMU_PAYLOAD_LEN)
+    np.multiply(np.frombuffer(data, "<i2"), _IMU_SCALES, out=out.reshape(10))
 
 
 def parse_smoothed(data: bytes) -> SmoothedEmg:
