@@ -7,7 +7,8 @@ Stream recording::
 
 The npz holds ``emg`` (N x 8; int16, uint16 in smoothed mode), ``t_ns`` (N, int64 arrival
 times), ``rate_hz`` (nominal), ``measured_rate_hz``, ``mode``, ``dropped`` (lost
-notifications), ``gaps`` (k x 3: sample index, samples lost, t_ns), ``imu`` (M x 10 float32),
+notifications, settled when the recording ends: see docs/reliability.md), ``gaps`` (k x 3:
+sample index, samples lost, t_ns), ``imu`` (M x 10 float32),
 ``imu_t_ns`` and ``stats`` (the driver's stats as JSON).
 
 Gesture recording (``--gesture NAME[,NAME...] [--cycles K]``) prompts on the terminal and writes
@@ -101,7 +102,7 @@ def _progress(out: TextIO, text: str) -> None:
 def record_stream(driver: MyoDriver, seconds: float, sim: object | None, out: TextIO
                   ) -> dict[str, object]:
     """Collect ``seconds`` of stream (or until a replay ends) from a started driver, then
-    stop it (blocks up to its 5 s stop timeout) and return what arrived until the link closed."""
+    stop it (blocks up to its 5 s stop timeout) so that the loss counts are settled."""
     ring = driver.emg_ring
     # From the stream's first sample (a replay starts there), not from when start() returned.
     first, imu_first, first_gap = ring.oldest, driver.imu_ring.oldest, 0
@@ -118,15 +119,16 @@ def record_stream(driver: MyoDriver, seconds: float, sim: object | None, out: Te
         _progress(out, f"  {elapsed:5.1f}/{seconds:g} s  {ring.head - first:6d} samples  "
                        f"{stats['lost_notifications']} lost  {stats['state']}")
         time.sleep(0.2)
-    # Stop before taking the window and the stats: closing the link settles the loss
-    # suspicions still open (a loss only the timing shows is known up to 0.5 s later), so
-    # "dropped" counts every loss detectable in what arrived, which is all in the window.
-    driver.stop()
     n = ring.head - first
-    window = ring.read(first, n)
     imu_n = driver.imu_ring.head - imu_first
+    # Stop before taking the stats: closing the link settles the loss suspicions still open
+    # (a loss only the timing shows is known up to 0.5 s later), so "dropped" counts every
+    # loss detectable in what arrived until the link closed.
+    driver.stop()
+    window = ring.read(first, n)
     imu = driver.imu_ring.read(imu_first, imu_n)
-    gaps = ring.gaps()[first_gap:]  # those recorded while recording
+    # those recorded while recording
+    gaps = [g for g in ring.gaps()[first_gap:] if g.index <= first + n]
     span = (window.t_ns[-1] - window.t_ns[0]) / 1e9 if n > 1 else 0.0
     stats = driver.stats()
     out.write("\n")
