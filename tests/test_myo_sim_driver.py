@@ -101,13 +101,22 @@ class SimProcess:
     def json_line(self, prefix: str, timeout_s: float) -> dict[str, Any]:
         return json.loads(self.expect(prefix, timeout_s).split(" ", 1)[1])
 
+    def kill(self) -> None:
+        """SIGKILL: the process vanishes without closing anything (no STATS line)."""
+        self.proc.kill()
+        self.proc.wait(10)
+        self._close()
+
+    def _close(self) -> None:
+        self._stderr.close()
+        assert self.proc.stdout is not None
+        self.proc.stdout.close()
+
     def stop(self) -> dict[str, Any]:
         self.proc.send_signal(signal.SIGTERM)
         stats = self.json_line("STATS", 10.0)
         self.proc.wait(10)
-        self._stderr.close()
-        assert self.proc.stdout is not None
-        self.proc.stdout.close()
+        self._close()
         return stats
 
 
@@ -256,13 +265,12 @@ def test_lost_notification_count_equals_the_simulators_dropped_count(
           f"the last delivered); driver counted {run.stats['lost_notifications']}")
     assert end["dropped"] > 40  # about 5 % of 1500 notifications
     # a drop before a stream's first or after its last delivered notification is invisible
-    # to any client; with this seed there are none, so the counts must match exactly
-    assert end["dropped_undetectable"] == 0
-    assert run.stats["lost_notifications"] == end["dropped"]
-    assert run.stats["lost_emg_notifications"] == end["dropped_emg"]
-    assert run.stats["lost_imu_notifications"] == end["dropped_imu"]
+    # to any client; the others are counted exactly
+    assert run.stats["lost_notifications"] == end["dropped_detectable"]
+    assert run.stats["lost_emg_notifications"] == end["dropped_detectable_emg"]
+    assert run.stats["lost_imu_notifications"] == end["dropped_detectable_imu"]
     # every lost EMG notification is a 2-sample gap; everything that arrived is in the ring
-    assert sum(g.lost for g in run.gaps) == 2 * end["dropped_emg"]
+    assert sum(g.lost for g in run.gaps) == 2 * end["dropped_detectable_emg"]
     assert len(run.emg) + 2 * end["dropped_emg"] == end["samples_streamed"]
 
 
@@ -787,3 +795,253 @@ def test_gesture_recording_prompts_name_countdown_and_progress(tmp_path: Path) -
     assert text.index("get ready: 2") < text.index("get ready: 1") < text.index("GO: hold 'fist'")
     assert "recording 'fist'" in text and "[#" in text  # progress bar while it records
     assert read_dat(folder / "classe_0.dat").shape == (120, 8)
+
+
+# --------------------------------------------------------------------------- transport restart
+
+
+def test_driver_recovers_when_the_simulator_process_is_killed_and_restarted(
+        myo_root: Path, tmp_path: Path) -> None:
+    """The armband's process (the HCI controller) dies and a new one comes up on the same
+    TCP port, as a Bluetooth adapter reset or a re-plugged dongle: the driver closes the dead
+    transport, reopens it and streams again; stop() ends within its timeout even while the
+    adapter is gone."""
+    rec = ["--replay", str(myo_root / PERSON / "classe_0.dat"), "--loop"]
+    first = SimProcess(rec, tmp_path / "first.log")
+    port = first.hci.rsplit(":", 1)[1]
+    states: list[tuple[float, str, str]] = []
+    driver = MyoDriver(make_transport("bumble", hci=first.hci), imu=True, ring_seconds=30)
+    driver.add_state_listener(lambda old, new: states.append((time.monotonic(), old, new)))
+    second: SimProcess | None = None
+    try:
+        driver.start(timeout_s=20)
+        first.kill()  # no goodbye: the controller and its TCP server vanish
+        assert driver.wait_for_state("disconnected", 10.0), driver.stats()
+        head_before = driver.emg_ring.head
+        second = SimProcess([*rec, "--hci", f"tcp-server:127.0.0.1:{port}"],
+                            tmp_path / "second.log")
+        ready_t = time.monotonic()
+        assert driver.wait_for_state("streaming", 15.0), driver.stats()
+        back_s = time.monotonic() - ready_t
+        assert driver.emg_ring.wait_for(head_before + 200, 5.0)  # a second of new data
+        stats = driver.stats()
+        print(f"\nstreaming again {back_s * 1e3:.0f} ms after the restarted simulator printed"
+              f" READY; {stats['connect_failures']} failed attempts while it was gone")
+        assert stats["reconnects"] == 1
+        second.kill()  # gone again, and stop() is asked while the driver retries
+        assert driver.wait_for_state("disconnected", 10.0), driver.stats()
+        thread = driver._thread
+        assert thread is not None
+        t0 = time.monotonic()
+        driver.stop(timeout_s=5.0)
+        print(f"stop() with the adapter gone took {(time.monotonic() - t0) * 1e3:.0f} ms")
+        assert not thread.is_alive()
+        assert driver.state == "disconnected"
+    finally:
+        driver.stop()
+        for sim in (first, second):
+            if sim is not None and sim.proc.poll() is None:
+                sim.stop()
+
+
+# --------------------------------------------------------------------------- GATT permissions
+
+
+def test_gatt_server_refuses_reads_and_writes_its_properties_do_not_allow(
+        myo_root: Path) -> None:
+    """A central on its own host stack over HCI (no project transport): reading the write-only
+    Command characteristic gets ATT error 0x02, writing each read-only characteristic 0x03,
+    both at once; the values stay, the link stays up and the streams go on. A write command
+    to Command (its properties do not declare write without response) is not carried out;
+    imu_mode 4 (send_raw) streams IMU data like imu_mode 1."""
+    from bumble.att import ATT_Error
+    from bumble.transport import open_transport
+
+    config = SimConfig(replay=str(myo_root / PERSON / "classe_0.dat"), loop=True)
+    read_only = [p.FIRMWARE_INFO, p.FIRMWARE_VERSION, p.BATTERY_LEVEL, p.DEVICE_NAME,
+                 p.EMG_DATA[0], p.IMU_DATA]
+
+    async def central(hci_spec: str, sim: SimulatorThread) -> dict[str, Any]:
+        hci_transport = await open_transport(hci_spec)
+        device = Device.with_hci("strict-central", hci.Address("F0:F1:F2:F3:F4:F6"),
+                                 hci_transport.source, hci_transport.sink)
+        await device.power_on()
+        connection = await device.connect(hci.Address(config.address), timeout=10)
+        peer = Peer(connection)
+        await peer.discover_services()
+        for service in peer.services:
+            await service.discover_characteristics()
+        chars = {str(c.uuid).lower(): c for s in peer.services for c in s.characteristics}
+
+        def char(uuid: str) -> Any:
+            return next(c for c in chars.values() if c.uuid == UUID(uuid))
+
+        counts = {"emg": 0, "imu": 0}
+        await char(p.EMG_DATA[0]).subscribe(lambda _v: counts.__setitem__("emg",
+                                                                          counts["emg"] + 1))
+        await char(p.IMU_DATA).subscribe(lambda _v: counts.__setitem__("imu", counts["imu"] + 1))
+        await char(p.COMMAND).write_value(
+            p.encode_set_mode(p.EmgMode.RAW, p.ImuMode.RAW, p.ClassifierMode.DISABLED),
+            with_response=True)
+
+        async def grow(key: str, more: int) -> None:
+            start = counts[key]
+            while counts[key] < start + more:
+                await asyncio.sleep(0.01)
+
+        await asyncio.wait_for(grow("imu", 10), 5.0)  # send_raw streams the IMU
+        before = {u: bytes(await char(u).read_value()) for u in read_only
+                  if u not in (p.EMG_DATA[0], p.IMU_DATA)}
+        codes: dict[str, int] = {}
+        worst_s = 0.0
+
+        async def att_error(op: Any) -> int:
+            nonlocal worst_s
+            t0 = time.monotonic()
+            try:
+                await asyncio.wait_for(op, 1.0)  # an answer, not the 30 s ATT timeout
+            except ATT_Error as exc:
+                worst_s = max(worst_s, time.monotonic() - t0)
+                return int(exc.error_code)
+            raise AssertionError("the operation succeeded")
+
+        codes["read command"] = await att_error(char(p.COMMAND).read_value())
+        for uuid in read_only:
+            if uuid in (p.EMG_DATA[0], p.IMU_DATA):
+                codes[f"read {uuid[4:8]}"] = await att_error(char(uuid).read_value())
+            codes[f"write {uuid[4:8]}"] = await att_error(
+                char(uuid).write_value(b"\x00", with_response=True))
+        after = {u: bytes(await char(u).read_value()) for u in before}
+        vibrations = sim.stats()["vibrations"]
+        await char(p.COMMAND).write_value(p.encode_vibrate(p.VibrationType.LONG),
+                                          with_response=False)
+        await char(p.COMMAND).write_value(p.encode_vibrate(p.VibrationType.SHORT),
+                                          with_response=True)  # the answer orders the two
+        await asyncio.wait_for(grow("emg", 25), 5.0)  # a second more of EMG0
+        await asyncio.wait_for(grow("imu", 25), 5.0)
+        result = {"codes": codes, "before": before, "after": after, "worst_s": worst_s,
+                  "vibrations": sim.stats()["vibrations"] - vibrations,
+                  "connected": connection.handle in device.connections,
+                  "stats": sim.stats()}
+        await connection.disconnect()
+        await hci_transport.close()
+        return result
+
+    with SimulatorThread(config) as sim:
+        result = asyncio.run(central(sim.hci, sim))
+    print(f"\nATT errors {result['codes']}; slowest answer {result['worst_s'] * 1e3:.1f} ms")
+    codes = result["codes"]
+    assert codes.pop("read command") == 0x02
+    assert codes.pop("read 0105") == 0x02 and codes.pop("read 0402") == 0x02
+    assert set(codes.values()) == {0x03} and len(codes) == len(read_only)
+    assert result["after"] == result["before"]  # nothing was overwritten
+    assert result["after"][p.DEVICE_NAME] == b"Myo"
+    assert result["connected"]
+    assert result["vibrations"] == 1  # only the write request buzzed
+    stats = result["stats"]
+    assert stats["att_refused"] == 1 + 2 + len(read_only) + 1
+    assert stats["imu_mode"] == p.ImuMode.RAW and stats["sent_imu"] > 25
+
+
+def test_bumble_transport_names_an_att_error_answer() -> None:
+    from edge.errors import DeviceError
+
+    async def scenario(hci_spec: str) -> None:
+        transport = make_transport("bumble", hci=hci_spec)
+        try:
+            await transport.connect(5.0)
+            with pytest.raises(DeviceError, match=r"refused reading .*0401.*0x02 \(READ_NOT_P"):
+                await transport.read(p.COMMAND)
+            with pytest.raises(DeviceError, match=r"refused writing .*2a19.*0x03 \(WRITE_NOT_P"):
+                await transport.write(p.BATTERY_LEVEL, b"\x01")
+            assert await transport.read(p.BATTERY_LEVEL) == p.encode_battery(87)
+        finally:
+            await transport.close()
+
+    with SimulatorThread(SimConfig()) as sim:
+        asyncio.run(scenario(sim.hci))
+
+
+# --------------------------------------------------------------------------- loss counts
+
+
+LOSS_SEED = 3
+
+
+def test_driver_and_edge_record_count_exactly_the_detectable_losses_at_20_percent_drop(
+        runs: dict[str, Future[Any]], myo_root: Path, tmp_path: Path) -> None:
+    """Across processes, 20 % of notifications withheld and 3 ms of jitter: the driver (raw
+    EMG + IMU, smoothed EMG + IMU) and edge-record count exactly the losses the simulator
+    counts as detectable (followed by a later notification of their stream), once the
+    counters have settled: after the replay's end the driver reports the silence as stalled,
+    which settles what is still open."""
+    for future in runs.values():  # the module's streams run in the background: let them end
+        future.exception()
+    # 12 s: longer than the tracker's 10 s offset window, whose sliding past the stream's
+    # first arrivals is where losses used to go uncounted
+    script = tmp_path / "twelve.toml"
+    script.write_text(f'root = "{myo_root}"\n' + "".join(
+        f'[[segment]]\nfile = "{PERSON}/{name}"\nseconds = 6\nlabel = "{label}"\n'
+        for name, label in (("classe_0.dat", "rest"), ("classe_5.dat", "hand close"))),
+        encoding="utf-8")
+    faults = ["--replay", str(script), "--drop", "0.2", "--jitter-ms", "3",
+              "--seed", str(LOSS_SEED)]
+
+    def run_driver(name: str, **kw: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        sim = SimProcess(faults, tmp_path / f"{name}.log")
+        driver = MyoDriver(make_transport("bumble", hci=sim.hci), ring_seconds=30, **kw)
+        try:
+            driver.start(timeout_s=20)
+            end = sim.json_line("STREAM-END", 40.0)
+            assert driver.wait_for_state("stalled", 10.0), driver.stats()  # settled
+            stats = driver.stats()
+            stats["imu_t_ns"] = driver.imu_ring.read(0, driver.imu_ring.head).t_ns
+            return stats, end
+        finally:
+            driver.stop()
+            sim.stop()
+
+    def run_record() -> tuple[dict[str, Any], dict[str, Any], Path]:
+        sim = SimProcess(faults, tmp_path / "record.log")
+        out = tmp_path / "rec.npz"
+        try:
+            # longer than the replay: the recording spans the stream's end and the silence
+            proc = subprocess.run(
+                [str(Path(sys.executable).parent / "edge-record"), "--source", "sim", "--hci",
+                 sim.hci, "--seconds", "14", "--out", str(out)],
+                capture_output=True, text=True, timeout=90, cwd=REPO)
+            assert proc.returncode == 0, proc.stderr
+            end = sim.json_line("STREAM-END", 10.0)
+        finally:
+            sim.stop()
+        rec = np.load(out)
+        stats = json.loads(str(rec["stats"]))
+        stats["imu_t_ns"] = rec["imu_t_ns"]
+        return stats, end, out
+
+    # One stream at a time: on a 2-core machine parallel streams delay each other's arrival
+    # stamps by tens of ms, host lag that timing cannot tell from loss (ArrivalTracker), and
+    # not the jitter fault under test.
+    results = {"raw": run_driver("raw", emg_mode="raw", imu=True),
+               "smoothed": run_driver("smoothed", emg_mode="smoothed", imu=True)}
+    rec_stats, rec_end, rec_path = run_record()
+    results["edge-record"] = (rec_stats, rec_end)
+    for name, (stats, end) in results.items():
+        spacing_ms = np.diff(stats["imu_t_ns"]) / 1e6
+        print(f"\n{name}: IMU arrival spacing min {spacing_ms.min():.1f} ms, "
+              f"{int(np.sum(spacing_ms < 10))} under half a period")
+        print(f"\n{name}: simulator dropped {end['dropped']} ({end['dropped_detectable']}"
+              f" detectable: {end['dropped_detectable_emg']} EMG, {end['dropped_detectable_fv']}"
+              f" FV, {end['dropped_detectable_imu']} IMU); driver counted"
+              f" {stats['lost_emg_notifications']} EMG/FV, {stats['lost_imu_notifications']} IMU")
+        # the faults were applied: about a fifth withheld, jitter up to 3 ms
+        assert end["dropped"] > 0.15 * (end["sent"] + end["dropped"])
+        assert 2.0 < end["max_jitter_ms"] <= 3.0
+        assert stats["lost_emg_notifications"] == (end["dropped_detectable_emg"]
+                                                   + end["dropped_detectable_fv"])
+        assert stats["lost_imu_notifications"] == end["dropped_detectable_imu"]
+        assert stats["lost_notifications"] == end["dropped_detectable"]
+    rec = np.load(rec_path)
+    assert int(rec["dropped"]) == rec_end["dropped_detectable"]
+    assert int(rec["gaps"][:, 1].sum()) == 2 * rec_end["dropped_detectable_emg"]
+    assert len(rec["emg"]) + 2 * rec_end["dropped_emg"] == rec_end["samples_streamed"]

@@ -24,11 +24,12 @@ run it in a thread for the synchronous runtime.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
 import numpy as np
@@ -49,6 +50,12 @@ EMG_PERIOD_NS = 10 * _MS  # one EMG notification every 10 ms (all four character
 FV_PERIOD_NS = 20 * _MS
 IMU_PERIOD_NS = 20 * _MS
 SAMPLE_NS = 5 * _MS  # 200 Hz
+# One connection attempt may take the connect timeout (scan plus link) and then discovery,
+# reads and subscriptions, each an ATT round trip of milliseconds; more than this is a hang.
+SETUP_MARGIN_S = 15.0
+# Closing the transport when run() ends: a healthy link closes in ~100 ms and a dead one is
+# abandoned by the backend within 2 s; stop() (5 s by default) must not wait for more.
+CLOSE_TIMEOUT_S = 3.0
 
 
 class ArrivalTracker:
@@ -60,12 +67,15 @@ class ArrivalTracker:
     IMU) show only in the timing. Timing alone cannot tell "a round lost" from "a round late":
     a late notification is followed by a burst that catches up, a lost round never is. So the
     tracker counts k rounds lost only once the stream has stayed at least k rounds behind its
-    slots (to the nearest round) without a break for ``confirm_ns`` (0.5 s); a stream that
-    catches up before that was late, not lossy. A loss only the timing shows is therefore
-    reported ``confirm_ns`` after it happened, and a host that falls behind by half a round or
-    more for longer than that is indistinguishable from loss. Slots are
-    measured against the earliest recent arrival offset (a sliding minimum over ``window_ns``),
-    which follows a slow drift of the armband's clock.
+    slots without a break for ``confirm_ns`` (0.5 s); a stream that catches up before that was
+    late, not lossy. Slots are measured against the earliest recent arrival offset (a sliding
+    minimum over ``window_ns``, which follows a slow drift of the armband's clock), so an
+    arrival is never early for its slot: k lost rounds make it k rounds late plus its own
+    jitter, and it counts as k rounds behind from ``k - 1/4`` rounds late (not from
+    ``k - 1/2``: a late host is then taken for loss only from 3/4 of a round on). A loss only
+    the timing shows is therefore reported ``confirm_ns`` after it happened, and a host that
+    falls behind by 3/4 of a round or more for longer than that is indistinguishable from
+    loss.
 
     Not thread-safe: called from the notification callback (and the watchdog) only.
     """
@@ -88,7 +98,8 @@ class ArrivalTracker:
         self._last_char: int | None = None
         self._index = 0
         self._last_t = 0
-        self._offsets: deque[tuple[int, int]] = deque()  # (index, t - index*period), min first
+        # sliding minimum of arrival offsets: [index, t - index*period, t], min first
+        self._offsets: deque[list[int]] = deque()
         # one entry per round the stream is behind: [since when, arrivals at normal spacing]
         self._behind: list[list[int]] = []
 
@@ -96,26 +107,48 @@ class ArrivalTracker:
         off = t - index * self.period
         while self._offsets and self._offsets[-1][1] >= off:
             self._offsets.pop()
-        self._offsets.append((index, off))
+        self._offsets.append([index, off, t])
         while self._offsets[0][0] <= index - self.window:
             self._offsets.popleft()
 
     def _rounds_behind(self, t_ns: int) -> int:
         round_ns = self.n * self.period
         lateness = t_ns - (self._offsets[0][1] + self._index * self.period)
-        return max(0, (lateness + round_ns // 2) // round_ns)
+        return max(0, (lateness + round_ns // 4) // round_ns)
 
     def _take(self, rounds: int) -> int:
+        """Count the first ``rounds`` open rounds as lost."""
+        # Offsets recorded while a round was open were computed with an index short of it;
+        # now that it is known lost, correct them, or once the window slides past the older
+        # (right) ones such a too-late offset becomes the minimum and the stream looks ahead
+        # of its slots by a round, hiding a loss still open.
+        opened = [level[0] for level in self._behind[:rounds]]
+        step = self.n * self.period
+        for entry in self._offsets:
+            k = sum(1 for since in opened if since <= entry[2])
+            if k:
+                entry[0] += k * self.n
+                entry[1] -= k * step
+        kept: deque[list[int]] = deque()
+        for entry in reversed(self._offsets):  # keep it a sliding minimum: min first
+            if not kept or entry[1] < kept[0][1]:
+                kept.appendleft(entry)
+        self._offsets = kept
         del self._behind[:rounds]
         self._index += rounds * self.n
         return rounds * self.n
 
     def flush(self) -> int:
-        """The stream went silent: settle what is still open. Returns the notifications lost.
+        """The stream went silent or its link closed: settle what is still open. Returns the
+        notifications lost.
 
-        A round still behind counts as lost only if a normally spaced arrival followed it; a
-        stream that ends inside a late burst was late, not lossy (so a loss right before the
-        very last arrival of a one-characteristic stream cannot be told from a delay).
+        A round still behind counts as lost only if a normally spaced arrival (at least half
+        a period after the one before) followed the arrival that showed it; a stream that ends
+        inside a late burst was late, not lossy. So a loss that only the timing shows (any
+        loss of a one-characteristic stream, a whole round of EMG0..3) is counted once two
+        arrivals followed it: the very last arrival of a stream, late or after a loss, cannot
+        be told from the host falling behind (a 100 ms scheduling stall on a loaded machine
+        makes the last arrivals late by five IMU periods).
         """
         settled = 0
         while settled < len(self._behind) and self._behind[settled][1] >= 1:
@@ -324,12 +357,11 @@ class MyoDriver(Sensor):
         if self._resumed:
             self._resume_gap(t, SAMPLE_NS)
         self._lost_emg(self._emg_tracker.arrive(char, t), t)
-        # A malformed notification's two samples are missing from the stream.
-        pair = self._parsed(p.parse_emg, data, "EMG notification", self.emg_ring, 2, t)
-        if pair is None:
+        try:
+            p.parse_emg_into(data, self._pair)
+        except ProtocolError as exc:  # its two samples are missing from the stream
+            self._malformed(exc, "EMG notification", self.emg_ring, 2, t)
             return
-        self._pair[0] = pair.sample1
-        self._pair[1] = pair.sample2
         # older sample 5 ms before the newer, but never before the previous sample: in a
         # catch-up burst pairs arrive closer than 10 ms and times must not run backwards
         self._pair_t[0] = max(t - SAMPLE_NS, self._last_emg_ns or 0)
@@ -356,10 +388,11 @@ class MyoDriver(Sensor):
         t = time.monotonic_ns()
         self._arrived(t)
         self._lost_imu(self._imu_tracker.arrive(0, t), t)
-        imu = self._parsed(p.parse_imu, data, "IMU notification", self.imu_ring, 1, t)
-        if imu is None:
+        try:
+            p.parse_imu_into(data, self._imu_row)
+        except ProtocolError as exc:
+            self._malformed(exc, "IMU notification", self.imu_ring, 1, t)
             return
-        self._imu_row[0] = imu.as_row()
         self.imu_ring.write(self._imu_row, t)
         self._counters["imu_samples"] += 1
 
@@ -380,15 +413,21 @@ class MyoDriver(Sensor):
         try:
             return parse(data)
         except ProtocolError as exc:
-            self._counters["malformed"] += 1
-            if ring is not None:
-                ring.mark_gap(lost, t_ns)
-            logger.debug("skipped malformed %s: %s", what, exc)
+            self._malformed(exc, what, ring, lost, t_ns)
             return None
 
+    def _malformed(self, exc: ProtocolError, what: str, ring: SampleRing | None = None,
+                   lost: int = 0, t_ns: int = 0) -> None:
+        """Count and log a malformed payload; for a stream, mark its ``lost`` samples."""
+        self._counters["malformed"] += 1
+        if ring is not None:
+            ring.mark_gap(lost, t_ns)
+        logger.debug("skipped malformed %s: %s", what, exc)
+
     def _on_link_down(self) -> None:
-        # An open loss suspicion is not settled here: whatever went missing before the link
-        # dropped is inside the outage, which the first sample after reconnecting marks.
+        # Settle open loss suspicions: they lie before the link's last arrival, so they are
+        # not part of the outage (which the first sample after reconnecting marks).
+        self._settle_trackers()
         self._configured = False
         self._configured_ns = 0
         if self._link_down is not None:
@@ -454,6 +493,26 @@ class MyoDriver(Sensor):
         except asyncio.TimeoutError:
             pass  # the usual case: the backoff passed without a stop request
 
+    async def _unless_stopped(self, coro: Coroutine[Any, Any, None], timeout_s: float) -> bool:
+        """Await ``coro`` (at most ``timeout_s``, then ``asyncio.TimeoutError``) unless a stop
+        is requested first, which cancels it: returns False then, True when it finished."""
+        assert self._stop is not None
+        task = asyncio.ensure_future(asyncio.wait_for(coro, timeout_s))
+        stop_wait = asyncio.ensure_future(self._stop.wait())
+        try:
+            await asyncio.wait({task, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop_wait.cancel()
+        if task.done():
+            task.result()  # raises what the attempt raised
+            return True
+        task.cancel()
+        try:
+            await task
+        except (asyncio.CancelledError, Exception) as exc:  # it was cancelled; only logged
+            logger.debug("cancelled on stop: %s: %s", type(exc).__name__, exc)
+        return False
+
     async def run(self) -> None:
         """Stream until :meth:`request_stop`; reconnect with backoff when the link drops.
 
@@ -469,14 +528,16 @@ class MyoDriver(Sensor):
             while not self._stop.is_set():
                 self._set_state("connecting")
                 try:
-                    await asyncio.wait_for(self._setup(), self.connect_timeout_s + 15.0)
+                    if not await self._unless_stopped(self._setup(), self.connect_timeout_s
+                                                      + SETUP_MARGIN_S):
+                        break  # stop() asked during the attempt: it was cancelled
                 except Exception as exc:  # any failure of one attempt: record it and retry
                     self._configured = False
                     self._counters["connect_failures"] += 1
                     self.last_error = f"{type(exc).__name__}: {exc}"
                     logger.warning("armband connection attempt failed: %s", self.last_error)
                     if self.transport.is_connected:
-                        await self.transport.disconnect()
+                        await self._unless_stopped(self.transport.disconnect(), CLOSE_TIMEOUT_S)
                     self._set_state("disconnected")
                     if not self.reconnect:
                         raise
@@ -502,8 +563,12 @@ class MyoDriver(Sensor):
         finally:
             watchdog.cancel()
             self._configured = False
+            self._settle_trackers()  # the stream ends here, whether the transport reports it
             try:
-                await self.transport.close()
+                await asyncio.wait_for(self.transport.close(), CLOSE_TIMEOUT_S)
+            except Exception as exc:  # a transport that cannot close is abandoned, not waited on
+                logger.warning("closing the armband transport failed: %s: %s",
+                               type(exc).__name__, exc)
             finally:
                 self._set_state("disconnected")
 
@@ -528,7 +593,9 @@ class MyoDriver(Sensor):
             self.transport.write(p.COMMAND, command), loop)
         try:
             future.result(timeout_s)
-        except TimeoutError:
+        # Before Python 3.11 concurrent.futures.TimeoutError is its own class, not the
+        # builtin TimeoutError (Jetson's Ubuntu 22.04 ships 3.10): catch both.
+        except (concurrent.futures.TimeoutError, TimeoutError):
             future.cancel()
             raise DeviceTimeoutError(
                 f"armband did not acknowledge command {command.hex()} within {timeout_s:g} s"

@@ -21,6 +21,19 @@ connected (samples of an outage are lost, as with a real armband); a new link st
 streaming off until the central sets the modes again. Smoothed values are the raw signal
 rectified and low-passed (see :class:`firmware_sim.myo.sources.SmoothedEmg`); filtered values
 are high-passed at 2 Hz (:class:`firmware_sim.myo.sources.FilteredEmg`).
+
+GATT behaviour: each characteristic's ATT permissions follow its declared properties, and the
+server answers as a GATT server must: a read of an attribute without READ (the Command
+characteristic 0x0401, EMG0..3, IMU data, ...) gets ATT error 0x02 Read Not Permitted, a write
+to one without WRITE (firmware info 0x0101, firmware version 0x0201, battery level 0x2A19,
+device name 0x2A00, EMG0..3, ...) gets 0x03 Write Not Permitted, at once, with the link and the
+streams left as they were; Command takes write requests only, and a write command (without
+response) to it is ignored (counted in ``att_refused``). ``imu_mode`` 4 (send_raw) streams the
+IMU data characteristic in the header's one IMU layout, as ``imu_mode`` 1 does.
+
+Byte order: ``myohw.h`` says "all values are big-endian"; that does not hold. The armband sends
+every multi-byte value little-endian, every open client decodes it so, and so does this
+simulator (``drivers.myo.protocol`` packs and parses with ``<``).
 """
 
 from __future__ import annotations
@@ -34,9 +47,9 @@ import threading
 import time
 from collections.abc import Callable, Coroutine
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, NoReturn
 
-from bumble import hci
+from bumble import att, hci
 from bumble.controller import Controller
 from bumble.core import UUID, AdvertisingData
 from bumble.device import Connection, Device, DeviceConfiguration
@@ -58,6 +71,11 @@ TICK_S = 0.010  # one EMG notification (two 200 Hz samples) per tick
 # 2 of them the name's header.
 MAX_NAME_BYTES = 8
 SERVICE_CHANGED = "00002a05-0000-1000-8000-00805f9b34fb"
+
+# imu_mode values that stream 0x0402. send_raw (4) is "Send raw IMU data streams" in myohw.h,
+# which defines one IMU data layout (myohw_imu_data_t) and no other, so raw mode streams that
+# layout at 50 Hz like send_data (the simulated arm's values have no calibration to undo).
+_IMU_STREAMING = (p.ImuMode.DATA, p.ImuMode.ALL, p.ImuMode.RAW)
 
 # Pose ids a classifier event reports for script labels (the dataset's gesture names).
 _LABEL_POSES = {
@@ -134,13 +152,26 @@ class SimStats:
     dropped_emg: int = 0
     dropped_fv: int = 0
     dropped_imu: int = 0
-    dropped_head: int = 0  # before the first notification of its stream was sent
-    dropped_undetectable: int = 0  # dropped_head + drops after the last one sent (so far)
+    # What a client can detect, on one link, of the drops of one stream (EMG0..3 together,
+    # FV, IMU): the characteristic order shows a run of EMG drops modulo 4 at the next
+    # notification sent; the rest (whole rounds of EMG0..3, every FV or IMU drop) shows only
+    # in arrival timing, which needs one more notification after that one to tell a loss
+    # from a late arrival (see drivers.myo.driver.ArrivalTracker). Drops before a link's
+    # first notification of their stream, or not yet followed as that needs, are
+    # "undetectable", counted apart so tests compare exactly.
+    dropped_detectable: int = 0
+    dropped_detectable_emg: int = 0
+    dropped_detectable_fv: int = 0
+    dropped_detectable_imu: int = 0
+    dropped_head: int = 0  # before a link's first notification of their stream
+    dropped_tail: int = 0  # not followed as detection needs before their link closed
+    dropped_undetectable: int = 0  # head + tail + those not yet followed (so far)
     samples_streamed: int = 0
     connections: int = 0
     disconnections_forced: int = 0
     commands: list[str] = field(default_factory=list)
     bad_commands: int = 0
+    att_refused: int = 0  # reads/writes answered Read/Write Not Permitted, or ignored
     emg_mode: int = 0
     imu_mode: int = 0
     sleep_mode: int = 0
@@ -154,6 +185,40 @@ class SimStats:
     stream_ended: bool = False
     max_lateness_ms: float = 0.0
     max_jitter_ms: float = 0.0  # the largest delay the jitter fault added to a tick
+
+
+class _GattCharacteristic(Characteristic[Any]):
+    """A characteristic whose ATT permissions follow its properties, answered as a GATT
+    server does: a read where READ is not declared gets ATT error 0x02 (Read Not Permitted), a
+    write where neither WRITE nor WRITE_WITHOUT_RESPONSE is, 0x03 (Write Not Permitted).
+    bumble checks neither: it keeps the bytes of any write and leaves a read of a value
+    without a read function unanswered."""
+
+    refused: Callable[[], None] | None = None  # counts an ATT error answered
+
+    def __init__(self, uuid: str, props: Characteristic.Properties, value: Any) -> None:
+        perms = Characteristic.Permissions(0)
+        if props & Characteristic.Properties.READ:
+            perms |= Characteristic.Permissions.READABLE
+        if props & (Characteristic.Properties.WRITE
+                    | Characteristic.Properties.WRITE_WITHOUT_RESPONSE):
+            perms |= Characteristic.Permissions.WRITEABLE
+        super().__init__(uuid, props, perms, value)
+
+    def _refuse(self, code: att.ErrorCode) -> NoReturn:
+        if self.refused is not None:
+            self.refused()
+        raise att.ATT_Error(error_code=code, att_handle=self.handle)
+
+    async def read_value(self, bearer: att.Bearer) -> bytes:
+        if not self.permissions & Characteristic.Permissions.READABLE:
+            self._refuse(att.ErrorCode.READ_NOT_PERMITTED)
+        return await super().read_value(bearer)
+
+    async def write_value(self, bearer: att.Bearer, value: bytes) -> None:
+        if not self.permissions & Characteristic.Permissions.WRITEABLE:
+            self._refuse(att.ErrorCode.WRITE_NOT_PERMITTED)
+        await super().write_value(bearer, value)
 
 
 class MyoSimulator:
@@ -186,6 +251,11 @@ class MyoSimulator:
         )
         self._chars: dict[str, Characteristic[Any]] = {}
         self.device.add_services(self._services())
+        # bumble's server carries out a write command (write without response) on any
+        # attribute; a GATT server only does so where the properties allow it.
+        self._server_write_command = self.device.gatt_server.on_att_write_command
+        self.device.gatt_server.on_att_write_command = (  # type: ignore[method-assign]
+            self._on_att_write_command)
         self._connection: Connection | None = None
         self._subscribed: set[str] = set()
         self._central_controllers: list[Controller] = []
@@ -200,8 +270,9 @@ class MyoSimulator:
                              else time.monotonic() + config.move_after_s)
         self._last_label: str | None = None
         self._pending: set[asyncio.Task[None]] = set()
-        self._sent_kinds: set[str] = set()
-        self._tail_drops: dict[str, int] = {}
+        self._sent_kinds: set[str] = set()  # streams with a notification sent on this link
+        self._pending_drops: dict[str, int] = {}  # per stream: drops since its last one sent
+        self._awaiting: dict[str, int] = {}  # per stream: timing-only drops shown, unconfirmed
         self.on_stream_end: Callable[[SimStats], None] | None = None
         self._advertising = False
         self._last_activity = time.monotonic()  # for the sleep-after-stillness timer
@@ -209,16 +280,19 @@ class MyoSimulator:
 
     # ----------------------------------------------------------------- GATT table
 
-    def _char(self, uuid: str, props: Characteristic.Properties, value: Any,
-              perms: Characteristic.Permissions = Characteristic.Permissions.READABLE
+    def _char(self, uuid: str, props: Characteristic.Properties, value: Any
               ) -> Characteristic[Any]:
-        char: Characteristic[Any] = Characteristic(uuid, props, perms, value)
+        char = _GattCharacteristic(uuid, props, value)
+        char.refused = self._count_refused
         self._chars[uuid] = char
         if props & (Characteristic.Properties.NOTIFY | Characteristic.Properties.INDICATE):
             char.on(char.EVENT_SUBSCRIPTION,
                     lambda _bearer, notify, indicate, u=uuid: self._on_subscription(
                         u, notify or indicate))
         return char
+
+    def _count_refused(self) -> None:
+        self.stats.att_refused += 1
 
     def _services(self) -> list[Service]:
         """The armband's services in its attribute order (handles in the comments)."""
@@ -252,9 +326,10 @@ class MyoSimulator:
             Service(p.CONTROL_SERVICE, [  # 0x13
                 self._char(p.FIRMWARE_INFO, read, p.encode_firmware_info(info)),  # 0x15
                 self._char(p.FIRMWARE_VERSION, read, p.encode_firmware_version(version)),  # 0x17
+                # write with response only, as on the armband: a write command (without
+                # response) to it is ignored (see _on_att_write_command)
                 self._char(p.COMMAND, props.WRITE,  # 0x19
-                           CharacteristicValue(write=self._on_command_write),
-                           Characteristic.Permissions.WRITEABLE),
+                           CharacteristicValue(write=self._on_command_write)),
             ]),
             Service(p.IMU_SERVICE, [  # 0x1a
                 self._char(p.IMU_DATA, notify, bytes(20)),  # 0x1c, CCCD 0x1d
@@ -358,7 +433,9 @@ class MyoSimulator:
 
     def stats_dict(self) -> dict[str, Any]:
         """The counters as a JSON-ready dict (what ``STREAM-END``/``STATS`` print)."""
-        self.stats.dropped_undetectable = self.stats.dropped_head + sum(self._tail_drops.values())
+        self.stats.dropped_undetectable = (self.stats.dropped_head + self.stats.dropped_tail
+                                           + sum(self._pending_drops.values())
+                                           + sum(self._awaiting.values()))
         return asdict(self.stats)
 
     # ----------------------------------------------------------------- events
@@ -373,6 +450,12 @@ class MyoSimulator:
     def _on_disconnection(self, _reason: int) -> None:
         self._connection = None
         self._subscribed.clear()
+        # drops after the last notification of their stream on this link stay unseen
+        self.stats.dropped_tail += (sum(self._pending_drops.values())
+                                    + sum(self._awaiting.values()))
+        self._pending_drops.clear()
+        self._awaiting.clear()
+        self._sent_kinds.clear()
         # Like an armband, a new link starts with streaming off and the default sleep mode:
         # a central sets them again after connecting (the timeline itself keeps running).
         self.stats.emg_mode = self.stats.imu_mode = self._classifier = 0
@@ -380,6 +463,17 @@ class MyoSimulator:
         self._set_lock(p.UnlockType.LOCK, announce=False)
         # A real armband goes back to advertising unless it went to sleep.
         self._background(self._advertise())
+
+    def _on_att_write_command(self, bearer: Any, request: att.ATT_Write_Command) -> None:
+        attribute = self.device.gatt_server.get_attribute(request.attribute_handle)
+        if (isinstance(attribute, Characteristic) and not attribute.properties
+                & Characteristic.Properties.WRITE_WITHOUT_RESPONSE):
+            # A write command has no response to carry an error: it is dropped, and counted.
+            self.stats.att_refused += 1
+            logger.info("ignored write command to 0x%04x (%s): its properties do not allow"
+                        " write without response", request.attribute_handle, attribute.uuid)
+            return
+        self._server_write_command(bearer, request)
 
     def _on_subscription(self, uuid: str, enabled: bool) -> None:
         if enabled:
@@ -496,18 +590,30 @@ class MyoSimulator:
         if self.config.drop and self._rng.random() < self.config.drop:
             self.stats.dropped += 1
             setattr(self.stats, f"dropped_{kind}", getattr(self.stats, f"dropped_{kind}") + 1)
-            # No client can see a drop before the first or after the last notification it
-            # receives of a stream; count those apart so a test can compare exactly.
-            if kind in self._sent_kinds:
-                self._tail_drops[kind] = self._tail_drops.get(kind, 0) + 1
-            else:
-                self.stats.dropped_head += 1
+            # detectable only once a later notification of the stream is sent (SimStats)
+            self._pending_drops[kind] = self._pending_drops.get(kind, 0) + 1
             return
         await self.device.notify_subscribers(self._chars[uuid], value)
-        self._sent_kinds.add(kind)
-        self._tail_drops[kind] = 0
+        self._count_detectable(kind)
         self.stats.sent += 1
         setattr(self.stats, f"sent_{kind}", getattr(self.stats, f"sent_{kind}") + 1)
+
+    def _count_detectable(self, kind: str) -> None:
+        """A notification of ``kind`` was sent: settle what its stream's drops became."""
+        pending = self._pending_drops.pop(kind, 0)
+        detectable = self._awaiting.pop(kind, 0)  # a second notification confirms them
+        if kind not in self._sent_kinds:
+            self.stats.dropped_head += pending  # before the link's first: no trace at all
+            self._sent_kinds.add(kind)
+        else:
+            by_order = pending % len(p.EMG_DATA) if kind == "emg" else 0
+            detectable += by_order
+            if pending - by_order:
+                self._awaiting[kind] = pending - by_order
+        if detectable:
+            self.stats.dropped_detectable += detectable
+            name = f"dropped_detectable_{kind}"
+            setattr(self.stats, name, getattr(self.stats, name) + detectable)
 
     async def _stream(self) -> None:
         """Tick every 10 ms against absolute deadlines until the source ends."""
@@ -564,7 +670,7 @@ class MyoSimulator:
                 for row in self._smoother(block):
                     await self._notify(p.EMG_FV, p.encode_smoothed(row.tolist(),
                                                                    int(self._imu.moving)), "fv")
-            if self.stats.imu_mode in (p.ImuMode.DATA, p.ImuMode.ALL) and k % 2 == 0:
+            if self.stats.imu_mode in _IMU_STREAMING and k % 2 == 0:
                 quat, acc, gyro = self._imu.next()
                 await self._notify(p.IMU_DATA, p.encode_imu(quat, acc, gyro), "imu")
             k += 1
