@@ -19,6 +19,15 @@ Conventions
   the training set's mean and standard deviation, for ``minmax`` its minimum and range.
 * All arithmetic is float32, elementwise along the batch axis, so a window gives
   bit-identical results alone or inside any batch.
+* Hudgins' features are computed from the network's input mapped back to signal units
+  (``feature_signal``: ``x * scale + offset``, one float32 multiply and one add). The
+  CRNN's in-graph features start from the same network input with the same two operations,
+  so the zero-crossing and slope-sign-change comparisons see bit-identical values in
+  numpy, torch and onnxruntime on any CPU: the counts agree exactly, by construction.
+  (Comparing against the high-passed signal itself did not: the round trip through the
+  normalisation moves values by a rounding error, and the filter's steady-state start
+  puts exact zeros into every window, which then landed on either side of the sign test
+  depending on the CPU's instruction set.)
 """
 
 from __future__ import annotations
@@ -44,6 +53,12 @@ MODE_DEFAULTS: dict[str, dict[str, Any]] = {"raw": RAW_DEFAULTS, "smoothed": SMO
 NORM_KINDS = ("standard", "minmax", "none")
 #: Names of Hudgins' four time-domain features, in the order ``hudgins_features`` emits them.
 HUDGINS = ("mav", "zc", "ssc", "wl")
+#: Half-width, in ADC units, of the dead band around zero in the sign tests of ZC and SSC: a
+#: value or step inside it has no sign. The filter's steady-state start makes a window's
+#: first samples exactly 0, and the normalisation round trip turns those into +-1e-5 or so,
+#: whose sign means nothing; 1/64 is far above that rounding and far below one ADC step
+#: (and exact in binary, so float32 and float64 hold the same value).
+SIGN_DEADBAND = 1.0 / 64.0
 
 
 @dataclass(frozen=True)
@@ -267,18 +282,19 @@ def hudgins_features(windows: np.ndarray, threshold: float = 1.0) -> np.ndarray:
     """Hudgins' time-domain features per channel: ``(k, 4*C)`` float32.
 
     Order: MAV of every channel, then ZC, then SSC, then WL (``HUDGINS``).
-    ZC counts sign changes whose step exceeds ``threshold``; SSC counts slope-sign changes
-    where either adjacent difference exceeds ``threshold``; WL is the summed absolute
-    difference. Counts are divided by the window length so windows of any W compare.
+    ZC counts sign changes whose step is at least ``threshold``; SSC counts slope-sign
+    changes where either adjacent difference is at least ``threshold``; WL is the summed
+    absolute difference. A sign is only taken outside ``SIGN_DEADBAND`` around zero.
+    Counts are divided by the window length so windows of any W compare.
     """
     x = as_batch(windows).astype(np.float32)
     w = x.shape[1]
     thr = np.float32(threshold)
     d = np.diff(x, axis=1)                                     # (k, W-1, C)
+    big = np.abs(d) >= thr
     mav = np.abs(x).mean(axis=1)
-    zc = ((x[:, :-1] * x[:, 1:] < 0) & (np.abs(d) >= thr)).sum(axis=1)
-    ssc = ((d[:, :-1] * d[:, 1:] < 0)
-           & ((np.abs(d[:, :-1]) >= thr) | (np.abs(d[:, 1:]) >= thr))).sum(axis=1)
+    zc = (sign_changes(x) & big).sum(axis=1)
+    ssc = (sign_changes(d) & (big[:, :-1] | big[:, 1:])).sum(axis=1)
     wl = np.abs(d).sum(axis=1)
     inv_w = np.float32(1.0 / w)
     feats = np.concatenate([mav, zc.astype(np.float32) * inv_w,
@@ -286,9 +302,34 @@ def hudgins_features(windows: np.ndarray, threshold: float = 1.0) -> np.ndarray:
     return feats.astype(np.float32)
 
 
+def sign_changes(v: np.ndarray) -> np.ndarray:
+    """Where consecutive values along axis 1 have opposite signs, each outside the dead band:
+    ``(k, T-1, C)`` bool. Comparisons only, no product: exact for any float input."""
+    eps = np.float32(SIGN_DEADBAND)
+    pos, neg = v > eps, v < -eps
+    return (pos[:, :-1] & neg[:, 1:]) | (neg[:, :-1] & pos[:, 1:])
+
+
+def feature_signal(windows: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
+    """The signal Hudgins' features are computed from: the network input ``x`` mapped back to
+    signal units, ``x * scale + offset`` in float32 (``(k, W, C)``).
+
+    This is, operation for operation, what the CRNN's in-graph features compute from the
+    same input, so the two agree exactly (see the module's conventions).
+    """
+    x = network_input(windows, cfg)
+    if cfg.normalisation == "none":
+        return x
+    scale = np.asarray(cfg.scale, dtype=np.float32)
+    offset = np.asarray(cfg.offset, dtype=np.float32)
+    return x * scale + offset
+
+
 def feature_input(windows: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
-    """The baseline's input for raw ``windows``: high-pass, then Hudgins features."""
-    return hudgins_features(filtered(windows, cfg), cfg.feature_threshold)
+    """The baseline's input for raw ``windows``: Hudgins features of ``feature_signal``.
+
+    Needs fitted normalisation constants (as ``network_input`` does)."""
+    return hudgins_features(feature_signal(windows, cfg), cfg.feature_threshold)
 
 
 def feature_names(channels: int) -> list[str]:

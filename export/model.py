@@ -25,6 +25,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from edge.preprocess import SIGN_DEADBAND
+
 
 class CRNN(nn.Module):
     """Conv(16)-Pool-Conv(32)-Pool-Conv(64)-Pool, GRU(hidden), [+ log MAV, log WL],
@@ -106,14 +108,16 @@ class CRNN(nn.Module):
 
     def hudgins(self, x: torch.Tensor) -> torch.Tensor:
         """Hudgins' four features of the high-passed window, as ``edge.preprocess.
-        hudgins_features`` computes them (MAV, ZC, SSC, WL per channel, counts per sample),
-        from the normalised input ``x``. ZC and SSC are counts: no gradient flows through
-        them, none is needed (they depend on the input only)."""
+        feature_input`` computes them (MAV, ZC, SSC, WL per channel, counts per sample),
+        from the normalised input ``x``. ``x * in_scale + in_offset`` is the same two
+        float32 operations as ``edge.preprocess.feature_signal``, and the comparisons the
+        same too, so the counts equal the numpy ones exactly. ZC and SSC are counts: no
+        gradient flows through them, none is needed (they depend on the input only)."""
         xf = x * self.in_scale + self.in_offset
         d = xf[:, 1:] - xf[:, :-1]
         big = d.abs() >= self.threshold
-        zc = ((xf[:, :-1] * xf[:, 1:] < 0) & big).float().sum(dim=1)
-        ssc = ((d[:, :-1] * d[:, 1:] < 0) & (big[:, :-1] | big[:, 1:])).float().sum(dim=1)
+        zc = (_sign_changes(xf) & big).float().sum(dim=1)
+        ssc = (_sign_changes(d) & (big[:, :-1] | big[:, 1:])).float().sum(dim=1)
         w = float(x.shape[1])
         return torch.cat([xf.abs().mean(dim=1), zc / w, ssc / w, d.abs().sum(dim=1) / w],
                          dim=1)
@@ -133,6 +137,12 @@ class CRNN(nn.Module):
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.drop(self.embedding(x)))
+
+
+def _sign_changes(v: torch.Tensor) -> torch.Tensor:
+    """``edge.preprocess.sign_changes`` in torch (comparisons only; exports to ONNX)."""
+    pos, neg = v > SIGN_DEADBAND, v < -SIGN_DEADBAND
+    return (pos[:, :-1] & neg[:, 1:]) | (neg[:, :-1] & pos[:, 1:])
 
 
 class CRNNEnsemble(nn.Module):

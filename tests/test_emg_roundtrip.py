@@ -248,8 +248,13 @@ def test_crnn_sized_for_both_window_shapes() -> None:
 
 def test_in_graph_hudgins_features_match_the_baseline_features(myo_root: Path,
                                                                tmp_path: Path) -> None:
-    """The CRNN's Hudgins skip computes, from the normalised input, what the baseline's
-    numpy features compute from the high-passed window; the exported ONNX graph too."""
+    """The CRNN's Hudgins skip (torch, and the same computation exported to ONNX and run by
+    onnxruntime) computes, from the normalised input, exactly the baseline's numpy counts:
+    both map the same input back to signal units with the same float32 operations, so the
+    ZC/SSC comparisons see identical values on any CPU. MAV and WL are sums, equal to
+    float rounding (the order of a sum may differ)."""
+    import onnxruntime as ort
+
     from edge.preprocess import feature_input, fit_normalisation
     from export.onnx_export import export_crnn
 
@@ -261,20 +266,32 @@ def test_in_graph_hudgins_features_match_the_baseline_features(myo_root: Path,
     cfg = TrainConfig(epochs=1, batch_size=64, hudgins_skip=True)
     model, _ = train_crnn(x, y, x[:0], y[:0], 7, cfg, log=lambda s: None, fixed_epochs=1,
                           pre=pre)
-    ours = model.hudgins(torch.from_numpy(x)).numpy()
     ref = feature_input(xr, pre)
-    # MAV and WL to float rounding. A count may differ by one where a step sits on the
-    # threshold: the Myo's samples are integers, so after the high-pass many steps are
-    # within float rounding of 1.0, the threshold (1 / 52 per count; about 3 % of entries).
     c = xr.shape[2]
-    assert np.allclose(ours[:, :c], ref[:, :c], rtol=1e-4, atol=1e-3)
-    assert np.allclose(ours[:, 3 * c:], ref[:, 3 * c:], rtol=1e-4, atol=1e-3)
-    counts = np.abs(ours[:, c:3 * c] - ref[:, c:3 * c]) * 52
-    assert counts.max() <= 1.0 + 1e-4 and (counts > 0.5).mean() < 0.05
+
+    class Features(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            f = model.hudgins(x)
+            return f, f
+
+    feats = Features()
+    feats.window, feats.channels = model.window, model.channels  # what export_crnn reads
+    fpath = export_crnn(feats, tmp_path / "features.onnx")  # type: ignore[arg-type]
+    fsess = ort.InferenceSession(str(fpath), providers=["CPUExecutionProvider"])
+    with torch.inference_mode():
+        in_torch = model.hudgins(torch.from_numpy(x)).numpy()
+    in_onnx = fsess.run(None, {"emg": x})[0]
+    w = xr.shape[1]                      # counts are stored per sample: count / w
+    for ours in (in_torch, in_onnx):
+        np.testing.assert_array_equal(np.rint(ours[:, c:3 * c] * w),
+                                      np.rint(ref[:, c:3 * c] * w))
+        np.testing.assert_allclose(ours[:, :c], ref[:, :c], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(ours[:, 3 * c:], ref[:, 3 * c:], rtol=1e-5, atol=1e-5)
+    # The counts are not trivially equal: the windows cross zero and change slope.
+    assert ref[:, c:3 * c].std() > 0.01
     # The features are standardised with training statistics before the dense layers.
-    assert np.allclose(model.feat_mean.numpy(), ours.mean(axis=0), rtol=0.2, atol=0.05)
+    assert np.allclose(model.feat_mean.numpy(), in_torch.mean(axis=0), rtol=0.2, atol=0.05)
     path = export_crnn(model, tmp_path / "h.onnx")
-    import onnxruntime as ort
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     probs = sess.run(["probs"], {"emg": x[:64]})[0]
     ref_p = model(torch.from_numpy(x[:64]))[0].detach().numpy()
