@@ -23,7 +23,7 @@ from edge.errors import ConfigError, GestureEdgeError
 from edge.inference import Classifier
 from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation, network_input
 from export.data import Dataset, load_dataset, split_persons, windows_of
-from export.evaluate import evaluate_cross_subject, evaluate_per_user
+from export.evaluate import evaluate_cross_subject, evaluate_orientations, evaluate_per_user
 from export.metrics import summary
 from export.model import CRNNEnsemble
 from export.package import INT8_MAX_LOSS_POINTS, write_models
@@ -180,6 +180,14 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
         else round(pu["int8"]["agreement_with_fp32"], 4),
     }
     folder.finish()
+    orient = None
+    if per_user:
+        log("evaluating cross-subject with the test persons worn in other orientations")
+        orient = evaluate_orientations(out, ds, test_p)
+        for label, res in orient.items():
+            log(f"  worn {label:16s} fp32 as-worn {res['as-worn']['fp32']['mean'] * 100:5.1f} %"
+                f"  auto {res['auto']['fp32']['mean'] * 100:5.1f} %  found "
+                f"{res['found']['auto']['fp32']}/{len(test_p)}")
     lat: dict[str, Any] = {}
     window = xtr[0]
     for v in ("fp32", "int8", "baseline"):
@@ -189,7 +197,7 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
     folder.manifest["training"]["seconds_train"] = t_train
     folder.manifest["training"]["seconds_total"] = seconds
     command = "edge-export --data " + str(data) + (" --quick" if quick else "")
-    write_report(out, folder.manifest, cross, pu, lat, command)
+    write_report(out, folder.manifest, cross, pu, lat, command, orient)
     # Timings go to the report only: the manifest stays byte-identical between runs.
     del folder.manifest["training"]["seconds_train"], folder.manifest["training"]["seconds_total"]
     log(f"int8 batch-1 latency p50 {lat['int8']['p50_us']:.0f} us, fp32 "
@@ -209,7 +217,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--persons", help="comma-separated persons to use (default: all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-per-user", action="store_true",
-                    help="skip the per-user evaluation (faster)")
+                    help="skip the slow evaluations: per-user, and the test persons worn "
+                         "in other orientations (faster)")
     ap.add_argument("--no-refit", action="store_true",
                     help="ship the early-stopped model trained on the training people only, "
                          "instead of refitting on training + validation people")

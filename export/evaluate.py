@@ -4,6 +4,13 @@ Protocols
 ---------
 ``cross-subject``
     The model as shipped, tested on every session of every person under the root.
+    ``--orientation as-worn`` (default) uses the channels as recorded. Otherwise the
+    armband's orientation of each person is first found without labels, by the variant
+    being scored, and undone before the model; the detected orientation per person is
+    reported. ``auto`` lets ``edge.orientation.detect`` vote on all of the person's windows
+    (every fourth: what a detector knows after a session of use); ``stream`` uses the
+    runtime's streaming detector with its defaults, fed the windows in recorded order (it
+    decides after 20 s of activity, so it sees fewer gestures and errs more).
 ``per-user``
     For each person, adapt the model with ``edge-calibrate``'s method on calibration data,
     then test on the rest: with several sessions, calibrate on ``--calibration-session``
@@ -24,30 +31,65 @@ import json
 import sys
 import tempfile
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from edge.decision import DecisionConfig, DecisionLayer
 from edge.errors import ConfigError, DatasetError, GestureEdgeError
 from edge.inference import Classifier
 from edge.manifest import Manifest, load_manifest
+from edge.orientation import Orientation, OrientationDetector, detect
+from edge.preprocess import sliding_windows
 from export.calibrate import METHODS, CalibrationConfig, calibrate
 from export.data import Dataset, Recording, load_dataset, windows_of
-from export.metrics import merge_scores, scores
+from export.metrics import merge_scores, scores, trial_scores
 from export.train import Log
 
 VARIANTS = ("fp32", "int8", "baseline")
+ORIENTATIONS = ("as-worn", "auto", "stream")
+#: ``--orientation auto`` votes on every ``AUTO_EVERY``-th window of the person (neighbouring
+#: windows overlap by 90 %; a quarter of them carries the same information at a quarter of
+#: the 16-fold cost).
+AUTO_EVERY = 4
 
 
-def predict_recordings(clf: Classifier, recordings: Sequence[Recording],
-                       batch: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Predicted and true labels and person of every window (at the manifest's stride)."""
+def predict_recordings(clf: Classifier, recordings: Sequence[Recording], batch: int = 4096,
+                       orientation: Orientation | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted and true labels, person and recording id of every window (at the
+    manifest's stride), after undoing ``orientation`` when given."""
     x, y, ids = windows_of(recordings, clf.preprocessing)
+    if orientation is not None:
+        x = orientation.apply(x)
     preds = [clf.predict_batch(x[i:i + batch]).argmax(1) for i in range(0, len(x), batch)]
     pred = np.concatenate(preds) if preds else np.empty(0, np.int64)
     persons = np.array([recordings[i].person for i in ids])
-    return pred, y, persons
+    return pred, y, persons, ids
+
+
+def detect_orientation(clf: Classifier, recordings: Sequence[Recording], mode: str = "auto"
+                       ) -> tuple[Orientation, dict[str, Any]]:
+    """The orientation found on ``recordings`` with no labels, and how it was found.
+
+    ``auto``: ``edge.orientation.detect`` on every ``AUTO_EVERY``-th window. ``stream``: the
+    windows go to an ``OrientationDetector`` one by one at the manifest's stride, as the
+    runtime's would; if it never decides (too little activity) the result is as-worn."""
+    x, _, _ = windows_of(recordings, clf.preprocessing)
+    if mode == "auto":
+        found, table = detect(clf.predict_batch, x[::AUTO_EVERY], clf.channels)
+        return found, {"orientation": found.to_dict(), "decided": bool(table),
+                       "scores": table, "windows": len(x[::AUTO_EVERY])}
+    det = OrientationDetector(clf.predict_batch, clf.channels)
+    used = 0
+    while used < len(x) and not det.decided:
+        det.observe(x[used])
+        used += 1
+    info = det.diagnostics()
+    info["stream_windows"] = used
+    return det.orientation, info
 
 
 def training_persons(manifest: Manifest) -> set[str]:
@@ -100,22 +142,129 @@ def check_classes(manifest: Manifest, ds: Dataset) -> None:
 
 
 def evaluate_cross_subject(model: str | Path, ds: Dataset, persons: Sequence[str],
-                           variants: Sequence[str] = VARIANTS,
-                           threads: int = 2) -> dict[str, dict[str, Any]]:
-    """Scores of every variant on ``persons`` of ``ds``, all their sessions."""
+                           variants: Sequence[str] = VARIANTS, threads: int = 2,
+                           orientation: str = "as-worn") -> dict[str, dict[str, Any]]:
+    """Scores of every variant on ``persons`` of ``ds``, all their sessions.
+
+    ``orientation`` is one of ``ORIENTATIONS`` (see the module's protocols); unless
+    ``as-worn``, every variant's result has ``orientation``: per person, what was found."""
+    if orientation not in ORIENTATIONS:
+        raise ConfigError(f"orientation: {orientation!r} is not one of {list(ORIENTATIONS)}")
     manifest = load_manifest(model)
     check_classes(manifest, ds)
-    recs = ds.select(persons)
     out: dict[str, dict[str, Any]] = {}
     preds: dict[str, np.ndarray] = {}
     for v in variants:
         clf = Classifier.from_manifest(model, v, threads=threads, force=True)
-        pred, y, pers = predict_recordings(clf, recs)
+        found: dict[str, Any] = {}
+        parts = []
+        for person in persons:
+            recs = ds.select([person])
+            turn = None
+            if orientation != "as-worn":
+                turn, found[person] = detect_orientation(clf, recs, orientation)
+            parts.append(predict_recordings(clf, recs, orientation=turn))
+        pred, y, pers = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        # Recording ids restart at 0 for each person; make them unique across persons.
+        ids = np.concatenate([p[3] + len(ds.recordings) * n for n, p in enumerate(parts)])
         preds[v] = pred
         out[v] = scores(y, pred, pers, len(ds.classes))
+        out[v]["per_trial"] = trial_scores(y, pred, pers, ids, len(ds.classes))
         out[v]["fit"] = clf.entry.fit
+        if orientation != "as-worn":
+            out[v]["orientation"] = found
     if "fp32" in preds and "int8" in preds:
         out["int8"]["agreement_with_fp32"] = float((preds["fp32"] == preds["int8"]).mean())
+    return out
+
+
+#: Seconds of the person's rest recording replayed before each gesture for ``onset_timing``:
+#: long enough to fill the decision layer's vote and counter with rest.
+REST_LEAD_S = 2.0
+
+
+def onset_timing(clf: Classifier, ds: Dataset, persons: Sequence[str],
+                 decision: DecisionConfig | None = None) -> dict[str, Any]:
+    """Time from a gesture's onset to its first correct command, on replayed recordings.
+
+    For every gesture recording (not the rest class, class 0) of every person: the last
+    ``REST_LEAD_S`` of the same cycle's rest recording, then the gesture recording, as one
+    stream; onset is the gesture recording's first sample (the dataset's recordings start
+    with the gesture). Windows at the manifest's stride go through ``clf`` and an
+    ``edge.decision.DecisionLayer`` (``decision``, default: its defaults with class 0 as
+    rest), each stamped with its newest sample's time. A trial that never fires its own
+    gesture is counted in ``missed``; one that first fires another counts in ``wrong_first``.
+    """
+    pre = clf.preprocessing
+    cfg = decision or DecisionConfig(labels=tuple(ds.classes), rest=(ds.classes[0],))
+    layer = DecisionLayer(cfg)
+    lead = round(REST_LEAD_S * pre.sample_rate_hz)
+    latencies_ms: list[float] = []
+    missed = wrong_first = trials = 0
+    for person in persons:
+        recs = ds.select([person])
+        rest = {(r.session, r.cycle): r for r in recs if r.label == 0}
+        for rec in recs:
+            if rec.label == 0 or (rec.session, rec.cycle) not in rest:
+                continue
+            trials += 1
+            stream = np.concatenate([rest[(rec.session, rec.cycle)].data[-lead:], rec.data])
+            onset = len(stream) - len(rec.data)
+            windows = sliding_windows(stream, pre.window, pre.stride)
+            probs = clf.predict_batch(windows)
+            layer.reset()
+            first: str | None = None
+            for i, p in enumerate(probs):
+                end = i * pre.stride + pre.window            # one past the newest sample
+                verdict = layer.update(round(end / pre.sample_rate_hz * 1e9), p)
+                if verdict.fire is None or end <= onset:
+                    continue
+                first = first or verdict.fire
+                if verdict.fire == ds.classes[rec.label]:
+                    latencies_ms.append((end - onset) / pre.sample_rate_hz * 1000.0)
+                    break
+            else:
+                missed += 1
+            wrong_first += first is not None and first != ds.classes[rec.label]
+    lat = np.asarray(latencies_ms)
+    return {"trials": trials, "missed": missed, "wrong_first": int(wrong_first),
+            "median_ms": float(np.median(lat)) if len(lat) else float("nan"),
+            "p90_ms": float(np.percentile(lat, 90)) if len(lat) else float("nan"),
+            "rest_lead_s": REST_LEAD_S}
+
+
+#: The orientations ``evaluate_orientations`` wears the test people in by default: as
+#: recorded, one electrode round, reversed and three round (three, to keep the export's
+#: evaluation within minutes: each costs six cross-subject evaluations).
+WORN_DEFAULT = ((0, False), (1, False), (3, True))
+
+
+def worn_dataset(ds: Dataset, orientation: Orientation) -> Dataset:
+    """``ds`` with every recording's channels as a wearer in ``orientation`` records them."""
+    recs = [replace(r, data=orientation.wear(r.data)) for r in ds.recordings]
+    return Dataset(root=ds.root, classes=ds.classes, recordings=recs)
+
+
+def evaluate_orientations(model: str | Path, ds: Dataset, persons: Sequence[str],
+                          worn: Sequence[tuple[int, bool]] = WORN_DEFAULT,
+                          variants: Sequence[str] = ("fp32", "int8"), threads: int = 2
+                          ) -> dict[str, Any]:
+    """Cross-subject scores with the test people's recordings worn in each of ``worn``
+    (constructed: channels permuted), for every ``--orientation`` mode.
+
+    Returns ``{label: {mode: result, ..., "found": {mode: {variant: n}}}}`` where ``found``
+    counts the persons whose detected orientation is the one they were worn in."""
+    out: dict[str, Any] = {}
+    channels = load_manifest(model).preprocessing.channels
+    for k, rev in worn:
+        o = Orientation(k, rev, channels)
+        wds = worn_dataset(ds, o)
+        res = {mode: evaluate_cross_subject(model, wds, persons, variants, threads, mode)
+               for mode in ORIENTATIONS}
+        res["found"] = {mode: {v: sum(d["orientation"]["label"] == o.label()
+                                      for d in res[mode][v]["orientation"].values())
+                               for v in variants} for mode in ORIENTATIONS[1:]}
+        out[o.label()] = res
     return out
 
 
@@ -172,9 +321,10 @@ def evaluate_per_user(model: str | Path, ds: Dataset, persons: Sequence[str],
             preds: dict[str, np.ndarray] = {}
             for v in variants:
                 clf = Classifier.from_manifest(folder.out, v, threads=threads, force=True)
-                pred, y, pers = predict_recordings(clf, test)
+                pred, y, pers, ids = predict_recordings(clf, test)
                 preds[v] = pred
                 parts[v].append(scores(y, pred, pers, len(ds.classes)))
+                parts[v][-1]["per_trial"] = trial_scores(y, pred, pers, ids, len(ds.classes))
             if not folder.manifest["models"]["int8"]["fit"]:
                 unfit.append(person)
             if "fp32" in preds and "int8" in preds:
@@ -199,6 +349,22 @@ def format_tables(result: dict[str, Any], classes: Sequence[str]) -> str:
             f"{result[v]['per_person'].get(p, float('nan')) * 100:9.1f}%" for v in variants))
     lines.append(f"{'mean':<14}" + "".join(f"{result[v]['mean'] * 100:9.1f}%" for v in variants))
     lines.append(f"{'min':<14}" + "".join(f"{result[v]['min'] * 100:9.1f}%" for v in variants))
+    if all("per_trial" in result[v] for v in variants):
+        lines.append(f"{'per trial':<14}" + "".join(
+            f"{result[v]['per_trial']['mean'] * 100:9.1f}%" for v in variants)
+            + "  (majority over each recording)")
+    if all("onset_to_command" in result[v] for v in variants):
+        lines.append("onset to first correct command: " + ", ".join(
+            f"{v} median {result[v]['onset_to_command']['median_ms']:.0f} ms, p90 "
+            f"{result[v]['onset_to_command']['p90_ms']:.0f} ms, missed "
+            f"{result[v]['onset_to_command']['missed']}/"
+            f"{result[v]['onset_to_command']['trials']}" for v in variants))
+    if all("orientation" in result[v] for v in variants):
+        lines += ["", "detected orientation (no labels)",
+                  "person        " + "".join(f"{v:>18}" for v in variants)]
+        for p in persons:
+            lines.append(f"{p:<14}" + "".join(
+                f"{result[v]['orientation'][p]['orientation']['label']:>18}" for v in variants))
     if "int8" in result and "agreement_with_fp32" in result["int8"]:
         lines.append(f"int8/fp32 agreement {result['int8']['agreement_with_fp32'] * 100:.2f} %")
     short = [c[:6] for c in classes]
@@ -225,12 +391,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="root laid out as <person>/<session>/classe_<i>.dat")
     ap.add_argument("--protocol", required=True, choices=["per-user", "cross-subject"])
     ap.add_argument("--calibration-session", help="per-user: session to calibrate on")
+    ap.add_argument("--orientation", choices=list(ORIENTATIONS), default="as-worn",
+                    help="cross-subject: as-worn uses the channels as recorded; auto finds "
+                         "each person's armband orientation from their unlabelled windows "
+                         "and undoes it; stream does so with the runtime's streaming "
+                         "detector (default %(default)s)")
     ap.add_argument("--calibration-cycles", default="0,1",
                     help="per-user on single-session persons: cycles to calibrate on "
                          "(default 0,1; the rest are tested)")
     ap.add_argument("--calibration-method", choices=list(METHODS),
                     default=CalibrationConfig.method,
                     help="per-user: how edge-calibrate adapts the CRNN (default %(default)s)")
+    ap.add_argument("--timing", action="store_true",
+                    help="cross-subject: also the time from a gesture's onset to its first "
+                         "correct command (replayed rest + gesture, default decision layer)")
     ap.add_argument("--persons", help="comma-separated persons (default: all)")
     ap.add_argument("--include-training-persons", action="store_true",
                     help="also score people the model was trained on (not an honest figure)")
@@ -247,9 +421,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                                args.include_training_persons, log)
         log(f"{args.protocol}: {len(persons)} person(s) of {ds.root}")
         if args.protocol == "cross-subject":
-            result: dict[str, Any] = evaluate_cross_subject(args.model, ds, persons,
-                                                            threads=args.threads)
-            result["protocols"] = {p: "model as shipped, all sessions" for p in persons}
+            result: dict[str, Any] = evaluate_cross_subject(
+                args.model, ds, persons, threads=args.threads, orientation=args.orientation)
+            result["protocols"] = {p: f"model as shipped, all sessions, orientation "
+                                      f"{args.orientation}" for p in persons}
+            if args.timing:
+                for v in VARIANTS:
+                    clf = Classifier.from_manifest(args.model, v, threads=args.threads,
+                                                   force=True)
+                    result[v]["onset_to_command"] = onset_timing(clf, ds, persons)
         else:
             result = evaluate_per_user(args.model, ds, persons, args.calibration_session,
                                        _parse_cycles(args.calibration_cycles), log=log,

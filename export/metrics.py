@@ -35,8 +35,29 @@ def scores(y_true: np.ndarray, y_pred: np.ndarray, persons: Sequence[str] | np.n
     }
 
 
+def trial_scores(y_true: np.ndarray, y_pred: np.ndarray, persons: Sequence[str] | np.ndarray,
+                 recording: np.ndarray, n_classes: int) -> dict[str, Any]:
+    """Per-trial accuracy: each recording (one trial of one gesture) is classified by the
+    majority of its windows' predictions (ties to the lowest class index), as the Jetson
+    paper reports; mean over persons as in ``scores``."""
+    pers = np.asarray(persons)
+    rec = np.asarray(recording)
+    correct: dict[str, list[bool]] = {}
+    for r in np.unique(rec):
+        sel = rec == r
+        votes = np.bincount(y_pred[sel], minlength=n_classes)
+        correct.setdefault(str(pers[sel][0]), []).append(
+            bool(int(votes.argmax()) == int(y_true[sel][0])))
+    per_person = {p: float(np.mean(v)) for p, v in sorted(correct.items())}
+    vals = list(per_person.values())
+    return {"per_person": per_person,
+            "mean": float(np.mean(vals)) if vals else float("nan"),
+            "min": float(np.min(vals)) if vals else float("nan"),
+            "trials": int(sum(len(v) for v in correct.values()))}
+
+
 def merge_scores(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Combine per-person score dicts (one person each) into one."""
+    """Combine per-person score dicts (one person each) into one (their ``per_trial`` too)."""
     per_person: dict[str, float] = {}
     cm: np.ndarray | None = None
     windows = 0
@@ -46,8 +67,14 @@ def merge_scores(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
         cm = c if cm is None else cm + c
         windows += part["windows"]
     vals = list(per_person.values())
-    return {"per_person": per_person, "mean": float(np.mean(vals)), "min": float(np.min(vals)),
-            "windows": windows, "confusion": [] if cm is None else cm.tolist()}
+    out = {"per_person": per_person, "mean": float(np.mean(vals)), "min": float(np.min(vals)),
+           "windows": windows, "confusion": [] if cm is None else cm.tolist()}
+    if parts and all("per_trial" in part for part in parts):
+        trial = {p: v for part in parts for p, v in part["per_trial"]["per_person"].items()}
+        out["per_trial"] = {"per_person": trial, "mean": float(np.mean(list(trial.values()))),
+                            "min": float(np.min(list(trial.values()))),
+                            "trials": sum(part["per_trial"]["trials"] for part in parts)}
+    return out
 
 
 def summary(score: dict[str, Any]) -> dict[str, Any]:

@@ -48,6 +48,38 @@ def _table(result: dict[str, Any], variants: Sequence[str]) -> list[str]:
         f"**{result[v]['mean'] * 100:.1f}**" for v in variants) + " |")
     lines.append("| min | " + " | ".join(f"{result[v]['min'] * 100:.1f}" for v in variants)
                  + " |")
+    if all("per_trial" in result[v] for v in variants):
+        lines.append("| per trial (majority over each recording), mean | " + " | ".join(
+            f"{result[v]['per_trial']['mean'] * 100:.1f}" for v in variants) + " |")
+    return lines
+
+
+def _orientation_section(orient: dict[str, Any], n_persons: int) -> list[str]:
+    """As-worn against auto-oriented cross-subject figures, test people worn in several
+    orientations (constructed by permuting their channels)."""
+    lines = [
+        "## Armband orientation (test persons worn in constructed orientations)", "",
+        "Every test person's recordings with the channels permuted as a wearer in that "
+        "orientation would record them; `as-worn` feeds them to the model as they are, "
+        "`auto` lets the label-free detector (`edge.orientation.detect`) vote on all of the "
+        "person's unlabelled windows, `stream` is the runtime's streaming detector "
+        "(`OrientationDetector`, defaults, fed the windows in recorded order); both undo "
+        "what they found. `found` counts the persons whose orientation was detected. Command: "
+        "`edge-eval --model models/emg-raw --dataset DIR --protocol cross-subject "
+        "--orientation as-worn|auto|stream` (here through "
+        "`export.evaluate.evaluate_orientations`).",
+        "", "| worn | fp32 as-worn | fp32 auto | fp32 stream | int8 as-worn | int8 auto | "
+        "found auto, stream (fp32) |", "|---|---:|---:|---:|---:|---:|---|"]
+    auto_means = []
+    for label, res in orient.items():
+        a, u, st = res["as-worn"], res["auto"], res["stream"]
+        auto_means.append(u["fp32"]["mean"])
+        lines.append(f"| {label} | {a['fp32']['mean'] * 100:.1f} | {u['fp32']['mean'] * 100:.1f}"
+                     f" | {st['fp32']['mean'] * 100:.1f} | {a['int8']['mean'] * 100:.1f} | "
+                     f"{u['int8']['mean'] * 100:.1f} | {res['found']['auto']['fp32']}/"
+                     f"{n_persons}, {res['found']['stream']['fp32']}/{n_persons} |")
+    lines += ["", f"Mean over these orientations, fp32 auto: {np.mean(auto_means) * 100:.1f} %.",
+              ""]
     return lines
 
 
@@ -100,7 +132,7 @@ def _members(tr: dict[str, Any]) -> str:
 
 def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
                  per_user: dict[str, Any] | None, latency: dict[str, Any],
-                 command: str) -> Path:
+                 command: str, orientation: dict[str, Any] | None = None) -> Path:
     """``report.md`` plus ``confusion_<protocol>_<variant>.png`` in ``out``."""
     classes = manifest["classes"]
     variants = ["fp32", "int8", "baseline"]
@@ -153,6 +185,8 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
             *_table(per_user, variants), "",
             f"int8/fp32 agreement: {per_user['int8']['agreement_with_fp32'] * 100:.2f} %.", "",
         ]
+    if orientation is not None:
+        lines += _orientation_section(orientation, len(tr["persons"]["test"]))
     lines += _targets(cross, per_user, manifest)
     lines += [
         "## How the choices were made", "",
