@@ -363,8 +363,10 @@ def format_tables(result: dict[str, Any], classes: Sequence[str]) -> str:
         lines += ["", "detected orientation (no labels)",
                   "person        " + "".join(f"{v:>18}" for v in variants)]
         for p in persons:
+            found = [result[v]["orientation"][p] for v in variants]
             lines.append(f"{p:<14}" + "".join(
-                f"{result[v]['orientation'][p]['orientation']['label']:>18}" for v in variants))
+                f"{f['orientation']['label'] + ('' if f['decided'] else ' (undecided)'):>18}"
+                for f in found))
     if "int8" in result and "agreement_with_fp32" in result["int8"]:
         lines.append(f"int8/fp32 agreement {result['int8']['agreement_with_fp32'] * 100:.2f} %")
     short = [c[:6] for c in classes]

@@ -203,3 +203,19 @@ def test_report_section_compares_orientation_modes(myo_root: Path) -> None:
     assert turned["as-worn"]["fp32"]["mean"] < res["as-worn"]["as-worn"]["fp32"]["mean"] - 0.3
     text = "\n".join(_orientation_section(res, 1))
     assert "| reversed rot+3 |" in text and "found auto, stream" in text
+
+
+@needs_release
+def test_edge_eval_text_shows_trials_timing_and_orientation(
+        tmp_path: Path, myo_root: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    session = tmp_path / "root" / "Newcomer" / "Test0"
+    session.mkdir(parents=True)
+    for i in range(7):                      # one cycle of a person the model never saw
+        (session / f"classe_{i}.dat").symlink_to(myo_root / "Female2" / "training0"
+                                                 / f"classe_{i}.dat")
+    assert evaluate_cli.main(["--model", str(RELEASE), "--dataset", str(tmp_path / "root"),
+                              "--protocol", "cross-subject", "--orientation", "stream",
+                              "--timing"]) == 0
+    text = capsys.readouterr().out
+    assert "per trial" in text and "onset to first correct command: fp32 median" in text
+    assert "detected orientation (no labels)" in text and "Newcomer" in text
