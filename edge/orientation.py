@@ -12,13 +12,19 @@ that orientation back to the training orientation; ``Orientation.wear`` does the
 (it makes a recording look as if the armband had been worn that way, for tests and for
 training augmentation). ``apply(wear(x)) == x`` exactly: both only permute channels.
 
-``OrientationDetector`` finds the orientation from a wearer's first seconds of activity,
+``OrientationDetector`` finds the orientation from a wearer's first 20 s of activity,
 with no labels: it keeps every ``every``-th window whose activity (mean absolute value about
 the window's mean) exceeds a rest level, until it holds ``windows_needed`` of them (so the
 vote spans several seconds of activity, usually more than one gesture), then scores every
 orientation by how confident the model is on those windows turned back by it (mean top
 probability) and keeps the best. As-worn wins ties: another orientation must beat it by
 ``margin``, so a wearer who put it on as in training is not turned by noise.
+
+Known limit, measured on the release model's six test persons (docs/orientation.md): the
+model's confidence finds every orientation of the people it recognises well (about 90 % as
+recorded) and undoes it exactly, but on the three it recognises worst (58-76 %) it is more
+confident under a wrong orientation, even for recordings worn as in training, and accuracy
+falls. Keep detection switchable and off by default until a better criterion exists.
 
 Sub-electrode rotations (the armband between two whole-electrode positions) are not
 representable as a permutation, and the detector does not handle them: it returns the whole
