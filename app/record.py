@@ -118,7 +118,9 @@ def record_stream(driver: MyoDriver, seconds: float, sim: object | None, out: Te
         stats = driver.stats()
         _progress(out, f"  {elapsed:5.1f}/{seconds:g} s  {ring.head - first:6d} samples  "
                        f"{stats['lost_notifications']} lost  {stats['state']}")
-        time.sleep(0.2)
+        # Progress every 0.2 s, but wake on time for the end: a recording of S seconds holds
+        # S seconds of samples, not up to 0.2 s more.
+        time.sleep(min(0.2, seconds - elapsed))
     n = ring.head - first
     imu_n = driver.imu_ring.head - imu_first
     # Stop before taking the stats: closing the link settles the loss suspicions still open
