@@ -23,8 +23,17 @@ same on every instruction set. A pixel that moved once reads 0 after exactly
 
 from __future__ import annotations
 
+import json
+from collections import deque
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
 import cv2
 import numpy as np
+
+from edge.errors import ConfigError, ModelError
 
 #: The paper's constants: 35 frames of memory (1.17 s at 30 fps) and a 10-grey-level motion
 #: threshold, above the sensor noise of an indoor camera, below a moving arm's contrast.
@@ -107,3 +116,329 @@ class MotionHistory:
         self.moving = int(np.count_nonzero(motion))
         cv2.LUT(self._steps, self._lut, dst=self._image)
         return self._image.copy()
+
+
+# --------------------------------------------------------------------------------------------
+# Recognition: segment gestures by motion, classify the MHI at a gesture's end.
+
+#: Manifest kind and schema of an MHI model folder (the v2 shape: a ``kind`` says which
+#: pipeline reads it).
+MANIFEST_KIND = "mhi"
+MANIFEST_SCHEMA = 2
+MODEL_KIND = "mhi-cnn"
+MHI_INPUT = "mhi"
+MHI_OUTPUT = "probs"
+NONE_LABEL = "none"
+
+
+@dataclass(frozen=True)
+class MhiSettings:
+    """The preprocessing and decision constants an MHI model was trained with (its manifest's
+    ``preprocessing``); the runtime must use the same ones."""
+
+    tau: int = TAU_FRAMES
+    xi: int = XI_GREY
+    size: tuple[int, int] = MHI_SIZE
+    # Below this confidence a movement is invalid (the paper rejects invalid movements by a
+    # confidence threshold): a wrong command moves a robot arm, a missed one costs a repeat.
+    threshold: float = 0.7
+    # A frame is "moving" when at least this fraction of MHI pixels moved: 0.6 % of 64x48 is
+    # 18 pixels, more than camera noise leaves after the 10x area downscale or a small object
+    # crossing the background, less than a forearm moving a few pixels.
+    motion_fraction: float = 0.006
+    # Once moving, a frame still counts as moving down to this fraction (hysteresis: the slow
+    # turning points of a wave or a circle move few pixels; 8 pixels of 64x48).
+    still_fraction: float = 0.0025
+    # Frames below the still fraction that end a gesture: 5 frames (0.17 s at 30 fps) bridge
+    # the slow turning points of a wave without waiting long after a real end.
+    quiet_frames: int = 5
+    # Movements shorter than this (a twitch, a passing object) are not gestures: the paper's
+    # shortest gestures take 20 frames.
+    min_gesture_frames: int = 8
+
+    def __post_init__(self) -> None:
+        MotionHistory(self.tau, self.xi, self.size)  # validates tau, xi, size
+        checks = {"threshold": 0.0 <= self.threshold <= 1.0,
+                  "motion_fraction": 0.0 < self.motion_fraction < 1.0,
+                  "still_fraction": 0.0 < self.still_fraction <= self.motion_fraction,
+                  "quiet_frames": self.quiet_frames >= 1,
+                  "min_gesture_frames": self.min_gesture_frames >= 1}
+        for name, ok in checks.items():
+            if not ok:
+                raise ConfigError(f"mhi.{name} = {getattr(self, name)!r} is out of range")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"tau": self.tau, "xi": self.xi, "size": list(self.size),
+                "threshold": self.threshold, "motion_fraction": self.motion_fraction,
+                "still_fraction": self.still_fraction,
+                "quiet_frames": self.quiet_frames, "min_gesture_frames": self.min_gesture_frames,
+                "input": "grey (ITU-R 601 luma), INTER_AREA to size, MHI / 255 as float32 "
+                         "[batch, 1, height, width]"}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], where: str = "preprocessing") -> MhiSettings:
+        known = {f for f in cls.__dataclass_fields__}
+        try:
+            kw = {k: (tuple(v) if k == "size" else v) for k, v in d.items() if k in known}
+            return cls(**kw)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+
+
+class MotionSegmenter:
+    """Decides, frame by frame, when to classify the MHI: when a movement of at least
+    ``min_gesture_frames`` moving frames (started above ``motion_fraction`` of the pixels,
+    continued above ``still_fraction``) is followed by ``quiet_frames`` still ones (the end of
+    a gesture), and every ``tau`` moving frames of a movement that does not end (a held or
+    repeated gesture). Pure: no clock, no image."""
+
+    def __init__(self, settings: MhiSettings) -> None:
+        self.settings = settings
+        w, h = settings.size
+        self.min_moving = max(1, int(round(settings.motion_fraction * w * h)))
+        self.min_still = max(1, int(round(settings.still_fraction * w * h)))
+        self.reset()
+
+    def reset(self) -> None:
+        self.active = 0  # moving frames in the current movement (since its start or a fire)
+        self.quiet = 0
+
+    def step(self, moving_pixels: int) -> bool:
+        """One frame's moving-pixel count; True when the MHI should be classified now."""
+        s = self.settings
+        if moving_pixels >= (self.min_still if self.active else self.min_moving):
+            self.active += 1
+            self.quiet = 0
+            if self.active >= s.tau:  # a movement as long as the MHI's memory: classify it
+                self.active = 0
+                return True
+            return False
+        if self.active == 0:
+            return False
+        self.quiet += 1
+        if self.quiet < s.quiet_frames:
+            return False
+        fire = self.active >= s.min_gesture_frames
+        self.reset()
+        return fire
+
+
+def gray_for_mhi(image: np.ndarray, size: tuple[int, int], color: str = "rgb") -> np.ndarray:
+    """A camera frame (``(H, W, 3)`` in ``color`` order, or grey ``(H, W)``) as the MHI's grey
+    input: luma, then INTER_AREA to ``size`` (averaging, which also averages camera noise)."""
+    if image.ndim == 3:
+        code = cv2.COLOR_RGB2GRAY if color == "rgb" else cv2.COLOR_BGR2GRAY
+        image = cv2.cvtColor(image, code)
+    if (image.shape[1], image.shape[0]) != tuple(size):
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image
+
+
+def triggered_mhis(frames: Iterable[np.ndarray], settings: MhiSettings,
+                   color: str = "bgr") -> tuple[list[tuple[int, np.ndarray]], np.ndarray]:
+    """Run a clip through the MHI and the segmenter as ``MhiRecogniser.push`` does: the
+    (frame number, MHI) pairs it would classify, and the last MHI. Training takes its
+    samples here, so it sees exactly what the runtime classifies."""
+    history = MotionHistory(settings.tau, settings.xi, settings.size)
+    segmenter = MotionSegmenter(settings)
+    picked = []
+    mhi = history.image
+    for k, image in enumerate(frames):
+        mhi = history.update(gray_for_mhi(image, settings.size, color))
+        if segmenter.step(history.moving):
+            picked.append((k, mhi))
+    return picked, mhi
+
+
+def network_input(mhi: np.ndarray) -> np.ndarray:
+    """MHIs ``(H, W)`` or ``(k, H, W)`` uint8 as the CNN's input ``(k, 1, H, W)`` float32."""
+    x = np.asarray(mhi, np.float32) / np.float32(255.0)
+    return x.reshape(-1, 1, *x.shape[-2:])
+
+
+@dataclass(frozen=True)
+class MhiModelEntry:
+    variant: str
+    file: str
+    sha256: str
+    input_shape: tuple[int | str, ...]
+    fit: bool
+    raw: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class MhiManifest:
+    path: Path
+    classes: tuple[str, ...]
+    settings: MhiSettings
+    models: dict[str, MhiModelEntry]
+    raw: dict[str, Any]
+
+
+def parse_mhi_manifest(data: Any, path: Path) -> MhiManifest:
+    """Validate an MHI model manifest (schema 2, kind ``mhi``); ``ModelError`` names the field."""
+    def fail(where: str, msg: str) -> ModelError:
+        return ModelError(f"manifest {path}: field '{where}' {msg}")
+
+    if not isinstance(data, Mapping):
+        raise ModelError(f"manifest {path}: must be a JSON object")
+    if data.get("schema_version") != MANIFEST_SCHEMA or data.get("kind") != MANIFEST_KIND:
+        raise fail("schema_version/kind", f"are {data.get('schema_version')!r}/"
+                   f"{data.get('kind')!r}; an MHI model has {MANIFEST_SCHEMA}/{MANIFEST_KIND!r}"
+                   " (is this an EMG model? use it with the EMG pipeline)")
+    classes = data.get("classes")
+    if (not isinstance(classes, list) or len(classes) < 2 or NONE_LABEL not in classes
+            or not all(isinstance(c, str) and c for c in classes)
+            or len(set(classes)) != len(classes)):
+        raise fail("classes", f"must list distinct names including {NONE_LABEL!r}, got {classes!r}")
+    pre = data.get("preprocessing")
+    if not isinstance(pre, Mapping):
+        raise fail("preprocessing", f"must be an object, got {pre!r}")
+    try:
+        settings = MhiSettings.from_dict(pre, f"manifest {path}: preprocessing")
+    except ConfigError as exc:
+        raise ModelError(str(exc)) from exc
+    w, h = settings.size
+    models_obj = data.get("models")
+    if not isinstance(models_obj, Mapping) or not models_obj:
+        raise fail("models", "must name at least one model")
+    models = {}
+    for variant, obj in models_obj.items():
+        at = f"models.{variant}"
+        if variant not in ("fp32", "int8") or not isinstance(obj, Mapping):
+            raise fail(at, "must be fp32 or int8, an object")
+        for key, kind in (("file", str), ("sha256", str), ("kind", str), ("input", dict)):
+            if not isinstance(obj.get(key), kind):
+                raise fail(f"{at}.{key}", f"must be a {kind.__name__}, got {obj.get(key)!r}")
+        if obj["kind"] != MODEL_KIND:
+            raise fail(f"{at}.kind", f"is {obj['kind']!r}; expected {MODEL_KIND!r}")
+        shape = tuple(obj["input"].get("shape", ()))
+        if shape != ("batch", 1, h, w):
+            raise fail(f"{at}.input.shape", f"is {list(shape)}; preprocessing.size {w}x{h} "
+                       f"gives ['batch', 1, {h}, {w}]")
+        fit = obj.get("fit", True)
+        if not isinstance(fit, bool):
+            raise fail(f"{at}.fit", f"must be true or false, got {fit!r}")
+        models[variant] = MhiModelEntry(variant, obj["file"], obj["sha256"], shape, fit,
+                                        dict(obj))
+    return MhiManifest(path, tuple(classes), settings, models, dict(data))
+
+
+def load_mhi_manifest(path: str | Path) -> MhiManifest:
+    """Read and validate the ``manifest.json`` of an MHI model folder (or the file itself)."""
+    p = Path(path)
+    p = p / "manifest.json" if p.is_dir() else p
+    if not p.is_file():
+        raise ModelError(f"MHI manifest {p} not found; pass a folder written by "
+                         "python -m export.mhi_train (models/mhi)")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"manifest {p} is not valid JSON ({exc})") from exc
+    return parse_mhi_manifest(data, p)
+
+
+@dataclass(frozen=True)
+class Recognition:
+    """One decision of the recogniser: ``label`` is None when rejected (below threshold, the
+    ``none`` class, or the label fired less than ``tau`` frames ago)."""
+
+    label: str | None
+    best: str
+    confidence: float
+    frame: int
+    t_ns: int
+    reason: str  # "fired", "below-threshold", "none-class", "repeat-within-tau"
+
+
+class MhiRecogniser:
+    """Frame -> MHI -> CNN (onnxruntime) -> label at the end of a gesture.
+
+    ``push`` blocks for one MHI update (tens of microseconds at 64x48, plus the grey + resize
+    of the camera frame) and, on the frames the segmenter picks, one CNN run (well under a
+    millisecond); it is meant for the pipeline's single recognition thread. A label fires at
+    most once per ``tau`` frames (per label: a different gesture may fire at once).
+    """
+
+    def __init__(self, manifest: MhiManifest, session: Any, variant: str,
+                 color: str = "rgb") -> None:
+        self.manifest = manifest
+        self.variant = variant
+        self.session = session
+        self.settings = manifest.settings
+        self.classes = manifest.classes
+        self.color = color
+        self.history = MotionHistory(self.settings.tau, self.settings.xi, self.settings.size)
+        self.segmenter = MotionSegmenter(self.settings)
+        self.frames = 0
+        self._last_fired: dict[str, int] = {}
+        # The newest decisions, for diagnostics; bounded so a long run does not grow memory.
+        self.decisions: deque[Recognition] = deque(maxlen=256)
+
+    @classmethod
+    def from_manifest(cls, path: str | Path, variant: str = "int8", threads: int = 1,
+                      force: bool = False, color: str = "rgb") -> MhiRecogniser:
+        """Load ``variant`` of the MHI model at ``path``, checking its sha256 and input shape.
+
+        Raises ``ModelError`` on a missing or changed file, or an int8 model the export gate
+        marked unfit (unless ``force``). Blocks while onnxruntime optimises (tens of ms).
+        """
+        import onnxruntime as ort
+
+        from edge.inference import session_options, sha256_file
+
+        manifest = load_mhi_manifest(path)
+        if variant not in manifest.models:
+            raise ModelError(f"{manifest.path}: no variant {variant!r}; has "
+                             f"{sorted(manifest.models)}")
+        entry = manifest.models[variant]
+        if not entry.fit and not force:
+            raise ModelError(f"{manifest.path}: the {variant} model is marked unfit by the "
+                             f"accuracy gate ({entry.raw.get('gate')}); use variant='fp32'")
+        file = manifest.path.parent / entry.file
+        if not file.is_file():
+            raise ModelError(f"{file}: model file named in {manifest.path} is missing")
+        if sha256_file(file) != entry.sha256:
+            raise ModelError(f"{file}: sha256 differs from {manifest.path}; the file is corrupt "
+                             "or from another export")
+        session = ort.InferenceSession(str(file), sess_options=session_options(threads),
+                                       providers=["CPUExecutionProvider"])
+        got = session.get_inputs()[0]
+        if got.name != MHI_INPUT or list(got.shape[1:]) != list(entry.input_shape[1:]):
+            raise ModelError(f"{file}: input {got.name} {got.shape}, manifest "
+                             f"{MHI_INPUT} {list(entry.input_shape)}")
+        return cls(manifest, session, variant, color)
+
+    def reset(self) -> None:
+        """Start afresh: no motion history, no movement in progress, no label fired."""
+        self.history.reset()
+        self.segmenter.reset()
+        self._last_fired.clear()
+
+    def classify(self, mhi: np.ndarray) -> np.ndarray:
+        """Class probabilities ``(n_classes,)`` of one MHI."""
+        (probs,) = self.session.run([MHI_OUTPUT], {MHI_INPUT: network_input(mhi)})
+        return np.asarray(probs[0], np.float32)
+
+    def push(self, image: np.ndarray, t_ns: int = 0) -> Recognition | None:
+        """One camera frame; a ``Recognition`` on the frames a gesture ended, else None."""
+        index = self.frames
+        self.frames += 1
+        mhi = self.history.update(gray_for_mhi(image, self.settings.size, self.color))
+        if not self.segmenter.step(self.history.moving):
+            return None
+        probs = self.classify(mhi)
+        i = int(np.argmax(probs))
+        best, conf = self.classes[i], float(probs[i])
+        if best == NONE_LABEL:
+            reason = "none-class"
+        elif conf < self.settings.threshold:
+            reason = "below-threshold"
+        elif index - self._last_fired.get(best, -10**9) < self.settings.tau:
+            reason = "repeat-within-tau"  # one label per tau frames, per label
+        else:
+            reason = "fired"
+            self._last_fired[best] = index
+        rec = Recognition(best if reason == "fired" else None, best, conf, index, t_ns, reason)
+        self.decisions.append(rec)
+        return rec

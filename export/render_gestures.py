@@ -159,6 +159,17 @@ def _background(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
     return img.astype(np.float32)
 
 
+def _contrasting(rng: np.random.Generator, bg: np.ndarray) -> list[float]:
+    """A colour at least 50 grey levels from the background's mean: a camera sees a person
+    against a wall, not a figure painted in the wall's colour (who would be invisible to any
+    camera method)."""
+    colour = rng.uniform(20, 235, 3)
+    if abs(colour.mean() - bg.mean()) < 50:  # move it 80 levels away, towards mid-grey
+        target = bg.mean() + (80 if bg.mean() < 128 else -80)
+        colour = np.clip(colour - colour.mean() + target, 0, 255)
+    return colour.tolist()
+
+
 def _augmentation(rng: np.random.Generator, w: int, h: int) -> tuple[np.ndarray, float, float]:
     """The paper's augmentations, each applied with probability 1/2, combined: a homography
     (zoom, shift, perspective) and a brightness gain and offset."""
@@ -193,20 +204,19 @@ def render_clip(seed: int, number: int, label: str,
     phase = np.concatenate([np.zeros(LEAD_FRAMES), np.linspace(0, 1, n), np.ones(TAIL_FRAMES)])
     hands = hand_path(phase)
     # Figure: shoulder width in pixels (size) and the neck's place (position).
-    unit = h * rng.uniform(0.17, 0.25)
-    neck = np.array([w * rng.uniform(0.35, 0.65), h * rng.uniform(0.3, 0.42)])
-    shirt, skin = rng.uniform(20, 235, 3).tolist(), rng.uniform(60, 230, 3).tolist()
+    unit = h * rng.uniform(0.22, 0.3)
+    neck = np.array([w * rng.uniform(0.38, 0.62), h * rng.uniform(0.3, 0.4)])
     bg = _background(rng, w, h)
+    shirt, skin = _contrasting(rng, bg), _contrasting(rng, bg)
     warp, gain, offset = _augmentation(rng, w, h)
     noise_sd = rng.uniform(1.0, 3.5)
     light = rng.uniform(-0.12, 0.12)  # lighting drift over the clip
     distract = rng.random() < 0.5
-    if distract:  # something crossing the background: a passer-by's hand, a swinging object
+    if distract:  # something small crossing the background: a fly, a far passer-by's hand
         d0 = np.array([rng.uniform(0, w), rng.uniform(0, h)])
-        dv = rng.uniform(-2.0, 2.0, 2) * w / 160
-        dr, dc = int(rng.integers(3, 8)), rng.uniform(0, 255, 3).tolist()
-    sway = rng.uniform(-0.02, 0.02, 2) if rng.random() < 0.3 else np.zeros(2)
-    thick = max(2, int(round(unit * 0.22)))
+        dv = rng.uniform(-1.5, 1.5, 2) * w / 160
+        dr, dc = max(1, int(rng.integers(1, 4) * w / 160)), rng.uniform(0, 255, 3).tolist()
+    thick = max(2, int(round(unit * 0.3)))
     frames = []
     total = len(phase)
     for k in range(total):
@@ -214,7 +224,7 @@ def render_clip(seed: int, number: int, label: str,
         if distract:
             c = d0 + dv * k
             cv2.circle(img, (int(c[0]), int(c[1])), dr, dc, -1, cv2.LINE_AA)
-        o = neck + unit * sway * math.sin(2 * math.pi * k / total)
+        o = neck
 
         def px(q: Sequence[float], o: np.ndarray = o) -> tuple[int, int]:
             return int(round(o[0] + unit * q[0])), int(round(o[1] + unit * q[1]))

@@ -1,0 +1,74 @@
+"""``models/mhi/report.md``: the MHI CNN's held-out-render figures and confusion matrices."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from export.report import confusion_png
+
+
+def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any],
+                 timing: dict[str, Any] | None = None) -> Path:
+    """Write ``report.md`` and ``confusion_<variant>.png`` into ``out``."""
+    tr = manifest["training"]
+    classes = result["classes"]
+    gate = manifest["models"]["int8"]["gate"]
+    lines = [
+        "# MHI gesture CNN: export report",
+        "",
+        "**All figures here are on rendered clips** (`edge-render-gestures`: an articulated "
+        "figure, not video of people; no such video was available). Training and "
+        "cross-validation used the renders of one seed; the test renders come from another "
+        "seed and were not used for any choice.",
+        "",
+        f"- trained on `{tr['renders']}`: {tr['clips']} clips, {tr['samples']} MHI samples; "
+        f"seed {tr['seed']}",
+        f"- tested on `{result.get('dataset', manifest['evaluation']['dataset'])}`: "
+        f"{result['fp32']['clips']} clips",
+        f"- command: `{manifest['created_from']}`; re-score with "
+        "`python -m export.mhi_eval --model models/mhi --dataset DIR --json`",
+        "",
+        "## Choice by cross-validation (inside the training renders, 3 folds by clip)",
+        "",
+        "| width | fold sample accuracy | mean |",
+        "|---:|---|---:|",
+    ]
+    for width, cv in tr["cross_validation"].items():
+        lines.append(f"| {width} | {', '.join(f'{a * 100:.1f} %' for a in cv['fold_accuracy'])}"
+                     f" | {cv['mean'] * 100:.1f} % |")
+    lines += ["", f"Chosen: width {tr['width']}.", "",
+              "## Held-out renders: clips scored",
+              "",
+              "A gesture clip scores when it gives exactly one command and it is its gesture; a "
+              "\"none\" clip when it gives none (the runtime's `MhiRecogniser`, clip by clip).",
+              "",
+              "| variant | scored | left arm | right arm | clips with >1 command |",
+              "|---|---:|---:|---:|---:|"]
+    for v in ("fp32", "int8"):
+        r = result[v]
+        left, right = (r["per_person"].get(a, float("nan")) * 100 for a in ("left", "right"))
+        lines.append(f"| {v} | {r['scored'] * 100:.1f} % | {left:.1f} % | {right:.1f} % | "
+                     f"{r['multiple_commands']} |")
+    fit = "fit" if manifest["models"]["int8"]["fit"] else "unfit"
+    lines += ["", f"int8 gate: loses {gate['loss_points']:.2f} points against fp32 (limit "
+              f"{gate['max_loss_points']}): **{fit}**;"
+              f" per-clip agreement with fp32 {gate['agreement'] * 100:.1f} %. "
+              f"int8 file / fp32 file: {manifest['sizes']['int8_over_fp32']}.", ""]
+    for v in ("fp32", "int8"):
+        png = confusion_png(result[v]["confusion"], classes,
+                            f"{v}, held-out renders (predicted: the clip's first command)",
+                            out / f"confusion_{v}.png")
+        lines += [f"![confusion {v}]({png.name})", ""]
+    if timing:
+        lines += ["## Time per 640x480 frame", "", f"`{timing['command']}`", "",
+                  "| variant | MHI update p50 / p99 | CNN p50 / p99 | MHI + CNN p50 / p99 |",
+                  "|---|---:|---:|---:|"]
+        for v, t in timing["results"].items():
+            lines.append(f"| {v} | {t['mhi_update_ms']['p50']} / {t['mhi_update_ms']['p99']} ms "
+                         f"| {t['cnn_ms']['p50']} / {t['cnn_ms']['p99']} ms | "
+                         f"{t['mhi_plus_cnn_ms']['p50']} / {t['mhi_plus_cnn_ms']['p99']} ms |")
+        lines.append("")
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
