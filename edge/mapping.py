@@ -32,6 +32,7 @@ from edge.commands import (
 )
 from edge.decision import NS_PER_S
 from edge.errors import ConfigError
+from edge.mhi_map import MHI10_LABELS, MHI10_MAP
 
 #: The shared dataset's seven gestures in model output order (file ``classe_<i>.dat`` is i % 7).
 SHARED7_LABELS: tuple[str, ...] = (
@@ -106,6 +107,9 @@ PRESET_LABELS: dict[str, tuple[str, ...]] = {
     "shared7_cartesian": SHARED7_LABELS,
     "shared7_base": SHARED7_LABELS,
 }
+# The camera's motion-history gestures (edge.mhi_map keeps the preset and its reasons).
+DEFAULT_MAPS["mhi10"] = MHI10_MAP
+PRESET_LABELS["mhi10"] = MHI10_LABELS
 
 _ACTION_FIELDS: dict[str, tuple[str, ...]] = {
     "none": (),

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from edge.errors import ConfigError, ModelError
+from edge.mhi_map import MHI_NONE
 
 #: The paper's constants: 35 frames of memory (1.17 s at 30 fps) and a 10-grey-level motion
 #: threshold, above the sensor noise of an indoor camera, below a moving arm's contrast.
@@ -128,7 +129,7 @@ MANIFEST_SCHEMA = 2
 MODEL_KIND = "mhi-cnn"
 MHI_INPUT = "mhi"
 MHI_OUTPUT = "probs"
-NONE_LABEL = "none"
+NONE_LABEL = MHI_NONE
 
 
 @dataclass(frozen=True)

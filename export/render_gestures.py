@@ -35,12 +35,9 @@ import cv2
 import numpy as np
 
 from edge.errors import ConfigError, DatasetError
+from edge.mhi_map import MHI10_GESTURES, MHI10_LABELS, MHI_NONE
 
-#: The paper's ten gestures, then the invalid movements it rejects (model output order).
-GESTURES: tuple[str, ...] = ("start", "stop", "up", "down", "left", "right", "inward",
-                             "outward", "open", "close")
-NONE_LABEL = "none"
-LABELS: tuple[str, ...] = (*GESTURES, NONE_LABEL)
+GESTURES, NONE_LABEL, LABELS = MHI10_GESTURES, MHI_NONE, MHI10_LABELS
 FPS = 30
 #: The paper's gesture lengths: frames 20-25 (495 clips), 25-30 (2410), 30-35 (1665).
 LENGTH_BINS = ((20, 24), (25, 29), (30, 35))
