@@ -118,17 +118,18 @@ def predict(model: MhiCNN, x: np.ndarray) -> np.ndarray:
 
 
 def cross_validate(x: np.ndarray, y: np.ndarray, ids: np.ndarray, settings: MhiSettings,
-                   seed: int, folds: int = 3, log: Any = print) -> dict[str, Any]:
+                   seed: int, folds: int = 3, log: Any = print, widths: Sequence[int] = WIDTHS,
+                   epochs: int = 30) -> dict[str, Any]:
     """Sample accuracy of each width over ``folds`` folds by clip, inside the training set."""
     clips = np.unique(ids)
     fold_of = dict(zip(clips, np.random.default_rng(seed).permutation(len(clips)) % folds,
                        strict=True))
     f = np.array([fold_of[i] for i in ids])
     out: dict[str, Any] = {}
-    for width in WIDTHS:
+    for width in widths:
         accs = []
         for k in range(folds):
-            model = train_cnn(x[f != k], y[f != k], settings, width, seed)
+            model = train_cnn(x[f != k], y[f != k], settings, width, seed, epochs)
             accs.append(float((predict(model, x[f == k]).argmax(1) == y[f == k]).mean()))
         out[str(width)] = {"fold_accuracy": [round(a, 4) for a in accs],
                            "mean": round(float(np.mean(accs)), 4)}
@@ -173,8 +174,11 @@ def quantize(fp32: Path, int8: Path, calibration: np.ndarray) -> Path:
     return strip_debug_info(int8)
 
 
-def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print) -> dict[str, Any]:
-    """The whole export; returns the manifest written to ``out/manifest.json``."""
+def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print,
+          widths: Sequence[int] = WIDTHS, epochs: int = 30) -> dict[str, Any]:
+    """The whole export; returns the manifest written to ``out/manifest.json``.
+
+    Blocks for minutes: 3 x len(widths) + 1 trainings, two exports, two evaluations."""
     from export.mhi_eval import evaluate_mhi
     from export.mhi_report import write_report
 
@@ -182,10 +186,10 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print) -
     settings = MhiSettings()
     x, y, ids = clip_samples(train, settings, log)
     log("cross-validation inside the training renders (3 folds by clip):")
-    cv = cross_validate(x, y, ids, settings, seed, log=log)
+    cv = cross_validate(x, y, ids, settings, seed, log=log, widths=widths, epochs=epochs)
     width = int(max(cv, key=lambda k: (cv[k]["mean"], -int(k))))
     log(f"chosen width {width}; training on all {len(x)} samples")
-    model = train_cnn(x, y, settings, width, seed)
+    model = train_cnn(x, y, settings, width, seed, epochs)
     out.mkdir(parents=True, exist_ok=True)
     fp32 = export_onnx(model, out / FILES["fp32"])
     calib = x[np.random.default_rng(seed).permutation(len(x))[:256]]
@@ -211,7 +215,7 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print) -
                   "int8_over_fp32_weights": round(initializer_bytes(int8)
                                                   / initializer_bytes(fp32), 3)},
         "training": {"renders": str(train), "clips": int(len(np.unique(ids))),
-                     "samples": int(len(x)), "seed": seed, "width": width,
+                     "samples": int(len(x)), "seed": seed, "width": width, "epochs": epochs,
                      "cross_validation": cv, "int8_calibration_mhis": int(len(calib))},
         "versions": library_versions(),
     }
@@ -250,9 +254,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--test", type=Path, required=True, help="held-out renders (another seed)")
     ap.add_argument("--out", type=Path, default=Path("models/mhi"))
     ap.add_argument("--seed", type=int, default=0, help="training seed")
+    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--widths", default=",".join(map(str, WIDTHS)),
+                    help="CNN widths cross-validation chooses from")
     args = ap.parse_args(argv)
     try:
-        build(args.train, args.test, args.out, args.seed)
+        build(args.train, args.test, args.out, args.seed, widths=[
+            int(w) for w in args.widths.split(",")], epochs=args.epochs)
     except GestureEdgeError as exc:
         print(f"mhi_train: {exc}", file=sys.stderr)
         return 2
