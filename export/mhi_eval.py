@@ -105,16 +105,21 @@ def bench(model: str | Path, frames: int = 600, variant: str = "int8", threads: 
         clip += [cv2.cvtColor(cv2.resize(i, size, interpolation=cv2.INTER_LINEAR),
                               cv2.COLOR_BGR2RGB) for i in images]
         n += 1
-    mhi_ms, cnn_ms = [], []
+    mhi_ms, cnn_ms, cpu_ms = [], [], []
     for k in range(frames + 30):
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         mhi = rec.history.update(gray_for_mhi(clip[k % len(clip)], rec.settings.size, "rgb"))
         t1 = time.perf_counter_ns()
         rec.classify(mhi)
         t2 = time.perf_counter_ns()
+        c1 = time.thread_time_ns()
         if k >= 30:  # warm-up: onnxruntime's first runs allocate
             mhi_ms.append((t1 - t0) / 1e6)
             cnn_ms.append((t2 - t1) / 1e6)
+            # CPU time of this thread: what the work costs when no other process preempts it
+            # (the wall times above include waiting for a core on a shared machine).
+            cpu_ms.append((c1 - c0) / 1e6)
     total = np.add(mhi_ms, cnn_ms)
 
     def pct(a: Sequence[float] | np.ndarray) -> dict[str, float]:
@@ -125,7 +130,9 @@ def bench(model: str | Path, frames: int = 600, variant: str = "int8", threads: 
     return {"variant": variant, "frames": frames, "frame_size": list(size),
             "mhi_size": list(rec.settings.size), "threads": threads,
             "affinity": sorted(os.sched_getaffinity(0)), "mhi_update_ms": pct(mhi_ms),
-            "cnn_ms": pct(cnn_ms), "mhi_plus_cnn_ms": pct(total)}
+            "cnn_ms": pct(cnn_ms), "mhi_plus_cnn_ms": pct(total),
+            "mhi_plus_cnn_thread_cpu_ms": pct(cpu_ms),
+            "load_average_1min": round(os.getloadavg()[0], 2)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
