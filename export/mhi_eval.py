@@ -135,6 +135,16 @@ def bench(model: str | Path, frames: int = 600, variant: str = "int8", threads: 
             "load_average_1min": round(os.getloadavg()[0], 2)}
 
 
+def _report_timing(folder: Path, timing: dict[str, Any], argv: Sequence[str] | None) -> None:
+    from export.mhi_report import write_report
+    from export.mhi_train import EVALUATION
+
+    manifest = json.loads((folder / "manifest.json").read_text())
+    result = json.loads((folder / EVALUATION).read_text())
+    command = " ".join(["python -m export.mhi_eval", *(sys.argv[1:] if argv is None else argv)])
+    write_report(folder, manifest, result, {"command": command, "results": timing})
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="edge-eval --pipeline mhi",
                                  description=__doc__.split("\n")[0])
@@ -145,11 +155,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--bench", type=int, metavar="FRAMES",
                     help="instead: time MHI + CNN per 640x480 frame over FRAMES frames")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--write-report", action="store_true",
+                    help="with --bench: add the timing to the model folder's report.md")
     args = ap.parse_args(argv)
     log = (lambda s: print(s, file=sys.stderr)) if args.json else print
     try:
         if args.bench:
             result = {v: bench(args.model, args.bench, v) for v in args.variants.split(",")}
+            if args.write_report:
+                _report_timing(Path(args.model), result, argv)
         elif args.dataset is None:
             ap.error("--dataset is required (or --bench)")
         else:

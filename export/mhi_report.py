@@ -61,13 +61,20 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any],
                             out / f"confusion_{v}.png")
         lines += [f"![confusion {v}]({png.name})", ""]
     if timing:
-        lines += ["## Time per 640x480 frame", "", f"`{timing['command']}`", "",
-                  "| variant | MHI update p50 / p99 | CNN p50 / p99 | MHI + CNN p50 / p99 |",
-                  "|---|---:|---:|---:|"]
+        load = next(iter(timing["results"].values()))["load_average_1min"]
+        lines += ["## Time per 640x480 frame", "", f"`{timing['command']}` (grey + resize to "
+                  "64x48 + MHI update, and a CNN run on every frame: the worst case; the "
+                  f"runtime runs the CNN only at a gesture's end). Measured on this shared "
+                  f"2-core x86 machine at a load average of {load} (other jobs running): wall "
+                  "times include waiting for a core; the thread's CPU time does not.", "",
+                  "| variant | MHI update p50 / p99 | CNN p50 / p99 | MHI + CNN p50 / p99 | "
+                  "MHI + CNN thread CPU p50 / p99 |", "|---|---:|---:|---:|---:|"]
         for v, t in timing["results"].items():
+            cpu = t["mhi_plus_cnn_thread_cpu_ms"]
             lines.append(f"| {v} | {t['mhi_update_ms']['p50']} / {t['mhi_update_ms']['p99']} ms "
                          f"| {t['cnn_ms']['p50']} / {t['cnn_ms']['p99']} ms | "
-                         f"{t['mhi_plus_cnn_ms']['p50']} / {t['mhi_plus_cnn_ms']['p99']} ms |")
+                         f"{t['mhi_plus_cnn_ms']['p50']} / {t['mhi_plus_cnn_ms']['p99']} ms | "
+                         f"{cpu['p50']} / {cpu['p99']} ms |")
         lines.append("")
     path = out / "report.md"
     path.write_text("\n".join(lines))

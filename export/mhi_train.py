@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import logging
 import sys
 import tempfile
@@ -49,8 +50,9 @@ from export.render_gestures import LABELS, NONE_LABEL, read_clip, read_labels
 
 FILES = {"fp32": "mhi_cnn_fp32.onnx", "int8": "mhi_cnn_int8.onnx"}
 CHECKPOINT = "mhi_cnn.pt"
+EVALUATION = "evaluation.json"
 #: The widths cross-validation chooses from (channels of the first conv block).
-WIDTHS = (8, 16)
+WIDTHS = (4, 8)
 QUANT_SETTINGS: dict[str, object] = {
     "format": "QDQ", "per_channel": True, "reduce_range": True, "activation_type": "QUInt8",
     "weight_type": "QInt8", "calibrate_method": "MinMax",
@@ -236,13 +238,13 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print,
     manifest["evaluation"] = {"dataset": str(test), "protocol": "held-out renders (another "
                               "seed), clip scored when it gives exactly its one command"}
     _write(out, manifest)
+    # The per-clip outcomes, for the report's later timing section and for people.
+    (out / EVALUATION).write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
     write_report(out, manifest, result)
     return manifest
 
 
 def _write(out: Path, manifest: dict[str, Any]) -> None:
-    import json
-
     parse_mhi_manifest(json.loads(json.dumps(manifest)), out / "manifest.json")
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
