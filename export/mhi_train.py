@@ -86,8 +86,18 @@ def clip_samples(root: Path, settings: MhiSettings, log: Any = print
     return np.stack(xs), np.asarray(ys, np.int64), np.asarray(ids)
 
 
+#: A mirrored view (the image flipped left-right) shows the same gesture by the other arm, the
+#: person's left and right swapped and a circle turning the other way; the rest keep their name.
+MIRRORED = {"left": "right", "right": "left", "open": "close", "close": "open"}
+
+
+def mirror_index() -> np.ndarray:
+    """Label index -> the label index of the mirrored view."""
+    return np.array([LABELS.index(MIRRORED.get(c, c)) for c in LABELS])
+
+
 def train_cnn(x: np.ndarray, y: np.ndarray, settings: MhiSettings, width: int, seed: int,
-              epochs: int = 30, batch: int = 64) -> MhiCNN:
+              epochs: int = 40, batch: int = 64) -> MhiCNN:
     """Train the CNN on MHIs ``x`` (uint8) with labels ``y``; deterministic for a seed."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -96,18 +106,23 @@ def train_cnn(x: np.ndarray, y: np.ndarray, settings: MhiSettings, width: int, s
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=epochs *
                                                 ((len(x) + batch - 1) // batch))
     xt, yt = torch.from_numpy(network_input(x)), torch.from_numpy(y)
+    mirror = torch.from_numpy(mirror_index())
     loss_fn = nn.CrossEntropyLoss()
     model.train()
     for _ in range(epochs):
         order = rng.permutation(len(x))
         for i in range(0, len(x), batch):
             idx = torch.from_numpy(order[i:i + batch])
-            xb = xt[idx]
+            xb, yb = xt[idx], yt[idx]
             # Shifts of up to 3 MHI pixels: the person stands anywhere in the view.
             dx, dy = (int(v) for v in rng.integers(-3, 4, 2))
             xb = torch.roll(xb, (dy, dx), (2, 3))
+            # Half the batch mirrored, with the mirrored labels: twice the views per clip.
+            flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
+            xb = torch.where(flip[:, None, None, None], xb.flip(3), xb)
+            yb = torch.where(flip, mirror[yb], yb)
             opt.zero_grad()
-            loss = loss_fn(model.logits(xb), yt[idx])
+            loss = loss_fn(model.logits(xb), yb)
             loss.backward()
             opt.step()
             sched.step()
@@ -121,7 +136,7 @@ def predict(model: MhiCNN, x: np.ndarray) -> np.ndarray:
 
 def cross_validate(x: np.ndarray, y: np.ndarray, ids: np.ndarray, settings: MhiSettings,
                    seed: int, folds: int = 3, log: Any = print, widths: Sequence[int] = WIDTHS,
-                   epochs: int = 30) -> dict[str, Any]:
+                   epochs: int = 40) -> dict[str, Any]:
     """Sample accuracy of each width over ``folds`` folds by clip, inside the training set."""
     clips = np.unique(ids)
     fold_of = dict(zip(clips, np.random.default_rng(seed).permutation(len(clips)) % folds,
@@ -177,7 +192,7 @@ def quantize(fp32: Path, int8: Path, calibration: np.ndarray) -> Path:
 
 
 def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print,
-          widths: Sequence[int] = WIDTHS, epochs: int = 30) -> dict[str, Any]:
+          widths: Sequence[int] = WIDTHS, epochs: int = 40) -> dict[str, Any]:
     """The whole export; returns the manifest written to ``out/manifest.json``.
 
     Blocks for minutes: 3 x len(widths) + 1 trainings, two exports, two evaluations."""
@@ -256,7 +271,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--test", type=Path, required=True, help="held-out renders (another seed)")
     ap.add_argument("--out", type=Path, default=Path("models/mhi"))
     ap.add_argument("--seed", type=int, default=0, help="training seed")
-    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--widths", default=",".join(map(str, WIDTHS)),
                     help="CNN widths cross-validation chooses from")
     args = ap.parse_args(argv)
