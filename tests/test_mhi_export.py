@@ -30,7 +30,9 @@ def test_build_writes_a_gated_model_folder_the_runtime_loads(tmp_path: Path):
     gate = manifest["models"]["int8"]["gate"]
     assert manifest["models"]["int8"]["fit"] == (gate["loss_points"] <= gate["max_loss_points"])
     assert json.loads((out / "manifest.json").read_text())["kind"] == "mhi"
-    assert (out / "report.md").read_text().count("held-out renders") >= 1
+    report = (out / "report.md").read_text()
+    assert "All figures here are on rendered clips" in report and "Held-out renders" in report
+    assert len(json.loads((out / "evaluation.json").read_text())["clips"]) == 11
     assert (out / "confusion_int8.png").is_file()
     # the int8 file runs in the runtime's recogniser and agrees in shape with fp32
     rec = MhiRecogniser.from_manifest(out, "int8", force=True)
