@@ -219,6 +219,14 @@ def _parse_cycles(text: str) -> list[int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    # edge-eval --pipeline mhi: the camera gesture models have their own evaluator.
+    if args_in[:2] == ["--pipeline", "mhi"]:
+        from export.mhi_eval import main as mhi_main
+
+        return mhi_main(args_in[2:])
+    if args_in[:2] == ["--pipeline", "emg"]:
+        args_in = args_in[2:]
     ap = argparse.ArgumentParser(prog="edge-eval", description=__doc__.split("\n")[0])
     ap.add_argument("--model", required=True, help="model folder or its manifest.json")
     ap.add_argument("--dataset", required=True, type=Path,
@@ -236,7 +244,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="also score people the model was trained on (not an honest figure)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
-    args = ap.parse_args(argv)
+    args = ap.parse_args(args_in)
     log: Log = (lambda s: print(s, file=sys.stderr)) if args.json else print
     try:
         manifest = load_manifest(args.model)

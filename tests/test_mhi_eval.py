@@ -54,3 +54,13 @@ def test_the_command_prints_json_with_per_clip_outcomes(renders: Path, tmp_path:
     out = json.loads(capsys.readouterr().out)
     assert out["pipeline"] == "mhi" and len(out["clips"]) == 22
     assert main(["--model", str(tmp_path / "missing"), "--dataset", str(renders)]) == 2
+
+
+def test_edge_eval_dispatches_the_mhi_pipeline(renders: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]):
+    from export.evaluate import main as edge_eval
+
+    folder = model_folder(tmp_path, {"none": 0.99})
+    assert edge_eval(["--pipeline", "mhi", "--model", str(folder), "--dataset", str(renders),
+                      "--variants", "fp32", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["fp32"]["clips"] == 22
