@@ -33,6 +33,7 @@ from edge.commands import (
 )
 from edge.decision import NS_PER_S, DecisionConfig, DecisionSettings
 from edge.errors import ConfigError
+from edge.mhi_map import MHI10_LABELS, MHI10_MAP
 
 #: The shared dataset's seven gestures in model output order (file ``classe_<i>.dat`` is i % 7).
 SHARED7_LABELS: tuple[str, ...] = (
@@ -107,6 +108,9 @@ PRESET_LABELS: dict[str, tuple[str, ...]] = {
     "shared7_cartesian": SHARED7_LABELS,
     "shared7_base": SHARED7_LABELS,
 }
+# The camera's motion-history gestures (edge.mhi_map keeps the preset and its reasons).
+DEFAULT_MAPS["mhi10"] = MHI10_MAP
+PRESET_LABELS["mhi10"] = MHI10_LABELS
 
 _ACTION_FIELDS: dict[str, tuple[str, ...]] = {
     "none": (),
@@ -281,7 +285,8 @@ class GestureMapper:
 
 @dataclass(frozen=True)
 class MapConfig:
-    preset: Literal["myo10", "shared7", "shared7_cartesian", "shared7_base", "none"] = "shared7"
+    preset: Literal["myo10", "shared7", "shared7_cartesian", "shared7_base", "mhi10",
+                    "none"] = "shared7"
     gestures: dict[str, Any] = field(default_factory=dict)
 
     def actions(self) -> dict[str, Command | None]:
