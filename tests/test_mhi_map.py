@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from app.profile import profile_from_dict
 from edge.commands import CartesianStep, GripperCommand, JointTarget, Stop
-from edge.config import profile_from_dict
 from edge.mapping import DEFAULT_MAPS, MAX_STEP_M, PRESET_LABELS
 from edge.mhi_map import MHI10_LABELS, MHI_HOME_RAD
 from export.render_gestures import LABELS
