@@ -200,16 +200,21 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
 
 def main(argv: Sequence[str] | None = None) -> int:
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    pre.add_argument("--pipeline", choices=["emg", "hands"], default="emg")
+    pre.add_argument("--pipeline", choices=["emg", "hands", "crops"], default="emg")
     known, rest = pre.parse_known_args(argv)
     if known.pipeline == "hands":
         from export.hands_train import main as hands_main
 
         return hands_main(rest)
+    if known.pipeline == "crops":
+        from export.crops_train import main as crops_main
+
+        return crops_main(rest)
     ap = argparse.ArgumentParser(prog="edge-export", description=__doc__.split("\n")[0])
-    ap.add_argument("--pipeline", choices=["emg", "hands"], default="emg",
+    ap.add_argument("--pipeline", choices=["emg", "hands", "crops"], default="emg",
                     help="emg (default): the Myo models; hands: the hand-shape and trajectory "
-                         "classifiers (export.hands_train)")
+                         "classifiers (export.hands_train); crops: the hand-crop CNN, contour "
+                         "matcher and fusion (export.crops_train)")
     ap.add_argument("--data", required=True, type=Path,
                     help="shared data folder (holding myo-armband-dataset/) or a root laid out "
                          "as <person>/<session>/classe_<i>.dat")

@@ -125,6 +125,13 @@ def evaluate_landmarks(model: str | Path, dataset: Path, include_training: bool 
 def evaluate_photos(model: str | Path, dataset: Path, include_training: bool = False,
                     log: Log = print, threads: int = 1, landmark_variant: str = "fp32"
                     ) -> dict[str, Any]:
+    from export.crops_eval import IMAGE_KINDS, model_kind
+
+    if model_kind(model) in IMAGE_KINDS:  # CNN, contour matcher, fusion: export.crops_eval
+        from export.crops_eval import evaluate_photos as evaluate_image_photos
+
+        return evaluate_image_photos(model, dataset, include_training, log, threads,
+                                     landmark_variant)
     clf = LandmarkClassifier.from_manifest(model)
     if clf.kind != "landmarks":
         raise ConfigError(f"{model} is a {clf.kind} model; --pipeline photos needs a hand-shape "
@@ -181,7 +188,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result, indent=2, sort_keys=True))
     else:
-        r = result["fp32"]
+        r = next(v for v in result.values() if isinstance(v, dict) and "mean" in v)
         print(f"accuracy {r['mean'] * 100:.1f} % of {r['windows']} rows"
               + (f", hand found in {r['detection_rate'] * 100:.1f} %"
                  if "detection_rate" in r else ""))
