@@ -18,16 +18,19 @@ The sign-sentence paper's second recogniser, on a colour camera instead of depth
    the bottom);
 5. ``drop_wrist_slopes``: the profile without its first downslope and its last upslope, the
    two sides of the wrist, as the paper does (an initial rise along the crop's cut edge is
-   dropped with them);
+   dropped with them), the slopes limited to vertices below the inscribed circle: without
+   that limit a fist's outline is one long "slope" and cross-validation inside the training
+   photos loses 7 points (41.5 against 49.0 % with mean templates);
 6. ``shape_histogram``: what is left, as a histogram of ``bins`` bars over the contour's
    length (bar k is the mean distance over the k-th ``1/bins`` of the kept contour), divided
    by its sum: invariant to the hand's size, and a fingertip is a peak;
 7. ``ContourMatcher``: the Bhattacharyya distance ``sqrt(1 - sum sqrt(p q))`` of the histogram
-   to each class's template (the mean training histogram) and, as probabilities for the fusion,
-   ``softmax(-distance / temperature)`` with the temperature fitted by cross-validation on the
-   training photos (the one that minimises the log loss).
+   to each class's templates (the mean training histogram, or k-means centres of them: the
+   number per class chosen by cross-validation), a class's distance its nearest template's;
+   as probabilities for the fusion, ``softmax(-distance / temperature)`` with the temperature
+   fitted by cross-validation on the training photos (the one that minimises the log loss).
 
-numpy + OpenCV only; about a millisecond per 64x64 crop on one core (``export.contour_seg``
+numpy + OpenCV only; about half a millisecond per 64x64 crop on one core (``export.contour_seg``
 measures it).
 """
 
@@ -139,39 +142,49 @@ def inscribed_circle(mask: np.ndarray) -> tuple[float, float, float]:
     return float(x), float(y), float(dist[y, x])
 
 
-def centre_distances(contour: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
-    """Distance from ``centre`` to each vertex, in contour order, starting at the vertex lowest
-    in the crop (largest y; of those, nearest the centre's x): the wrist's side."""
-    pts = np.asarray(contour, dtype=np.float64).reshape(-1, 2)
+def start_at_wrist(contour: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
+    """The contour's vertices from the one lowest in the crop (largest y; of those, nearest
+    the centre's x), the wrist's side since crops are fingers-up, on in contour order."""
+    pts = np.asarray(contour).reshape(-1, 2)
     if len(pts) == 0:
-        return np.zeros(0)
+        return pts
     start = int(np.lexsort((np.abs(pts[:, 0] - centre[0]), -pts[:, 1]))[0])
-    pts = np.roll(pts, -start, axis=0)
+    return np.roll(pts, -start, axis=0)
+
+
+def centre_distances(contour: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
+    """Distance from ``centre`` to each vertex, in contour order, from the wrist's side."""
+    pts = start_at_wrist(contour, centre).astype(np.float64)
     return np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1])
 
 
-def drop_wrist_slopes(d: np.ndarray, smooth: int = SMOOTH_VERTICES) -> np.ndarray:
+def drop_wrist_slopes(d: np.ndarray, allowed: np.ndarray | None = None,
+                      smooth: int = SMOOTH_VERTICES) -> np.ndarray:
     """The profile without its first downslope and last upslope (the wrist's two sides).
 
     From the start: skip a rise, then the fall that follows (first downslope); from the end,
-    backwards, the same (last upslope). Slopes are read on a moving average of ``smooth``
-    vertices; the values returned are the raw ones. A profile that would vanish is kept whole.
+    backwards, the same (last upslope). A slope runs only over vertices where ``allowed`` is
+    True (``contour_shape`` allows those below the palm's inscribed circle, where the wrist
+    is: unbounded, a fist's whole outline can be one "slope"). Slopes are read on a moving
+    average of ``smooth`` vertices; the values returned are the raw ones. A profile that would
+    vanish is kept whole.
     """
     d = np.asarray(d, dtype=np.float64)
     n = len(d)
     if n < 3:
         return d
+    ok = np.ones(n, bool) if allowed is None else np.asarray(allowed, bool)
     s = np.convolve(np.pad(d, smooth // 2, mode="edge"), np.ones(smooth) / smooth, "valid") \
         if smooth > 1 else d
     i = 0
-    while i + 1 < n and s[i + 1] >= s[i]:
+    while i + 1 < n and ok[i + 1] and s[i + 1] >= s[i]:
         i += 1
-    while i + 1 < n and s[i + 1] <= s[i]:
+    while i + 1 < n and ok[i + 1] and s[i + 1] <= s[i]:
         i += 1
     j = n - 1
-    while j - 1 > i and s[j - 1] >= s[j]:
+    while j - 1 > i and ok[j - 1] and s[j - 1] >= s[j]:
         j -= 1
-    while j - 1 > i and s[j - 1] <= s[j]:
+    while j - 1 > i and ok[j - 1] and s[j - 1] <= s[j]:
         j -= 1
     return d[i: j + 1] if j - i >= 2 else d
 
@@ -210,7 +223,10 @@ def shape_of_mask(mask: np.ndarray, bins: int = HISTOGRAM_BINS) -> ContourShape:
     """Steps 2-6 on a binary mask (the part a depth camera's segmentation would replace)."""
     contour = outer_contour(mask)
     cx, cy, r = inscribed_circle(mask)
-    d = drop_wrist_slopes(centre_distances(contour, (cx, cy)))
+    pts = start_at_wrist(contour, (cx, cy)).astype(np.float64)
+    d = np.hypot(pts[:, 0] - cx, pts[:, 1] - cy)
+    below_palm = pts[:, 1] > cy + r
+    d = drop_wrist_slopes(d, below_palm)
     return ContourShape(mask, contour, (cx, cy), r, shape_histogram(d, bins))
 
 
@@ -231,24 +247,34 @@ def distances_to_probs(distances: np.ndarray, temperature: float) -> np.ndarray:
 
 
 class ContourMatcher:
-    """Per-class templates ``(C, B)`` and the temperature that turns distances into
-    probabilities. ``predict(crop_rgb)`` blocks for about a millisecond (64x64, one core)."""
+    """Templates ``(T, B)`` (one or more per class, ``template_classes`` ``(T,)``), and the
+    temperature that turns distances into probabilities. A class's distance is that of its
+    nearest template. ``predict(crop_rgb)`` blocks for about half a millisecond (64x64, one
+    core)."""
 
     def __init__(self, classes: Sequence[str], templates: np.ndarray, temperature: float,
-                 bins: int = HISTOGRAM_BINS) -> None:
+                 bins: int = HISTOGRAM_BINS, template_classes: Sequence[int] | None = None
+                 ) -> None:
         t = np.asarray(templates, dtype=np.float64)
-        if t.shape != (len(classes), bins):
-            raise ValueError(f"templates have shape {t.shape}, expected ({len(classes)}, {bins})"
-                             " (one histogram per class)")
+        tc = np.arange(len(classes)) if template_classes is None \
+            else np.asarray(template_classes, dtype=np.int64)
+        if t.ndim != 2 or t.shape[1] != bins or len(tc) != len(t):
+            raise ValueError(f"templates have shape {t.shape} for {len(tc)} template classes; "
+                             f"expected (T, {bins}) with one class per template (one histogram "
+                             "per class without template_classes)")
+        if set(tc.tolist()) != set(range(len(classes))):
+            raise ValueError(f"template classes {sorted(set(tc.tolist()))} must cover every "
+                             f"class 0..{len(classes) - 1}")
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature}")
         self.classes = tuple(classes)
         self.templates = t / t.sum(1, keepdims=True)
+        self.template_classes = tc
         self.temperature = float(temperature)
         self.bins = bins
 
     @staticmethod
-    def fit_templates(histograms: np.ndarray, y: np.ndarray, n_classes: int) -> np.ndarray:
+    def mean_templates(histograms: np.ndarray, y: np.ndarray, n_classes: int) -> np.ndarray:
         """Each class's mean histogram; a class with no example gets the uniform histogram."""
         h = np.asarray(histograms, dtype=np.float64)
         out = np.full((n_classes, h.shape[1]), 1.0 / h.shape[1])
@@ -258,7 +284,11 @@ class ContourMatcher:
         return out
 
     def distances(self, histogram: np.ndarray) -> np.ndarray:
-        return bhattacharyya(histogram, self.templates)
+        """Per class: the Bhattacharyya distance to its nearest template ``(C,)``."""
+        d = bhattacharyya(histogram, self.templates)
+        out = np.full(len(self.classes), np.inf)
+        np.minimum.at(out, self.template_classes, d)
+        return out
 
     def predict_histogram(self, histogram: np.ndarray) -> np.ndarray:
         return distances_to_probs(self.distances(histogram), self.temperature)

@@ -182,7 +182,8 @@ class ContourRecogniser:
         pre = m.get("preprocessing", {})
         try:
             self.matcher = ContourMatcher(m["classes"], np.asarray(m["templates"]),
-                                          float(m["temperature"]), int(pre["bins"]))
+                                          float(m["temperature"]), int(pre["bins"]),
+                                          m.get("template_classes"))
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelError(f"manifest {path}: templates / temperature / preprocessing.bins "
                              f"are not a valid contour matcher ({exc})") from exc
@@ -238,8 +239,9 @@ class FusedRecogniser:
         return cls(members, tuple(m["classes"]))
 
     @property
-    def weights(self) -> dict[str, float]:
-        return {r.kind: w for r, w in self.members}
+    def weights(self) -> list[tuple[str, float]]:
+        """(kind, weight) of each member, in the manifest's order."""
+        return [(r.kind, w) for r, w in self.members]
 
     def predict_view(self, view: HandView) -> np.ndarray | None:
         acc = np.zeros(len(self.classes))

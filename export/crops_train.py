@@ -61,6 +61,9 @@ CNN_CANDIDATES = (CnnConfig(lr=0.01, dropout=0.7), CnnConfig(lr=0.001, dropout=0
 #: Temperatures tried for the contour matcher's softmax(-d / T) (Bhattacharyya d is 0..1; the
 #: class distances of one crop differ by ~0.01-0.1).
 TEMPERATURES = (0.003, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1)
+#: Templates per class tried (1: the class's mean histogram; more: k-means centres of its
+#: training histograms, for classes shown in several ways, e.g. which two fingers are up).
+TEMPLATES_PER_CLASS = (1, 4, 8)
 WEIGHT_STEP = 0.05
 MEMBERS = ("landmarks", "image", "contour")
 #: int8 may lose at most this many accuracy points against fp32 on the training photos'
@@ -106,6 +109,25 @@ def histograms(crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if s is not None:
             h[i], ok[i] = s.histogram, True
     return h, ok
+
+
+def fit_templates(h: np.ndarray, y: np.ndarray, n_classes: int, k: int, seed: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``k`` templates per class (its mean when ``k`` is 1, else k-means centres of its
+    histograms, fewer if it has fewer examples) and the class of each."""
+    from sklearn.cluster import KMeans
+
+    if k == 1:
+        return ContourMatcher.mean_templates(h, y, n_classes), np.arange(n_classes)
+    ts, tc = [], []
+    for c in range(n_classes):
+        hc = h[y == c]
+        kk = min(k, len(hc))
+        centres = KMeans(kk, n_init=3, random_state=seed).fit(hc).cluster_centers_
+        centres = np.clip(centres, 1e-9, None)
+        ts.append(centres / centres.sum(1, keepdims=True))
+        tc += [c] * kk
+    return np.concatenate(ts), np.asarray(tc)
 
 
 def fusion_grid(step: float) -> list[tuple[float, float, float]]:
@@ -268,20 +290,30 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
     h_box, ok_box = histograms(aug[:, 0])
     h_roi, ok_roi = histograms(roi_crops)
     contour_ms = (time.perf_counter() - t0) * 1000 / (len(aug) + len(roi_crops))
-    dist = np.full((len(ps.y), n_cls), np.nan)
-    for f_tr, f_te in folds:
-        ti = np.array([idx[int(r)] for r in f_tr])
-        ti = ti[ok_box[ti]]
-        m = ContourMatcher(FINGER_CLASSES, ContourMatcher.fit_templates(
-            h_box[ti], ps.y[train[ti]], n_cls), 1.0)
-        for r in fold_parts(f_te):
-            if ok_roi[roi_at[int(r)]]:
-                dist[r] = m.distances(h_roi[roi_at[int(r)]])
+    k_table = []
+    dist_by_k = {}
+    for k in TEMPLATES_PER_CLASS:
+        dist = np.full((len(ps.y), n_cls), np.nan)
+        for f_tr, f_te in folds:
+            ti = np.array([idx[int(r)] for r in f_tr])
+            ti = ti[ok_box[ti]]
+            t, tc = fit_templates(h_box[ti], ps.y[train[ti]], n_cls, k, seed)
+            m = ContourMatcher(FINGER_CLASSES, t, 1.0, template_classes=tc)
+            for r in fold_parts(f_te):
+                if ok_roi[roi_at[int(r)]]:
+                    dist[r] = m.distances(h_roi[roi_at[int(r)]])
+        have = ~np.isnan(dist[:, 0])
+        acc = float((dist[have].argmin(1) == ps.y[have]).sum() / len(train))
+        k_table.append({"templates_per_class": k, "cv_accuracy": round(acc, 4)})
+        dist_by_k[k] = dist
+    best = max(k_table, key=lambda r: r["cv_accuracy"])  # first of equals: fewer templates
+    k_best = best["templates_per_class"]
+    contour_cv = best["cv_accuracy"]
+    dist = dist_by_k[k_best]
     have = ~np.isnan(dist[:, 0])
     t_table = [{"temperature": t, "log_loss": round(log_loss(
         distances_to_probs(dist[have], t), ps.y[have]), 4)} for t in TEMPERATURES]
     temperature = min(t_table, key=lambda r: r["log_loss"])["temperature"]
-    contour_cv = float((dist[have].argmin(1) == ps.y[have]).sum() / len(train))
     log(f"  contour: cv accuracy {contour_cv * 100:.2f} % (no region in "
         f"{(~ok_roi).sum()} run-time crops), temperature {temperature}, "
         f"{contour_ms:.2f} ms per crop")
@@ -371,7 +403,7 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
     log(f"  int8 gate: {gate}")
 
     ti = np.arange(len(train))[ok_box]
-    templates = ContourMatcher.fit_templates(h_box[ti], ps.y[train[ti]], n_cls)
+    templates, template_classes = fit_templates(h_box[ti], ps.y[train[ti]], n_cls, k_best, seed)
     contour_dir = models / "hand-contour"
     contour_dir.mkdir(parents=True, exist_ok=True)
     from edge import contour as C
@@ -388,12 +420,14 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
                                            "morph_kernel": C.MORPH_KERNEL,
                                            "min_hand_pixels": C.MIN_HAND_PIXELS},
                           "smooth_vertices": C.SMOOTH_VERTICES},
-        "templates": np.round(templates, 6).tolist(), "temperature": temperature,
+        "templates": np.round(templates, 6).tolist(),
+        "template_classes": template_classes.tolist(), "temperature": temperature,
         "probabilities": "softmax(-bhattacharyya / temperature), temperature by out-of-fold "
                          "log loss",
         "training": {"data": "hand-photos/labels.csv", "data_sha256": ps.labels_sha256,
                      "seed": split_seed, "cv_folds": CV_FOLDS,
-                     "cv_accuracy": round(contour_cv, 4), "temperatures": t_table,
+                     "cv_accuracy": round(contour_cv, 4), "templates_cv": k_table,
+                     "temperatures": t_table,
                      "templates_from": f"{int(ok_box.sum())} training box crops"},
         "versions": _versions(),
     }

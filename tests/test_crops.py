@@ -130,6 +130,9 @@ def test_finger_shape_inscribed_circle_stays_in_the_palm() -> None:
 def test_drop_wrist_slopes_cuts_first_downslope_and_last_upslope() -> None:
     d = np.array([5, 6, 7, 4, 3, 2, 8, 9, 8, 2, 3, 4, 7, 6, 5], float)
     assert drop_wrist_slopes(d, smooth=1).tolist() == [2, 8, 9, 8, 2]
+    # Slopes run only over allowed vertices (below the palm): here they stop at index 4 / 11.
+    allowed = np.array([1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1], bool)
+    assert drop_wrist_slopes(d, allowed, smooth=1).tolist() == [3, 2, 8, 9, 8, 2, 3, 4]
     # Nothing would remain of a single slope: the profile is kept whole.
     mono = np.arange(10.0)
     assert drop_wrist_slopes(mono, smooth=1).tolist() == mono.tolist()
@@ -155,8 +158,13 @@ def test_matcher_picks_the_nearest_template() -> None:
     m = ContourMatcher(("fist", "one"), np.stack([h_fist, h_one]), 0.01)
     assert m.predict_histogram(h_one).argmax() == 1
     assert m.predict_histogram(h_fist).argmax() == 0
-    with pytest.raises(ValueError, match="one histogram per class"):
+    with pytest.raises(ValueError, match="one histogram\nper class|one class per template"):
         ContourMatcher(("a", "b", "c"), np.stack([h_fist, h_one]), 0.01)
+    # Several templates per class: a class's distance is its nearest template's.
+    two = ContourMatcher(("fist", "one"), np.stack([h_fist, np.full_like(h_one, 1 / len(h_one)),
+                                                    h_one]), 0.01, template_classes=[0, 1, 1])
+    assert two.distances(h_one)[1] == pytest.approx(0.0, abs=1e-7)
+    assert two.distances(h_fist)[0] == pytest.approx(0.0, abs=1e-7)
 
 
 def test_skin_mask_finds_a_hand_coloured_blob_on_a_wall() -> None:
