@@ -1,7 +1,8 @@
 """The static 2D-CNN on hand crops (the dynamic-3D-CNN paper's static branch), in PyTorch.
 
 Training follows the paper's recipe as the starting point: Adam, learning rate 0.01, batch 32,
-dropout 0.7 before the classifier, about 60 epochs (30 here, see ``CnnConfig.epochs``), augmentation by multi-crop and rotation.
+dropout 0.7 before the classifier, about 60 epochs (30 here, see ``CnnConfig.epochs``),
+augmentation by multi-crop and rotation.
 Here the multi-crop and rotation are new crop regions (``edge.crops.jitter_rect``) cut by the
 run-time crop function itself, plus a mirror (a left hand shows the same finger count as a
 right one). ``export.crops_train`` chooses among candidates by cross-validation inside the

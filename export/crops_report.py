@@ -104,7 +104,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cv_rows = ["| candidate | cv accuracy | std |", "|---|---:|---:|"]
     for c in train["training"]["cv"]:
         cv_rows.append(f"| lr {c['lr']}, dropout {c['dropout']}, {c['epochs']} epochs, batch "
-                       f"{c['batch']}, width {c['width']} | {c['cv_accuracy'] * 100:.2f} % | "
+                       f"{c['batch']}, width {c['width']}, views {c.get('views', 'box')} | "
+                       f"{c['cv_accuracy'] * 100:.2f} % | "
                        f"{c['cv_std'] * 100:.2f} |")
     gate = train["models"]["int8"]["gate"]
     f_tr = fusion["training"]

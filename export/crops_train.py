@@ -6,9 +6,10 @@ photos are never used here, by any member, for any choice. On the other ("traini
 
 1. cross-validation folds: ``CV_FOLDS`` stratified folds by blocks of consecutive frames;
 2. each CNN candidate (``CNN_CANDIDATES``, the paper's recipe first) is trained on the box
-   crops of each fold's training photos (with multi-crop, rotation and mirror augmentation)
-   and scored on the held-out fold through the run-time path (the crop from the landmark
-   pipeline's ROI); the best mean accuracy is chosen;
+   crops of each fold's training photos (with multi-crop, rotation and mirror augmentation;
+   some candidates also on those photos' run-time ROI crops) and scored on the held-out fold
+   through the run-time path (the crop from the landmark pipeline's ROI); the best mean
+   accuracy is chosen;
 3. the contour matcher's templates are fitted on each fold's box crops and its distances to
    probabilities temperature chosen by the out-of-fold log loss;
 4. the landmark SVM (``models/hand-fingers``' kernel and C) is refitted per fold, so that all
@@ -57,7 +58,12 @@ from export.hands_data import FINGER_CLASSES
 Log = Callable[[str], None]
 CV_FOLDS = 3
 #: The paper's recipe first; then a smaller learning rate, which small data sets often need.
-CNN_CANDIDATES = (CnnConfig(lr=0.01, dropout=0.7), CnnConfig(lr=0.001, dropout=0.7))
+#: Each with its training views: "box" the labelled boxes only; "box+roi" also the run-time
+#: ROI of each training photo whose hand the landmark pipeline found (the same crop function
+#: and augmentation, on the region the recogniser sees at run time).
+CNN_CANDIDATES = ((CnnConfig(lr=0.01, dropout=0.7), "box"),
+                  (CnnConfig(lr=0.001, dropout=0.3), "box+roi"),
+                  (CnnConfig(lr=0.01, dropout=0.3), "box+roi"))
 #: Temperatures tried for the contour matcher's softmax(-d / T) (Bhattacharyya d is 0..1; the
 #: class distances of one crop differ by ~0.01-0.1).
 TEMPERATURES = (0.003, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1)
@@ -214,14 +220,18 @@ def _stage_key(ps: PhotoSet, cfg: CnnConfig, extra: str) -> str:
     return h.hexdigest()[:16]
 
 
+def _views_key(views: str) -> str:
+    return "" if views == "box" else views
+
+
 def cnn_cv(ps: PhotoSet, folds: Sequence[tuple[np.ndarray, np.ndarray]], aug: np.ndarray,
            idx: dict[int, int], roi_crops: np.ndarray, roi_at: dict[int, int], cfg: CnnConfig,
-           cache: Path, log: Log) -> tuple[np.ndarray, list[float]]:
+           views: str, cache: Path, log: Log) -> tuple[np.ndarray, list[float]]:
     """Out-of-fold probabilities of one CNN candidate on the run-time crops and its per-fold
     accuracy (a photo with no hand found is wrong). Cached in ``cache`` by photos, config,
     folds and the code's source, since it is the costly stage (minutes per fold)."""
     fold_sig = "".join(f"{a.tolist()}{b.tolist()}" for a, b in folds)
-    path = cache / f"cnn-cv-{_stage_key(ps, cfg, fold_sig)}.npz"
+    path = cache / f"cnn-cv-{_stage_key(ps, cfg, fold_sig + _views_key(views))}.npz"
     if path.is_file():
         z = np.load(path)
         log(f"  cnn {cfg.as_dict()}: out-of-fold results from {path}")
@@ -274,16 +284,22 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
     # --- CNN candidates ------------------------------------------------------------------
     cnn_table = []
     oof_by_cfg: list[np.ndarray] = []
-    candidates = [c if epochs is None else dataclasses.replace(c, epochs=epochs)
-                  for c in CNN_CANDIDATES]
-    for cfg in candidates:
-        oof, accs = cnn_cv(ps, folds, aug, idx, roi_crops, roi_at, cfg, cache, log)
-        cnn_table.append({**cfg.as_dict(), "cv_accuracy": round(float(np.mean(accs)), 4),
+    aug_roi = augmented_crops([lambda i=i: ps.image_rgb(int(i)) for i in train],
+                              [ps.roi(int(i)) if ps.found[i] else box_rect(ps.photos[i].box)
+                               for i in train], AUGMENT_COPIES, seed + 1)
+    views_of = {"box": aug, "box+roi": np.concatenate([aug, aug_roi], axis=1)}
+    candidates = [(c if epochs is None else dataclasses.replace(c, epochs=epochs), v)
+                  for c, v in CNN_CANDIDATES]
+    for cfg, views in candidates:
+        oof, accs = cnn_cv(ps, folds, views_of[views], idx, roi_crops, roi_at, cfg, views,
+                           cache, log)
+        cnn_table.append({**cfg.as_dict(), "views": views,
+                          "cv_accuracy": round(float(np.mean(accs)), 4),
                           "cv_std": round(float(np.std(accs)), 4)})
         oof_by_cfg.append(oof)
         log(f"    cv accuracy {np.mean(accs) * 100:.2f} % (+- {np.std(accs) * 100:.2f})")
     best_k = int(np.argmax([r["cv_accuracy"] for r in cnn_table]))
-    cnn_cfg = candidates[best_k]
+    cnn_cfg, cnn_views = candidates[best_k]
 
     # --- contour matcher -------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -339,7 +355,8 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
 
     # --- shipped models ---------------------------------------------------------------------
     log(f"  final cnn {cnn_cfg.as_dict()} on {len(train)} photos")
-    final = cache / f"cnn-final-{_stage_key(ps, cnn_cfg, str(train.tolist()) + str(seed))}.pt"
+    final = cache / ("cnn-final-" + _stage_key(ps, cnn_cfg, str(train.tolist()) + str(seed)
+                                               + _views_key(cnn_views)) + ".pt")
     if final.is_file():
         from export.crops_cnn import HandCropCNN
 
@@ -348,7 +365,7 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
         net.eval()
         log(f"  final cnn from {final}")
     else:
-        net = train_cnn(aug, ps.y[train], n_cls, cnn_cfg, log)
+        net = train_cnn(views_of[cnn_views], ps.y[train], n_cls, cnn_cfg, log)
         torch.save(net.state_dict(), final)
     crops_dir = models / "hand-crops"
     crops_dir.mkdir(parents=True, exist_ok=True)
@@ -375,7 +392,7 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
                      "split": "models/hand-fingers' (export.hands_eval.photo_split)",
                      "seed": split_seed, "cv_seed": seed, "cv_folds": CV_FOLDS,
                      "photos": {"training": int(len(train)), "held_out": int(len(te))},
-                     "chosen": cnn_cfg.as_dict(), "cv": cnn_table,
+                     "chosen": {**cnn_cfg.as_dict(), "views": cnn_views}, "cv": cnn_table,
                      "augmentation": {"copies": AUGMENT_COPIES, "shift": AUGMENT_SHIFT,
                                       "scale": list(AUGMENT_SCALE),
                                       "rotation_deg": AUGMENT_ROTATION_DEG, "mirror": True},
@@ -453,7 +470,7 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
     }
     (fusion_dir / "manifest.json").write_text(json.dumps(manifest_fusion, indent=2) + "\n")
     log(f"crops: done in {time.monotonic() - t_start:.0f} s")
-    return {"cnn": cnn_table, "cnn_chosen": cnn_cfg.as_dict(), "gate": gate,
+    return {"cnn": cnn_table, "cnn_chosen": {**cnn_cfg.as_dict(), "views": cnn_views}, "gate": gate,
             "contour_cv": contour_cv, "contour_ms": contour_ms, "temperatures": t_table,
             "weights": weights, "fusion_cv": fusion_cv, "member_cv": member_cv}
 
