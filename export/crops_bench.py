@@ -7,7 +7,8 @@ test).
 Plays the longest run of consecutive frames of one session as a camera stream
 (``export.hands_bench.consecutive_frames``) through the tracker (int8 landmark network when it
 is gated, else fp32), and times per crop: ``crop_hand``, the int8 and fp32 CNN, the contour
-matcher; and per tracking frame: tracker + crop + every member of ``models/hand-fusion``. Wall
+matcher; and per tracking frame: tracker + crop + every member of ``models/hand-fusion`` (all
+three recognisers, whatever their weight). Wall
 time and the calling thread's CPU time (one onnxruntime thread: all the work runs on it), p50 /
 p90 / p99 in milliseconds.
 """
@@ -22,7 +23,13 @@ from pathlib import Path
 
 from edge.crops import crop_hand
 from edge.errors import ModelError
-from edge.image_models import CnnRecogniser, ContourRecogniser, HandView, load_recogniser
+from edge.image_models import (
+    CnnRecogniser,
+    ContourRecogniser,
+    FusedRecogniser,
+    HandView,
+    load_recogniser,
+)
 from edge.image_models import tracker_for as tracker_of
 from export.hands_bench import clocks, consecutive_frames, percentiles, since, timed
 
@@ -30,6 +37,8 @@ from export.hands_bench import clocks, consecutive_frames, percentiles, since, t
 def bench(photos: Path, models: Path, frames_n: int, repeats: int) -> tuple[dict, str]:
     frames = consecutive_frames(photos, frames_n)
     fusion = load_recogniser(models / "hand-fusion")
+    if not isinstance(fusion, FusedRecogniser):
+        raise ModelError(f"{models / 'hand-fusion'} is not a fusion model")
     try:
         tracker = tracker_of(models / "hand-fusion", "int8", threads=1)
         lm = "int8"
@@ -43,8 +52,10 @@ def bench(photos: Path, models: Path, frames_n: int, repeats: int) -> tuple[dict
         for img in frames:
             t0 = clocks()
             hand = tracker.process_one(img)
-            if hand is not None:
-                fusion.predict_view(HandView(img, hand))
+            if hand is not None:  # every recogniser, a zero fusion weight included
+                view = HandView(img, hand)
+                for member, _ in fusion.members:
+                    member.predict_view(view)
             dt = since(t0)
             if hand is not None and hand.tracked and r > 0:
                 frame_samples.append(dt)
@@ -52,7 +63,7 @@ def bench(photos: Path, models: Path, frames_n: int, repeats: int) -> tuple[dict
                 views.append(HandView(img, hand))
     if not views:
         raise ModelError(f"no hand found in the {len(frames)} frames of {photos}")
-    res = {f"tracking frame: tracker ({lm} landmarks) + crop + fusion of all members":
+    res = {f"tracking frame: tracker ({lm} landmarks) + crop + landmark SVM, CNN int8, contour":
            frame_samples}
     n = len(views) * repeats
     k = iter(range(10**9))
