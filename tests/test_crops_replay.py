@@ -93,3 +93,35 @@ def test_shipped_cnn_runs_the_crop_of_the_roi(session) -> None:
         agree += int(np.argmax(int8.predict_view(view)) == np.argmax(p))
         n += 1
     assert n >= 8 and agree >= n - 1
+
+
+def test_edge_eval_photos_json_has_one_shape_for_every_kind(shared_data: Path, tmp_path: Path,
+                                                          capsys) -> None:
+    """``edge-eval --pipeline photos --json`` on a small photo folder (not the training file,
+    so every photo is scored) for each kind: the same keys, a missed hand counted wrong."""
+    import csv
+    import json
+
+    from export.evaluate import main as edge_eval
+
+    src = shared_data / "hand-photos"
+    with open(src / "labels.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["filename"].startswith(SESSION)][:6]
+    (tmp_path / "images").mkdir()
+    for r in rows:
+        (tmp_path / "images" / r["filename"]).symlink_to(src / "images" / r["filename"])
+    with open(tmp_path / "labels.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    shapes = {}
+    for name in ("hand-fingers", "hand-crops", "hand-contour", "hand-fusion"):
+        assert edge_eval(["--pipeline", "photos", "--model", str(REPO / "models" / name),
+                          "--dataset", str(tmp_path), "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        variant = next(k for k, v in out.items() if isinstance(v, dict) and "mean" in v)
+        r = out[variant]
+        assert r["windows"] == len(rows)
+        assert sum(map(sum, r["confusion"])) + r["missed"] == len(rows)
+        shapes[name] = set(r) - {"per_session"}
+    assert len({frozenset(s) for s in shapes.values()}) == 1, shapes
