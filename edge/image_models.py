@@ -126,8 +126,9 @@ class LandmarkRecogniser:
 
 
 class CnnRecogniser:
-    """The 2D-CNN on ``crop_hand(frame, roi)`` (``kind`` image): one onnxruntime run per hand,
-    about 1 ms int8 on one x86 core (``models/hand-crops/latency.md``)."""
+    """The 2D-CNN on ``crop_hand(frame, roi)`` (``kind`` image): ``predict_view`` blocks for one
+    onnxruntime run per hand, about 0.2 ms int8 on one x86 core (p99 0.5 ms CPU time,
+    ``models/hand-crops/latency.md``)."""
 
     kind = "image"
 
