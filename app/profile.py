@@ -15,7 +15,9 @@ Schema (every table and field optional unless marked; see ``profiles/*.toml`` fo
 - ``[sensor]`` ``kind`` (default ``myo``; the rest is the kind's own section, for the Myo see
   ``drivers.myo.config``: ``source`` sim|ble, ``mode`` raw|filtered|smoothed, ``replay``,
   ``data_subdir``, ``address``, ``name``, ``connect_timeout_s``, ``stall_ms``,
-  ``silence_reset_ms``)
+  ``silence_reset_ms``; for ``camera`` ``drivers.camera.config.CameraSensorConfig``: the
+  camera's fields (``backend``, ``replay``, ``width``, ``max_age_ms``, ...,
+  ``[sensor.faults]``) with ``connect_timeout_s`` and ``silence_reset_ms``)
 - ``[model]`` ``manifest`` (required), ``variant`` int8|fp32|baseline, ``force``,
   ``intra_threads``, ``spinning``
 - ``[pipeline]`` ``stride``, ``queue_depth``, ``ring_s``, ``join_timeout_s``
@@ -44,6 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import drivers.camera  # noqa: F401  (registers sensor kind "camera" and its [sensor] section)
 import drivers.myo  # noqa: F401  (registers sensor kind "myo" and its [sensor] section)
 from drivers.myo.config import MyoSensorConfig
 from drivers.ros.config import QosConfig, RobotsConfig, TopicsConfig
@@ -218,6 +221,10 @@ def _sensor_section(table: Any) -> Any:
     if not isinstance(kind, str):
         raise ConfigError(f"sensor.kind = {kind!r} is not allowed; allowed: a sensor kind name")
     config_type = sensor_config_type(kind)
+    # A kind whose section has nested tables or enums (the camera's) parses it itself.
+    from_table = getattr(config_type, "from_table", None)
+    if from_table is not None:
+        return from_table({"kind": kind, **table})
     return build("sensor", config_type, {"kind": kind, **table})
 
 

@@ -20,6 +20,14 @@ every file it loads and a model-kind registry can build the whole chain from the
 
 ``LandmarkClassifier.from_manifest(folder)`` verifies every chain file and returns the
 classifier; ``tracker_from_manifest(folder)`` the ``HandTracker`` of the same chain.
+
+This is the same version-2 schema ``edge.manifest`` reads (a top-level ``chain`` is its
+variant ``fp32``; files may lie in a sibling folder under ``models/``, nowhere else):
+``parse_hand_manifest`` checks the hand-specific fields, then lets ``edge.manifest`` check the
+rest. The module registers model kinds ``landmarks`` and ``trajectory`` (``edge.modelkinds``
+imports it when a manifest names them): their recogniser (``HandRecogniser``) takes one RGB
+camera frame, tracks the hand (``HandTracker``) and classifies it; a frame with no hand gives
+the extra class ``none`` (probability 1), which a profile lists as rest, never a command.
 """
 
 from __future__ import annotations
@@ -33,15 +41,18 @@ from typing import Any
 
 import numpy as np
 
-from edge.errors import ModelError
+from edge.errors import ConfigError, ModelError
 from edge.hands import (
     MODELS_DIR,
+    PALM_INPUT_SIZE,
     HandTracker,
     cpu_session,
     keypoint_features,
     point_history_features,
 )
 from edge.inference import sha256_file
+from edge.manifest import parse_manifest
+from edge.modelkinds import ModelKind, register_model_kind
 
 SCHEMA_VERSION = 2
 MANIFEST_NAME = "manifest.json"
@@ -49,6 +60,9 @@ KINDS = {"landmarks": "keypoint-42", "trajectory": "point-history-32"}
 FEATURE_SIZES = {"keypoint-42": 42, "point-history-32": 32}
 CHAIN_ROLES = ("palm_detection", "hand_landmark", "classifier")
 TRAJECTORY_POINTS = 16
+# The class a hand recogniser reports for a frame with no hand in it (a profile's rest class).
+NO_HAND = "none"
+INDEX_TIP = 8  # MediaPipe's landmark number of the index fingertip (the trajectory's point)
 INT8_GATE_NAME = "int8_gate.json"
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 
@@ -121,6 +135,10 @@ def parse_hand_manifest(data: Any, path: Path) -> HandManifest:
             raise _fail(path, f"{where}.outputs", f"must list output names, got {outs!r}")
         chain[c["role"]] = ChainEntry(c["role"], (path.parent / file).resolve(), sha,
                                       inp["name"], tuple(inp["shape"]), tuple(outs))
+    if NO_HAND in classes:
+        raise _fail(path, "classes", f"names {NO_HAND!r}, the class the runtime adds for a "
+                    "frame with no hand; rename that class")
+    parse_manifest(data, path)  # the schema every manifest shares: tensors, sizes, file paths
     n_feat = FEATURE_SIZES[KINDS[kind]]
     cls = chain["classifier"]
     if list(cls.input_shape) != ["batch", n_feat]:
@@ -238,3 +256,98 @@ class LandmarkClassifier:
         if len(pts) != TRAJECTORY_POINTS:
             raise ValueError(f"expected {TRAJECTORY_POINTS} points, got {len(pts)}")
         return self.predict_features(point_history_features(pts, width, height))[0]
+
+
+# ---- model kinds "landmarks" and "trajectory": camera frame -> hand -> class ---------------
+
+
+class HandRecogniser:
+    """The runtime recogniser of a hand model: RGB frame -> ``HandTracker`` -> classifier.
+
+    ``classes`` are the manifest's plus ``none``; ``predict(frame)`` returns probabilities over
+    them: one-hot ``none`` when no hand is in view (or, for a trajectory model, while fewer
+    than 16 fingertip positions of one unbroken track are known). It blocks for one landmark
+    run, plus one palm detection when no hand is tracked (about 4-8 ms and 14-19 ms on one
+    x86 core here; docs/hands.md). Tracking state makes it one-stream only: the pipeline's
+    single recognition thread calls it.
+    """
+
+    window = 1
+    channels = 3
+
+    def __init__(self, manifest: HandManifest, shared: Any, variant: str = "fp32",
+                 threads: int = 1) -> None:
+        self.manifest = shared  # the edge.manifest.Manifest (kind, preprocessing) of the model
+        self.hand_manifest = manifest
+        self.variant = variant
+        self.tracker = tracker_from_manifest(manifest.path, landmark_variant=variant,
+                                             threads=threads)
+        self.classifier = LandmarkClassifier(manifest, threads)
+        self.classes: tuple[str, ...] = (*manifest.classes, NO_HAND)
+        self._none = np.zeros(len(self.classes), np.float32)
+        self._none[-1] = 1.0
+        self._tips: list[np.ndarray] = []
+
+    @property
+    def kind(self) -> str:
+        return self.hand_manifest.kind
+
+    def predict(self, frame: np.ndarray) -> np.ndarray:
+        hand = self.tracker.process_one(np.asarray(frame))
+        if hand is None:
+            self._tips.clear()  # a trajectory never spans a frame without the hand
+            return self._none.copy()
+        if self.kind == "landmarks":
+            probs = self.classifier.predict(hand.landmarks)
+        else:
+            self._tips = [*self._tips[-(TRAJECTORY_POINTS - 1):], hand.landmarks[INDEX_TIP, :2]]
+            if len(self._tips) < TRAJECTORY_POINTS:
+                return self._none.copy()
+            h, w = frame.shape[:2]
+            probs = self.classifier.predict_trajectory(np.stack(self._tips), w, h)
+        return np.append(probs, np.float32(0.0)).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class HandPreprocessing:
+    """A hand manifest's ``preprocessing`` table: the feature layout, the rest a record."""
+
+    features: str
+    table: dict[str, Any]
+
+
+def _parse_preprocessing(table: Mapping[str, Any]) -> HandPreprocessing:
+    features = table.get("features")
+    if features not in FEATURE_SIZES:
+        raise ConfigError(f"preprocessing.features = {features!r}; allowed: "
+                          f"{sorted(FEATURE_SIZES)}")
+    return HandPreprocessing(str(features), dict(table))
+
+
+def _check_camera(cfg: HandPreprocessing, sensor: Any) -> None:
+    # The MediaPipe networks take RGB; BGR frames run and find fewer, wrong hands.
+    color = str(getattr(sensor, "color", "rgb"))
+    if color != "rgb":
+        raise ConfigError(f"sensor.color = {color!r} does not fit a hand model (the MediaPipe "
+                          "networks take RGB frames); set sensor.color = \"rgb\"")
+
+
+def _not_prepared(frame: np.ndarray, cfg: HandPreprocessing, model: str) -> np.ndarray:
+    raise ModelError("hand models run through HandRecogniser (edge.inference.load_recogniser),"
+                     " not as a plain chain of sessions")
+
+
+def _recogniser(manifest: Any, variant: str, threads: int) -> HandRecogniser:
+    if variant not in ("fp32", "int8"):
+        raise ModelError(f"{manifest.path}: a hand model has variants fp32 and int8 (the gated "
+                         f"int8 landmark network), not {variant!r}")
+    return HandRecogniser(load_hand_manifest(manifest.path), manifest, variant, threads)
+
+
+for _name in KINDS:
+    register_model_kind(ModelKind(
+        name=_name, parse=_parse_preprocessing,
+        # The chain's first session is the palm detector: 192x192 RGB.
+        input_shape=lambda cfg, model: (PALM_INPUT_SIZE, PALM_INPUT_SIZE, 3),
+        prepare=_not_prepared, sensor_kinds=("camera",), check_sensor=_check_camera,
+        acquisition="frame", recogniser=_recogniser))

@@ -16,6 +16,7 @@ runtime cannot disagree with training. A model that is a chain of sessions (mani
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -163,3 +164,16 @@ class Classifier:
     def predict_batch(self, windows: np.ndarray) -> np.ndarray:
         """Class probabilities ``(k, n_classes)`` for raw windows ``(k, W, C)``."""
         return self.run_prepared(self.prepare(windows))
+
+
+def load_recogniser(path: str | Path, variant: str = "int8", threads: int = 1,
+                    spinning: bool = False, force: bool = False) -> Any:
+    """The recogniser of the manifest at ``path``: a ``Classifier``, or the object the model
+    kind builds when its chain is more than a sequence of sessions (``ModelKind.recogniser``:
+    the hand models). Raises ``ModelError`` as ``Classifier.from_manifest``; blocks while
+    onnxruntime loads the files (tens of ms each)."""
+    manifest = load_manifest(path)
+    build = manifest.model_kind.recogniser
+    if build is not None:
+        return build(manifest, variant, threads)
+    return Classifier.from_manifest(manifest.path, variant, threads, spinning, force)

@@ -18,7 +18,9 @@ Schema (``schema_version`` 2; version 1 differs only where noted)::
                      (mode, sample_rate_hz, window, stride, channels, highpass_hz,
                       normalisation, offset, scale, feature_threshold)
     models           {variant: model}            variant in fp32 | int8 | baseline
-        file         file name, relative to the manifest's folder
+        file         file name, relative to the manifest's folder: beside it, or in a
+                     sibling folder under the same models/ ("../hands/x.onnx"); no other
+                     path (nothing outside models/)
         sha256       hex digest of the file
         size_bytes   file size
         input        {name, shape, dtype}        shape[0] is "batch" (dynamic); dtype
@@ -58,7 +60,7 @@ import json
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from edge.errors import ConfigError, ModelError
@@ -94,6 +96,7 @@ class Stage:
     size_bytes: int
     input: TensorSpec
     output: str
+    role: str = ""  # what the session does in a chain (hand models: palm_detection, ...)
 
 
 @dataclass(frozen=True)
@@ -180,21 +183,45 @@ def _tensor(obj: Any, path: Path, where: str, dtypes: tuple[str, ...] = DTYPES) 
     return TensorSpec(name=name, shape=tuple(shape), dtype=dtype)
 
 
+def model_file_ok(file: str) -> bool:
+    """Whether ``file`` names a model file beside the manifest (``x.onnx``) or in a sibling
+    folder under the same ``models/`` folder (``../hands/x.onnx``, networks several models
+    share). Anything else (absolute, deeper, ``../..``) could reach outside ``models/``."""
+    parts = PurePosixPath(file).parts
+    plain = all(p not in ("", ".", "..") and "\\" not in p for p in parts[-2:])
+    if len(parts) == 1:
+        return plain and not PurePosixPath(file).is_absolute()
+    return len(parts) == 3 and parts[0] == ".." and plain
+
+
 def _stage(obj: Any, path: Path, where: str, dtypes: tuple[str, ...]) -> Stage:
     if not isinstance(obj, Mapping):
         raise _fail(path, where, f"must be an object, got {obj!r}")
     file = _get(obj, "file", str, path, f"{where}.")
-    if Path(file).name != file:
-        raise _fail(path, f"{where}.file", f"must be a file name beside the manifest, got {file!r}")
+    if not model_file_ok(file):
+        raise _fail(path, f"{where}.file", "must be a file name beside the manifest or in a "
+                    f"sibling folder under models/ ('../hands/x.onnx'), got {file!r}")
     sha = _get(obj, "sha256", str, path, f"{where}.")
     if not _SHA_RE.match(sha):
         raise _fail(path, f"{where}.sha256", f"must be 64 lower-case hex digits, got {sha!r}")
     size = _get(obj, "size_bytes", int, path, f"{where}.")
     if size <= 0:
         raise _fail(path, f"{where}.size_bytes", f"must be > 0, got {size}")
+    if "output" in obj or "outputs" not in obj:
+        output = _get(obj, "output", str, path, f"{where}.")
+    else:
+        # A session with several outputs (the hand networks) lists them all; the probability
+        # output of a classifier is "probs" (skl2onnx with zipmap=False).
+        outputs = _get(obj, "outputs", list, path, f"{where}.")
+        if not outputs or not all(isinstance(o, str) and o for o in outputs):
+            raise _fail(path, f"{where}.outputs", f"must list output names, got {outputs!r}")
+        output = "probs" if "probs" in outputs else outputs[0]
+    role = obj.get("role", "")
+    if not isinstance(role, str):
+        raise _fail(path, f"{where}.role", f"must be a string, got {role!r}")
     return Stage(file=file, sha256=sha, size_bytes=size,
                  input=_tensor(obj.get("input"), path, f"{where}.input", dtypes),
-                 output=_get(obj, "output", str, path, f"{where}."))
+                 output=output, role=role)
 
 
 def _model(variant: str, obj: Any, path: Path, version: int, kind_name: str) -> ModelEntry:
@@ -257,7 +284,12 @@ def parse_manifest(data: Any, path: Path) -> Manifest:
     if getattr(cfg, "fitted", True) is False:
         raise _fail(path, "preprocessing.offset/scale", f"are empty but normalisation is "
                     f"{cfg.normalisation!r}: the export did not store its constants")
-    models_obj = _get(data, "models", dict, path, "")
+    if version >= 2 and "models" not in data and "chain" in data:
+        # One model written as a top-level chain (the hand models): the fp32 variant.
+        models_obj = {"fp32": {"kind": kind.name, "chain": data["chain"],
+                               "accuracy": data.get("accuracy", {})}}
+    else:
+        models_obj = _get(data, "models", dict, path, "")
     if not models_obj:
         raise _fail(path, "models", "must name at least one model")
     models: dict[str, ModelEntry] = {}
@@ -326,7 +358,7 @@ def verify_file(entry: ModelEntry | Stage | Mapping[str, Any], manifest: Manifes
         name, sha, size = entry.file, entry.sha256, entry.size_bytes
     else:
         name, sha, size = entry.get("file"), entry.get("sha256"), entry.get("size_bytes")
-        if not (isinstance(name, str) and Path(name).name == name and isinstance(sha, str)
+        if not (isinstance(name, str) and model_file_ok(name) and isinstance(sha, str)
                 and _SHA_RE.match(sha)):
             raise ModelError(f"manifest {manifest.path}: file record {dict(entry)!r} needs a "
                              f"file name beside the manifest and a 64-digit sha256; re-export "

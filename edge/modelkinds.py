@@ -13,6 +13,7 @@ as ``emg``.
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -38,6 +39,11 @@ class ModelKind:
       section (mode, rate, ...) does not give what the model was trained on.
     - ``acquisition``: ``"window"`` (sliding windows over a sample ring) or ``"frame"`` (the
       newest value of a latest-frame slot).
+    - ``recogniser(manifest, variant, threads)``: for kinds whose chain is not a plain
+      sequence of sessions (the hand models: palm detection, a region warp, landmarks, a
+      classifier), the object ``edge.inference.load_recogniser`` returns instead of a
+      ``Classifier``; it has ``predict``, ``classes``, ``manifest``, ``window`` and
+      ``channels`` like one. None: a ``Classifier`` runs the chain.
     """
 
     name: str
@@ -47,11 +53,15 @@ class ModelKind:
     sensor_kinds: tuple[str, ...]
     check_sensor: Callable[[Any, Any], None]
     acquisition: str = "window"
+    recogniser: Callable[[Any, str, int], Any] | None = None
 
 
 _KINDS: dict[str, ModelKind] = {}
 # Version-1 names of today's kinds.
 ALIASES = {"emg-gesture": "emg"}
+# Kinds whose module registers them when first asked for (the edge runtime imports only what
+# a manifest needs: an EMG-only device never loads the hand pipeline).
+LAZY_KINDS = {"landmarks": "edge.hand_models", "trajectory": "edge.hand_models"}
 
 
 def register_model_kind(kind: ModelKind) -> None:
@@ -71,15 +81,18 @@ def unregister_model_kind(name: str) -> None:
 
 def model_kind(name: str) -> ModelKind:
     """The kind registered as ``name`` (or its version-1 alias); ``ConfigError`` if none."""
+    name = ALIASES.get(name, name)
+    if name not in _KINDS and name in LAZY_KINDS:
+        importlib.import_module(LAZY_KINDS[name])
     try:
-        return _KINDS[ALIASES.get(name, name)]
+        return _KINDS[name]
     except KeyError:
         raise ConfigError(f"unknown model kind {name!r}; known kinds:"
-                          f" {', '.join(sorted(_KINDS))}") from None
+                          f" {', '.join(model_kinds())}") from None
 
 
 def model_kinds() -> tuple[str, ...]:
-    return tuple(sorted(_KINDS))
+    return tuple(sorted(set(_KINDS) | set(LAZY_KINDS)))
 
 
 # ---- emg: raw Myo EMG windows --------------------------------------------------------------

@@ -43,14 +43,26 @@ def test_manifests_are_v2_chains_with_verified_files() -> None:
 
 
 def test_a_changed_file_is_refused(tmp_path: Path) -> None:
+    # A models/ folder of its own: the shared networks in a sibling folder, as in the repo.
     data = json.loads((SHAPE / "manifest.json").read_text())
-    shutil.copy(SHAPE / "classifier.onnx", tmp_path / "classifier.onnx")
-    for entry in data["chain"][:2]:
-        entry["file"] = str((SHAPE / entry["file"]).resolve())
+    (tmp_path / "hands").symlink_to((SHAPE.parent / "hands").resolve())
+    folder = tmp_path / "shape"
+    folder.mkdir()
+    shutil.copy(SHAPE / "classifier.onnx", folder / "classifier.onnx")
     data["chain"][2]["sha256"] = "0" * 64
-    (tmp_path / "manifest.json").write_text(json.dumps(data))
+    (folder / "manifest.json").write_text(json.dumps(data))
     with pytest.raises(ModelError, match="sha256"):
-        LandmarkClassifier.from_manifest(tmp_path)
+        LandmarkClassifier.from_manifest(folder)
+
+
+@pytest.mark.parametrize("file", ["/work/models/hands/palm_detection_full.onnx",
+                                  "../../hands/palm_detection_full.onnx",
+                                  "../hands/sub/palm_detection_full.onnx"])
+def test_a_chain_file_outside_models_is_refused(file: str) -> None:
+    data = json.loads((SHAPE / "manifest.json").read_text())
+    data["chain"][0]["file"] = file
+    with pytest.raises(ModelError, match=r"chain\[0\].file' must be a file name beside"):
+        parse_hand_manifest(data, SHAPE / "manifest.json")
 
 
 def test_manifest_errors_name_the_field() -> None:

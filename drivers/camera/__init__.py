@@ -18,16 +18,18 @@ from drivers.camera.config import (
     Backend,
     CameraConfig,
     CameraFaults,
+    CameraSensorConfig,
     ColorOrder,
     camera_config_from_dict,
 )
 from edge.sensor import register_sensor
 
-register_sensor(CameraSensor.kind, make_camera_sensor)
+register_sensor(CameraSensor.kind, make_camera_sensor, CameraSensorConfig)
 
 __all__ = [
     "Backend", "BackendUnavailableError", "CameraBackend", "CameraConfig",
-    "CameraDisconnectedError", "CameraFaults", "CameraSensor", "ColorOrder", "EndOfStream",
+    "CameraDisconnectedError", "CameraFaults", "CameraSensor", "CameraSensorConfig", "ColorOrder",
+    "EndOfStream",
     "MonotonicClock", "RawFrame", "backend_names", "camera_config_from_dict", "make_backend",
     "make_camera_sensor",
 ]

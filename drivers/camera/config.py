@@ -164,6 +164,39 @@ _STR_FIELDS = {"backend", "device", "color", "replay", "data_subdir"}
 _BOOL_FIELDS = {"loop", "reconnect"}
 
 
+@dataclass(frozen=True)
+class CameraSensorConfig(CameraConfig):
+    """A profile's ``[sensor]`` table of kind ``camera``: the camera's fields (as ``[camera]``
+    above, with ``[sensor.faults]``) and what every sensor section has. Registered with
+    ``edge.sensor`` as the kind's config type; ``from_table`` builds it."""
+
+    kind: str = "camera"
+    # Opening a camera and its first frame: a USB camera's V4L2 negotiation or libcamera's
+    # start take 1-3 s; replay decodes its first image at once.
+    connect_timeout_s: float = 20.0
+    # Frames further apart than this mean the camera went quiet: the decision layer forgets
+    # what it saw before (half a second is 15 frames at 30 fps, past any hiccup).
+    silence_reset_ms: int = 500
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _require("sensor.kind", self.kind == "camera", self.kind, "'camera'")
+        _require("sensor.connect_timeout_s", self.connect_timeout_s > 0, self.connect_timeout_s,
+                 "seconds > 0")
+        _require("sensor.silence_reset_ms", self.silence_reset_ms > 0, self.silence_reset_ms,
+                 "milliseconds > 0")
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any]) -> CameraSensorConfig:
+        """Validate a parsed ``[sensor]`` table (``ConfigError`` naming ``sensor.<field>``)."""
+        return camera_config_from_dict(table, cls=cls, where="sensor")
+
+
+_FLOAT_FIELDS |= {"connect_timeout_s"}
+_INT_FIELDS |= {"silence_reset_ms"}
+_STR_FIELDS |= {"kind"}
+
+
 def _value(where: str, name: str, value: Any) -> Any:
     """``value`` checked against the TOML type field ``name`` takes."""
     if name in _FLOAT_FIELDS:
@@ -195,14 +228,15 @@ def _fields(cls: type, where: str, table: Any) -> dict[str, Any]:
     return {k: v for k, v in table.items()}
 
 
-def camera_config_from_dict(table: Mapping[str, Any]) -> CameraConfig:
+def camera_config_from_dict(table: Mapping[str, Any], *, cls: type[CameraConfig] = CameraConfig,
+                            where: str = "camera") -> Any:
     """Validate a parsed ``[camera]`` table (as ``tomllib`` returns it).
 
     Raises ``ConfigError`` naming the field, the value and what is allowed.
     """
-    kwargs = _fields(CameraConfig, "camera", table)
+    kwargs = _fields(cls, where, table)
     faults = kwargs.pop("faults", {})
-    fault_kwargs = {k: _value(f"camera.faults.{k}", k, v)
-                    for k, v in _fields(CameraFaults, "camera.faults", faults).items()}
-    built = {k: _value(f"camera.{k}", k, v) for k, v in kwargs.items()}
-    return CameraConfig(**built, faults=CameraFaults(**fault_kwargs))
+    fault_kwargs = {k: _value(f"{where}.faults.{k}", k, v)
+                    for k, v in _fields(CameraFaults, f"{where}.faults", faults).items()}
+    built = {k: _value(f"{where}.{k}", k, v) for k, v in kwargs.items()}
+    return cls(**built, faults=CameraFaults(**fault_kwargs))
