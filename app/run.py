@@ -41,7 +41,7 @@ from app.report import Reporter
 from app.signals import Interrupted, signals_raise
 from drivers.ros.config import node_config
 from drivers.ros.supervisor import CommandOutcome
-from edge.acquisition import RingWindows
+from edge.acquisition import Acquisition, LatestFrames, RingWindows
 from edge.commands import CartesianStep, Command
 from edge.decision import Decision, DecisionLayer
 from edge.errors import (
@@ -52,6 +52,7 @@ from edge.errors import (
     ModelError,
     SafetyError,
 )
+from edge.frames import LatestFrame
 from edge.kinematics import StepLimits, cartesian_step_target
 from edge.pipeline import NullSink, Pipeline
 from edge.ringbuffer import SampleRing
@@ -67,6 +68,9 @@ EXIT_USER, EXIT_RUNTIME, EXIT_SIGNAL = 2, 1, 130
 # The armband driver's counters that go into the sensor diagnostics status.
 SENSOR_DIAGNOSTICS = ("samples", "lost_notifications", "malformed", "reconnects", "stalls",
                       "disconnect_gap_samples", "battery")
+# A frame sensor's (the camera's) counters for the same status and the summary.
+FRAME_DIAGNOSTICS = ("state", "frames", "lost", "overwritten", "stale_refused", "stalls",
+                     "disconnects", "ended")
 
 
 # ---- sinks ---------------------------------------------------------------------------------
@@ -132,7 +136,7 @@ def load_model(profile: Profile) -> ModelInfo:
     fails here, before any sensor or robot starts.
     """
     try:
-        from edge.inference import Classifier
+        from edge.inference import load_recogniser
     except ImportError as exc:
         raise ModelError(f"edge.inference is not available ({exc}); the package is incomplete")\
             from None
@@ -143,24 +147,30 @@ def load_model(profile: Profile) -> ModelInfo:
             f"model manifest {path} not found (profile {profile.path.name}, model.manifest);"
             " run `make export` or point model.manifest at a manifest.json"
         )
-    clf = Classifier.from_manifest(path, variant=m.variant, threads=m.intra_threads,
-                                   spinning=m.spinning, force=m.force)
+    clf = load_recogniser(path, variant=m.variant, threads=m.intra_threads,
+                          spinning=m.spinning, force=m.force)
     labels = tuple(clf.classes)
     window = int(clf.window)
     sensor = profile.sensor
     check_model_fits_sensor(profile, clf.manifest)  # kind, mode and rate, before shapes
-    channels = int(sensor.channels)
-    if clf.channels != channels:
-        raise ModelError(f"{path}: the model takes {clf.channels} channels; the profile's"
-                         f" sensor (kind {sensor.kind}) gives {channels}")
-    probe = np.zeros((window, channels), dtype=sensor.dtype)
+    if clf.manifest.model_kind.acquisition == "frame":
+        # One black frame of the camera's size: it must run and find no hand.
+        shape: tuple[int, ...] = (sensor.height, sensor.width, 3)
+        probe = np.zeros(shape, dtype=np.uint8)
+    else:
+        channels = int(sensor.channels)
+        if clf.channels != channels:
+            raise ModelError(f"{path}: the model takes {clf.channels} channels; the profile's"
+                             f" sensor (kind {sensor.kind}) gives {channels}")
+        shape = (window, channels)
+        probe = np.zeros(shape, dtype=sensor.dtype)
     try:
         p = np.asarray(clf.predict(probe))
     except GestureEdgeError:
         raise
     except Exception as exc:  # onnxruntime raises its own types for a bad graph or shape
-        raise ModelError(f"{path} ({m.variant}): the model cannot take a ({window}, {channels})"
-                         f" window: {exc}") from None
+        raise ModelError(f"{path} ({m.variant}): the model cannot take a {shape} input:"
+                         f" {exc}") from None
     if p.shape != (len(labels),):
         raise ModelError(
             f"{path} ({m.variant}): the model outputs shape {p.shape} but the manifest names"
@@ -219,15 +229,24 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     sensor_cfg = profile.sensor
-    if sensor_cfg.kind != "myo":
-        raise ConfigError(f"edge-run wires sensor kind 'myo' only; {profile.path.name} has"
-                          f" sensor.kind = {sensor_cfg.kind!r}")
-    source = args.source or sensor_cfg.source
+    # The Myo is built with its BLE transport (a simulated armband for source sim) into a
+    # sample ring; every other kind from its section alone, into its latest-frame slot.
+    armband = sensor_cfg.kind == "myo"
+    if not armband:
+        if args.source is not None or args.sim_hci or args.sim_myo_arg:
+            raise ConfigError(f"--source, --sim-hci and --sim-myo-arg are for sensor kind 'myo';"
+                              f" {profile.path.name} has sensor.kind = {sensor_cfg.kind!r}")
+        if args.replay is not None:
+            if not hasattr(sensor_cfg, "with_replay"):
+                raise ConfigError(f"--replay: sensor kind {sensor_cfg.kind!r} does not replay")
+            sensor_cfg = sensor_cfg.with_replay(args.replay.resolve())
+            profile = dataclasses.replace(profile, sensor=sensor_cfg)
+    source = args.source or getattr(sensor_cfg, "source", None)
     model = load_model(profile)
     decision_cfg = profile.decision_config(model.labels)
     mapper = profile.mapper()
-    ring = SampleRing(int(profile.pipeline.ring_s * sensor_cfg.rate_hz), sensor_cfg.channels,
-                      sensor_cfg.dtype)
+    ring = (SampleRing(int(profile.pipeline.ring_s * sensor_cfg.rate_hz), sensor_cfg.channels,
+                       sensor_cfg.dtype) if armband else None)
     helpers: list[Subprocess] = []
     driver: Sensor | None = None
     node: Any = None
@@ -246,9 +265,16 @@ def _run(args: argparse.Namespace) -> int:
             sim: Subprocess | None = None
             robots_sim: Subprocess | None = None
             use_robots = not args.no_robots and bool(profile.robots.targets)
-            if source == "sim" and args.sim_hci:
+            transport_args: dict[str, Any] = {}
+            backend = "bleak"
+            if not armband:
+                if use_robots and profile.robots.simulate:
+                    robot_stats = args.sim_robot_stats or Path(tmpdir) / "robots.json"
+                    robots_sim = _start_sim_robots(profile, robot_stats)
+                    helpers.append(robots_sim)
+            elif source == "sim" and args.sim_hci:
                 # An armband simulator already running (tests with several armbands in range).
-                transport_args: dict[str, Any] = {"hci": args.sim_hci}
+                transport_args = {"hci": args.sim_hci}
                 backend = "bumble"
             elif source == "sim":
                 replay = args.replay or profile.replay_path
@@ -261,21 +287,12 @@ def _run(args: argparse.Namespace) -> int:
                                                               args.sim_myo_arg))
                 helpers.append(sim)
                 if use_robots and profile.robots.simulate:
-                    # Simulated robots stay on this machine unless the caller said otherwise.
-                    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
                     robot_stats = args.sim_robot_stats or Path(tmpdir) / "robots.json"
-                    robots_sim = Subprocess("edge-sim-robots",
-                                            sim_robots_argv(profile, robot_stats))
+                    robots_sim = _start_sim_robots(profile, robot_stats)
                     helpers.append(robots_sim)
                 served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
                 transport_args = {"hci": served.replace("tcp-server:", "tcp-client:", 1)}
                 backend = "bumble"
-            else:
-                transport_args = {}
-                backend = "bleak"
-            # The armband is picked by its address or name, real or simulated alike.
-            transport_args.update(address=sensor_cfg.address or None,
-                                  name=sensor_cfg.name or None)
 
             sink: Any
             if not use_robots:
@@ -293,19 +310,27 @@ def _run(args: argparse.Namespace) -> int:
                 node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
                 sink = RosSink(node, profile.arm.step_limits())
 
-            from drivers.myo.transport import make_transport
+            acquisition: Acquisition
+            if ring is not None:
+                from drivers.myo.transport import make_transport
 
-            driver = sensor_factory(sensor_cfg.kind)(
-                sensor_cfg, transport=make_transport(backend, **transport_args), ring=ring)
+                # The armband is picked by its address or name, real or simulated alike.
+                transport_args.update(address=sensor_cfg.address or None,
+                                      name=sensor_cfg.name or None)
+                driver = sensor_factory(sensor_cfg.kind)(
+                    sensor_cfg, transport=make_transport(backend, **transport_args), ring=ring)
+                acquisition = RingWindows(
+                    ring, window=model.window, stride=profile.pipeline.stride,
+                    reset_after_ns=sensor_cfg.silence_reset_ms * 1_000_000)
+            else:
+                driver, acquisition = _frame_sensor(profile, args.data)
             t0 = time.monotonic_ns()
             reporter = Reporter(sys.stdout, events, args.quiet, t0)
             if node is not None:
                 driver.add_state_listener(lambda old, new: node.set_sensor_link(new))
             driver.add_state_listener(reporter.on_sensor_state)
-            windows = RingWindows(ring, window=model.window, stride=profile.pipeline.stride,
-                                  reset_after_ns=sensor_cfg.silence_reset_ms * 1_000_000)
             pipeline = Pipeline(
-                windows, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
+                acquisition, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
                 queue_depth=profile.pipeline.queue_depth,
                 join_timeout_s=profile.pipeline.join_timeout_s,
                 on_decision=reporter.on_decision, on_refused=reporter.on_refused,
@@ -333,7 +358,7 @@ def _run(args: argparse.Namespace) -> int:
             alive: list[str] = []
             steps: list[tuple[str, Any]] = []
             if driver is not None and not driver_stopped:
-                steps.append(("armband driver stop", driver.stop))
+                steps.append((f"{sensor_cfg.kind} sensor stop", driver.stop))
             if pipeline is not None:
                 steps.append(("pipeline stop", lambda: alive.extend(pipeline.stop(drain=True))))
             if node is not None:
@@ -349,12 +374,15 @@ def _run(args: argparse.Namespace) -> int:
                 raise failure
             raise ModelError(f"the pipeline failed: {type(failure).__name__}: {failure}")
         extra: dict[str, Any] = {"model": model.description}
-        if driver is not None:
+        if driver is not None and armband:
             s = driver.stats()
             extra["sensor"] = (f"{s.get('samples', 0)} samples, lost notifications "
                                f"{s.get('lost_notifications', 0)}, reconnects "
                                f"{s.get('reconnects', 0)}, state {s.get('state')}, address"
                                f" {s.get('address')}")
+        elif driver is not None:
+            s = driver.stats()
+            extra["sensor"] = ", ".join(f"{k} {s.get(k)}" for k in FRAME_DIAGNOSTICS)
         if node is not None:
             extra["robots"] = node.counts()
         if robot_stats is not None:
@@ -364,6 +392,30 @@ def _run(args: argparse.Namespace) -> int:
         sys.stdout.write(reporter.summary(pipeline.stats.as_dict(), extra))
         sys.stdout.flush()
     return status
+
+
+def _start_sim_robots(profile: Profile, stats: Path) -> Subprocess:
+    """``edge-sim-robots`` for the profile's targets, writing its records to ``stats``."""
+    # Simulated robots stay on this machine unless the caller said otherwise.
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return Subprocess("edge-sim-robots", sim_robots_argv(profile, stats))
+
+
+def _frame_sensor(profile: Profile, data_root: Path | None) -> tuple[Sensor, LatestFrames]:
+    """The profile's frame sensor (the camera: ``drivers.camera``) from the sensor registry,
+    and the acquisition that reads its latest-frame slot. Builds only; nothing is opened."""
+    cfg = profile.sensor
+    kwargs: dict[str, Any] = {}
+    if cfg.kind == "camera":
+        # A relative replay resolves against the profile; --data replaces the script's root.
+        kwargs = {"base_dir": profile.path.parent, "data_root": data_root}
+    sensor = sensor_factory(cfg.kind)(cfg, **kwargs)
+    slot = getattr(sensor, "slot", None)
+    if not isinstance(slot, LatestFrame):
+        raise ConfigError(f"sensor kind {cfg.kind!r} has no latest-frame slot; edge-run reads"
+                          " frame sensors through one (edge.frames.LatestFrame)")
+    return sensor, LatestFrames(slot, max_age_ms=cfg.max_age_ms,
+                                reset_after_ns=cfg.silence_reset_ms * 1_000_000)
 
 
 def _shutdown(steps: list[tuple[str, Any]]) -> None:
@@ -394,18 +446,21 @@ def _supervise(args: argparse.Namespace, pipeline: Pipeline, driver: Sensor, nod
             elif sim.proc.poll() is not None:
                 raise DeviceError(f"the armband simulator exited (status {sim.proc.poll()})"
                                   f" before its replay ended{sim.stderr_text()}")
+        elif sim is None and ended_at is None and getattr(driver, "ended", False):
+            ended_at = now  # a non-looping camera replay (or video file) played its last frame
         if ended_at is not None and now - ended_at >= END_TAIL_S:
             return 0
         if node is not None and now - last_diag >= 1.0:
             last_diag = now
             stats = pipeline.stats
             link = driver.stats()
+            keys = SENSOR_DIAGNOSTICS if "samples" in link else FRAME_DIAGNOSTICS
             node.publish_diagnostics(
                 sensor_link=driver.state,
                 drops={k: q.dropped for k, q in pipeline.queues.items()},
                 latency_ms=reporter.recent_latency_ms(), model=model,
                 extra={"decisions": stats.decisions, "commands": stats.commands},
-                sensor={k: link.get(k) for k in SENSOR_DIAGNOSTICS},
+                sensor={k: link.get(k) for k in keys},
             )
         time.sleep(0.05)
 
