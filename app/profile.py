@@ -24,7 +24,7 @@ Schema (every table and field optional unless marked; see ``profiles/*.toml`` fo
 - ``[decision]`` ``labels``, ``threshold``, ``vote_window``, ``ci_counter``, ``ci_alpha``,
   ``ci_max``, ``rest``, ``stop_threshold``, ``repeat_s``, ``refractory_s``, ``min_hold_s``,
   ``require_agreement``
-- ``[map]`` ``preset`` myo10|shared7|shared7_cartesian|shared7_base|none and
+- ``[map]`` ``preset`` myo10|shared7|shared7_cartesian|shared7_base|fingers_base|none and
   ``[map.gestures]`` ``<gesture> = { kind = ..., ... }`` (see ``edge.mapping.parse_action``);
   gestures mapped to ``kind = "stop"`` are the stop gestures
 - ``[drive]`` ``max_v``, ``max_w``, ``max_acc``, ``max_alpha``, ``idle_s``, ``first_dt_s``

@@ -100,12 +100,28 @@ DEFAULT_MAPS: dict[str, dict[str, Command | None]] = {
         "hand_close": Stop(),
         "hand_open": None,
     },
+    # The camera's finger counts on the diff-drive base: the mobile-robot paper's five commands
+    # at fixed speeds (backward slower: the camera does not see behind). A held count repeats and
+    # the drive limiter raises the speed to its target at max_acc; a fist or an open palm stops.
+    # "none" is a frame with no hand in view (edge.hand_models.NO_HAND): rest, never a command.
+    "fingers_base": {
+        "none": None,
+        "0": Stop(),
+        "1": BaseVelocity(0.15, 0.0),  # forward
+        "2": BaseVelocity(-0.10, 0.0),  # backward
+        "3": BaseVelocity(0.0, 0.5),  # left (REP-103: counter-clockwise)
+        "4": BaseVelocity(0.0, -0.5),  # right
+        "5": Stop(),
+    },
 }
+#: The finger-count classifier's classes (models/hand-fingers) and the no-hand class.
+FINGERS_LABELS: tuple[str, ...] = ("0", "1", "2", "3", "4", "5", "none")
 PRESET_LABELS: dict[str, tuple[str, ...]] = {
     "myo10": MYO10_LABELS,
     "shared7": SHARED7_LABELS,
     "shared7_cartesian": SHARED7_LABELS,
     "shared7_base": SHARED7_LABELS,
+    "fingers_base": FINGERS_LABELS,
 }
 
 _ACTION_FIELDS: dict[str, tuple[str, ...]] = {
@@ -281,7 +297,8 @@ class GestureMapper:
 
 @dataclass(frozen=True)
 class MapConfig:
-    preset: Literal["myo10", "shared7", "shared7_cartesian", "shared7_base", "none"] = "shared7"
+    preset: Literal["myo10", "shared7", "shared7_cartesian", "shared7_base", "fingers_base",
+                    "none"] = "shared7"
     gestures: dict[str, Any] = field(default_factory=dict)
 
     def actions(self) -> dict[str, Command | None]:

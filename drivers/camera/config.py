@@ -189,7 +189,15 @@ class CameraSensorConfig(CameraConfig):
     @classmethod
     def from_table(cls, table: Mapping[str, Any]) -> CameraSensorConfig:
         """Validate a parsed ``[sensor]`` table (``ConfigError`` naming ``sensor.<field>``)."""
-        return camera_config_from_dict(table, cls=cls, where="sensor")
+        try:
+            return camera_config_from_dict(table, cls=cls, where="sensor")
+        except ConfigError as exc:
+            # The checks shared with [camera] name their field "camera.<field>"; in a profile
+            # the field is the sensor section's.
+            message = str(exc)
+            if message.startswith("camera."):
+                raise ConfigError("sensor." + message.removeprefix("camera.")) from None
+            raise
 
 
 _FLOAT_FIELDS |= {"connect_timeout_s"}
