@@ -9,7 +9,7 @@ PROFILE ?= profiles/dev-2core.toml
 STAMP   := $(VENV)/.installed
 EXTRAS  := edge,ros,ros-build,ble,export,dev
 
-.PHONY: venv run test export export-hands profile lint clean-venv
+.PHONY: venv run run-camera test export export-hands profile lint clean-venv
 
 venv: $(STAMP)
 
@@ -25,6 +25,10 @@ $(STAMP): pyproject.toml
 
 run: $(STAMP)
 	$(BIN)/edge-run --profile $(PROFILE) --data $(DATA)
+
+# The camera demo: replayed real photos of hands -> finger counts -> the simulated diff-drive base.
+run-camera: $(STAMP)
+	$(BIN)/edge-run --profile profiles/dev-camera.toml --data $(DATA)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -1,7 +1,12 @@
-"""``edge-run``: armband -> recogniser -> decisions -> robots, as a device profile says.
+"""``edge-run``: sensor -> recogniser -> decisions -> robots, as a device profile says.
 
     edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--duration S]
              [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet]
+
+The sensor is any kind in the sensor registry (``[sensor] kind``): the Myo armband (``myo``,
+with ``--source``) or a camera (``camera``, ``drivers.camera``: picamera2, V4L2 or a replay of
+images; ``--replay`` replaces its script, ``--data`` the script's root, and the run ends when a
+non-looping replay ends). The model is any kind in the model-kind registry that sensor feeds.
 
 It prints one line per decision (time, gesture, confidence, command, latency) and a summary at
 the end (counts, drops, latency percentiles). ``--events`` writes one JSON object per decision.
@@ -185,11 +190,13 @@ def load_model(profile: Profile) -> ModelInfo:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="edge-run",
-        description="Recognise Myo EMG gestures and drive the robots a device profile names.",
+        description="Recognise gestures from a Myo armband or a camera and drive the robots a"
+                    " device profile names.",
     )
     ap.add_argument("--profile", required=True, type=Path, help="profiles/NAME.toml")
-    ap.add_argument("--source", choices=("sim", "ble"), help="override sensor.source")
-    ap.add_argument("--replay", type=Path, help="override sensor.replay (simulator script)")
+    ap.add_argument("--source", choices=("sim", "ble"), help="override sensor.source (myo)")
+    ap.add_argument("--replay", type=Path,
+                    help="override sensor.replay (armband simulator or camera replay script)")
     ap.add_argument("--duration", type=float, help="stop after S seconds of streaming")
     ap.add_argument("--events", type=Path, help="write one JSON object per decision here")
     ap.add_argument("--data", type=Path,
