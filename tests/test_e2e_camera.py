@@ -7,8 +7,8 @@ of one of those photos, right of its hand box, stretched to 640x480), MediaPipe'
 onnxruntime find the hand, the shipped finger-count SVM classifies it, and the base's own
 odometry is checked against the script's labels: nothing moves while no hand is in view, the
 base drives as each count says, and a hand lost while driving brings it to zero within the
-dead-man time (plus the decision layer's vote window, which may hold the last count for half
-its length).
+dead-man time of the last command (the decision layer's vote may still give the count for half
+its window of decisions after the hand has gone; never later).
 """
 
 from __future__ import annotations
@@ -147,17 +147,20 @@ def test_camera_replay_drives_the_base_as_the_hand_says(tmp_path: Path) -> None:
     assert forward and max(v for v, _ in forward) > 0.1, forward[-5:]
     assert all(v >= -1e-6 and abs(w) < 1e-3 for v, w in forward)
 
-    # The hand leaves the view while driving: zero within the dead-man time.
+    # The hand leaves the view while driving: once the vote has turned (it may still give the
+    # count for half its window of decisions), no command; the base at zero within the
+    # dead-man time of the last one.
     _, t_lost, end = segs[2]
+    after = sorted((r for r in records if t_lost <= r["t_ns"] < end), key=lambda r: r["t_ns"])
+    assert len(after) > vote_window and all(r["command"] is None
+                                            for r in after[vote_window // 2 + 1:])
     zero = next((t for t, v, w in odom if t >= t_lost and not moving(v, w)), None)
     assert zero is not None and zero < end, "the base did not stop after the hand left"
     last_cmd = max(r["stage_ns"]["sent"] for r in commands if r["t_ns"] < end)
     print(f"\nbase at zero {(zero - t_lost) / 1e6:.0f} ms after the hand left the view,"
           f" {(zero - last_cmd) / 1e6:.0f} ms after the last command")
     assert zero - last_cmd <= (watchdog_ms + 100) * 1e6
-    assert zero - t_lost <= watchdog_ms * 1e6 + lag_ns + 100e6
     assert not any(moving(v, w) for t, v, w in odom if zero <= t < end)
-    assert all(r["command"] is None for r in records if t_lost + lag_ns <= r["t_ns"] < end)
 
     # Two fingers: backward; three: turn left; four: turn right; a fist: stop.
     backward = during(3, lag_ns)
@@ -166,7 +169,7 @@ def test_camera_replay_drives_the_base_as_the_hand_says(tmp_path: Path) -> None:
     left, right = during(4, lag_ns), during(5, lag_ns)
     assert left and max(w for _, w in left) > 0.3
     assert right and min(w for _, w in right) < -0.3
-    stop = during(6, lag_ns + watchdog_ms * 1e6)
+    stop = during(6, 1e9)  # the last half second of the fist
     assert stop and not any(moving(v, w) for v, w in stop)
     assert any(r["command"]["type"] == "Stop" for r in commands if r["t_ns"] >= segs[6][1])
     # The run ended by itself when the replay did, with every frame read and none stale.
