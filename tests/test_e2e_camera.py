@@ -24,7 +24,7 @@ from typing import Any
 import cv2
 import pytest
 import tomllib
-from test_e2e_run import edge_run, ros_probe
+from test_e2e_run import edge_run, edge_run_until, ros_probe
 
 REPO = Path(__file__).resolve().parents[1]
 PROFILE = REPO / "profiles" / "dev-camera.toml"
@@ -99,24 +99,13 @@ def replay_start_ns(stdout: str, records: list[dict]) -> int:
 
 
 def test_camera_replay_drives_the_base_as_the_hand_says(tmp_path: Path) -> None:
-    from nav_msgs.msg import Odometry
-    from rclpy.qos import qos_profile_sensor_data
-
     profile = tomllib.loads(PROFILE.read_text())
     watchdog_ms = profile["robots"]["watchdog_ms"]
     vote_window = profile["decision"]["vote_window"]
     data_root = write_data_root(tmp_path)
     script = write_script(tmp_path)
     odom: list[tuple[int, float, float]] = []
-
-    def subscribe(node: Any) -> None:
-        node.create_subscription(
-            Odometry, "/diff_drive_controller/odom",
-            lambda m: odom.append((time.monotonic_ns(), m.twist.twist.linear.x,
-                                   m.twist.twist.angular.z)),
-            qos_profile_sensor_data)
-
-    with ros_probe("e2e_camera_odom_probe", subscribe):
+    with ros_probe("e2e_camera_odom_probe", lambda node: subscribe_odometry(node, odom)):
         proc, records, robots = edge_run(tmp_path, PROFILE, "--replay", str(script),
                                          "--data", str(data_root))
     assert "hand-fingers/fp32" in proc.stdout
@@ -174,3 +163,55 @@ def test_camera_replay_drives_the_base_as_the_hand_says(tmp_path: Path) -> None:
     assert any(r["command"]["type"] == "Stop" for r in commands if r["t_ns"] >= segs[6][1])
     # The run ended by itself when the replay did, with every frame read and none stale.
     assert "ended True" in proc.stdout and "stale_refused 0" in proc.stdout
+
+
+def subscribe_odometry(node: Any, odom: list[tuple[int, float, float]]) -> None:
+    """Record (arrival time, forward velocity, angular velocity) of every base odometry message."""
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import qos_profile_sensor_data
+
+    node.create_subscription(
+        Odometry, "/diff_drive_controller/odom",
+        lambda m: odom.append((time.monotonic_ns(), m.twist.twist.linear.x,
+                               m.twist.twist.angular.z)),
+        qos_profile_sensor_data)
+
+
+@pytest.mark.parametrize(("fault", "state"), [("disconnect_after_s", "disconnected"),
+                                              ("stall_after_s", "stalled")])
+def test_a_camera_fault_while_driving_stops_the_base(tmp_path: Path, fault: str,
+                                                     state: str) -> None:
+    """The camera unplugged (or frozen) while the hand drives the base forward: the sensor-link
+    interlock stops the base, without waiting for the dead-man."""
+    watchdog_ms = tomllib.loads(PROFILE.read_text())["robots"]["watchdog_ms"]
+    data_root = write_data_root(tmp_path)
+    script = tmp_path / "forward.toml"
+    script.write_text(f'fps = {FPS}\n[[segment]]\nfile = "images/{Path(demo_photos()["1"]).name}"'
+                      '\nseconds = 30.0\nlabel = "1"\n')
+    text = PROFILE.read_text().replace('manifest = "../models/',
+                                       f'manifest = "{REPO / "models"}/')
+    profile = tmp_path / "camera-fault.toml"
+    # A sub-table of [sensor] may follow the other tables; the fault comes 4 s into the replay.
+    profile.write_text(text + f"\n[sensor.faults]\n{fault} = 4.0\n")
+    odom: list[tuple[int, float, float]] = []
+    link_down = re.compile(rf"sensor link streaming -> {state} \(t_ns (\d+)\)")
+
+    def stopped_after_fault(stdout: str) -> bool:
+        found = link_down.search(stdout)
+        return bool(found) and any(t >= int(found.group(1)) + 0.5e9 for t, _, _ in list(odom))
+
+    with ros_probe("e2e_camera_fault_probe", lambda node: subscribe_odometry(node, odom)):
+        proc, records, robots = edge_run_until(tmp_path, profile, stopped_after_fault,
+                                               "--replay", str(script), "--data", str(data_root))
+    found = link_down.search(proc.stdout)
+    assert found, proc.stdout[-2000:]
+    t_down = int(found.group(1))
+    before = [v for t, v, _ in odom if t_down - 300_000_000 <= t < t_down]
+    assert before and max(before) > 0.1, "the base was not driving when the camera failed"
+    zero = next((t for t, v, w in odom if t >= t_down and abs(v) < 1e-3 and abs(w) < 1e-3),
+                None)
+    assert zero is not None, "the base never stopped"
+    print(f"\nbase at zero {(zero - t_down) / 1e6:.1f} ms after the camera turned {state}")
+    assert zero - t_down <= (watchdog_ms + 100) * 1e6
+    assert not any(abs(v) > 1e-3 for t, v, _ in odom if zero <= t < t_down + 0.5e9)
+    assert robots["violations"] == 0
