@@ -33,6 +33,7 @@ import numpy as np
 
 from app.profile import Profile, check_model_fits_sensor, load_profile
 from drivers.myo.recordings import find_recordings, read_recording
+from drivers.ros import distro as ros_distro
 from edge.acquisition import RingWindows
 from edge.config import read_toml
 from edge.decision import DecisionLayer
@@ -364,6 +365,7 @@ def report(profile: Profile, cores: list[int], results: list[VariantResult], not
         f"- Python {platform.python_version()}, onnxruntime {_ort_version()}, numpy"
         f" {np.__version__}; sessions with explicit `intra_op_num_threads`, one inter-op"
         " thread, sequential execution, spinning off.",
+        f"- ROS 2: {ros_distro.describe()} (the end-to-end rows do not use ROS).",
         f"- Model: `{profile.model.manifest}` (profile variant `{profile.model.variant}`).",
         f"- Queries: {warmup} untimed warm-up, then {queries} timed batch-1 queries per row, on"
         " real windows of the shared recordings; percentiles from an HDR histogram (us).",

@@ -29,6 +29,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from app.doctor import Needs, NotReadyError, failures, preflight
 from app.launch import (
     Subprocess,
     describe_sim_robots,
@@ -39,6 +40,7 @@ from app.launch import (
 from app.profile import Profile, check_model_fits_sensor, load_profile
 from app.report import Reporter
 from app.signals import Interrupted, signals_raise
+from drivers.ros import distro as ros_distro
 from drivers.ros.config import node_config
 from edge.acquisition import RingWindows
 from edge.commands import CartesianStep, Command
@@ -209,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as exc:
         print(f"edge-run: stopped by {exc}", file=sys.stderr)
         return EXIT_SIGNAL
-    except (ConfigError, ModelError, DatasetError) as exc:
+    except (ConfigError, ModelError, DatasetError, NotReadyError) as exc:
         print(f"edge-run: {exc}", file=sys.stderr)
         return EXIT_USER
     except GestureEdgeError as exc:
@@ -224,6 +226,14 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"edge-run wires sensor kind 'myo' only; {profile.path.name} has"
                           f" sensor.kind = {sensor_cfg.kind!r}")
     source = args.source or sensor_cfg.source
+    # What the run needs of this machine (ROS 2, control_msgs, BLE, ...) is checked here, in
+    # this process, before any helper starts: a missing piece is one line, not a child's
+    # traceback (the helpers run this same interpreter and environment).
+    needs = Needs.of(profile, source, args.no_robots)
+    missing = failures(preflight(profile, needs))
+    if missing:
+        raise NotReadyError(missing, profile.path)
+    distro = ros_distro.detect().name if needs.robots else None
     model = load_model(profile)
     decision_cfg = profile.decision_config(model.labels)
     mapper = profile.mapper()
@@ -262,8 +272,10 @@ def _run(args: argparse.Namespace) -> int:
                                                               args.sim_myo_arg))
                 helpers.append(sim)
                 if use_robots and profile.robots.simulate:
-                    # Simulated robots stay on this machine unless the caller said otherwise.
-                    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+                    # Simulated robots stay on this machine unless the caller said otherwise
+                    # (the variable's name differs between Humble and later distros).
+                    for key, value in ros_distro.localhost_discovery_env(distro).items():
+                        os.environ.setdefault(key, value)
                     robot_stats = args.sim_robot_stats or Path(tmpdir) / "robots.json"
                     robots_sim = Subprocess("edge-sim-robots",
                                             sim_robots_argv(profile, robot_stats))
@@ -319,7 +331,7 @@ def _run(args: argparse.Namespace) -> int:
                 raise
             try:
                 status = _supervise(args, pipeline, driver, node, sim, model.description,
-                                    reporter)
+                                    reporter, distro)
             except Interrupted as exc:  # stop cleanly and still print the summary
                 print(f"edge-run: stopped by {exc}", file=sys.stderr)
                 status = EXIT_SIGNAL
@@ -357,6 +369,7 @@ def _run(args: argparse.Namespace) -> int:
                                f"{s.get('reconnects', 0)}, state {s.get('state')}, address"
                                f" {s.get('address')}")
         if node is not None:
+            extra["ros"] = ros_distro.describe()
             extra["robots"] = node.counts()
         if robot_stats is not None:
             extra["simulated robots"] = describe_sim_robots(robot_stats)
@@ -378,7 +391,8 @@ def _shutdown(steps: list[tuple[str, Any]]) -> None:
 
 
 def _supervise(args: argparse.Namespace, pipeline: Pipeline, driver: Sensor, node: Any,
-               sim: Subprocess | None, model: str, reporter: Reporter) -> int:
+               sim: Subprocess | None, model: str, reporter: Reporter,
+               distro: str | None = None) -> int:
     """Wait for the end: duration, end of replay, simulator exit or a failure. Polls at 20 Hz."""
     start = time.monotonic()
     ended_at: float | None = None
@@ -405,7 +419,8 @@ def _supervise(args: argparse.Namespace, pipeline: Pipeline, driver: Sensor, nod
                 sensor_link=driver.state,
                 drops={k: q.dropped for k, q in pipeline.queues.items()},
                 latency_ms=reporter.recent_latency_ms(), model=model,
-                extra={"decisions": stats.decisions, "commands": stats.commands},
+                extra={"decisions": stats.decisions, "commands": stats.commands,
+                       "ros_distro": distro or "unknown"},
                 sensor={k: link.get(k) for k in SENSOR_DIAGNOSTICS},
             )
         time.sleep(0.05)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from drivers.ros.interfaces.typehash import REFERENCE_HASHES
+
 pytestmark = pytest.mark.ros
 
 VENV = Path(sys.prefix)
@@ -29,24 +31,10 @@ REFERENCE = {
     ),
 }
 
-# RIHS01 hashes rosidl (Jazzy, rosidl 4.6.6) computes for the reference definitions; recorded so
-# a change in the definitions or the toolchain is seen.
-PINNED = {
-    "control_msgs/msg/GripperCommand":
-        "RIHS01_57eb8f326c9889ca8bb34ead82cc94cc09bf6bc5c3b6c09546dca3a00b589890",
-    "control_msgs/action/GripperCommand":
-        "RIHS01_e17c0e644eccf14bea84a0a93e0977182872c2eb7873ca6694900059b46dbc84",
-    "control_msgs/action/GripperCommand_Goal":
-        "RIHS01_607d9f41eb241e1922e90f02125e87ae6bfb78f7f64a71dc92630263d01f8b6d",
-    "control_msgs/action/GripperCommand_FeedbackMessage":
-        "RIHS01_392ff03fcd872f9dc2405cbeb2897fcf011ad9998458b6aa85c603b8a49e431d",
-    "control_msgs/action/ParallelGripperCommand":
-        "RIHS01_adfd3c1ebe8abc38ebcc0e454b6423d291d4010dd5697d14eca5b9be4726ae18",
-    "control_msgs/action/ParallelGripperCommand_Goal":
-        "RIHS01_412807b6b6acf2bf406fb0cf3b5c8f84286cd4e4d425734155aa1ff41caa0063",
-    "control_msgs/action/ParallelGripperCommand_FeedbackMessage":
-        "RIHS01_c61f4cf99d06c5a3e24bed17c2910bdf66a30d89461e2ac7b5fd538a34b022cc",
-}
+# RIHS01 hashes rosidl (Jazzy, rosidl 4.6.6) computes for the reference definitions; recorded in
+# the package (edge-doctor compares installed control_msgs with them) so a change in the
+# definitions or the toolchain is seen.
+PINNED = REFERENCE_HASHES
 
 
 def test_control_msgs_imports_without_sourcing() -> None:

@@ -15,6 +15,27 @@ import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
+# RIHS01 hashes rosidl (Jazzy, rosidl 4.6.6) computes for the control_msgs definitions the robots'
+# drivers were built from (shared/reference/ros-interfaces.md; the files in this folder). A peer
+# whose hash differs has other fields: edge-doctor compares the installed control_msgs with
+# these, and tests/test_ros_interfaces.py checks the definitions still give them.
+REFERENCE_HASHES = {
+    "control_msgs/msg/GripperCommand":
+        "RIHS01_57eb8f326c9889ca8bb34ead82cc94cc09bf6bc5c3b6c09546dca3a00b589890",
+    "control_msgs/action/GripperCommand":
+        "RIHS01_e17c0e644eccf14bea84a0a93e0977182872c2eb7873ca6694900059b46dbc84",
+    "control_msgs/action/GripperCommand_Goal":
+        "RIHS01_607d9f41eb241e1922e90f02125e87ae6bfb78f7f64a71dc92630263d01f8b6d",
+    "control_msgs/action/GripperCommand_FeedbackMessage":
+        "RIHS01_392ff03fcd872f9dc2405cbeb2897fcf011ad9998458b6aa85c603b8a49e431d",
+    "control_msgs/action/ParallelGripperCommand":
+        "RIHS01_adfd3c1ebe8abc38ebcc0e454b6423d291d4010dd5697d14eca5b9be4726ae18",
+    "control_msgs/action/ParallelGripperCommand_Goal":
+        "RIHS01_412807b6b6acf2bf406fb0cf3b5c8f84286cd4e4d425734155aa1ff41caa0063",
+    "control_msgs/action/ParallelGripperCommand_FeedbackMessage":
+        "RIHS01_c61f4cf99d06c5a3e24bed17c2910bdf66a30d89461e2ac7b5fd538a34b022cc",
+}
+
 
 def dependency_share_dirs(prefix: Path) -> dict[str, Path]:
     """Every interface package under ``prefix/share`` that has type description JSON files."""

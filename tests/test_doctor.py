@@ -1,0 +1,201 @@
+"""``edge-doctor`` and ``edge-run``'s preflight: each missing piece is named with its fix.
+
+Absence is simulated, never made by uninstalling: a child interpreter runs the command with an
+import blocker on ``sys.meta_path`` (``rclpy``, ``control_msgs``), or a test hands the checks a
+broken model folder or a narrower CPU set.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from app.doctor import Needs, check_cores, main
+from app.profile import load_profile, profile_from_dict
+from drivers.ros import distro
+
+REPO = Path(__file__).resolve().parents[1]
+DEV = REPO / "profiles" / "dev-2core.toml"
+
+# Runs ``module.main(argv)`` in a fresh interpreter in which importing any of BLOCKED fails as
+# if it were not installed (the way a venv without it behaves).
+BLOCKED_MAIN = textwrap.dedent("""
+    import importlib, sys
+    BLOCKED = set(sys.argv[1].split(","))
+
+    class Blocker:
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in BLOCKED:
+                raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+            return None
+
+    sys.meta_path.insert(0, Blocker())
+    module = importlib.import_module(sys.argv[2])
+    sys.exit(module.main(sys.argv[3:]))
+""")
+
+
+def run_blocked(blocked: str, module: str, *argv: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", BLOCKED_MAIN, blocked, module, *argv],
+                          capture_output=True, text=True, timeout=120, cwd=REPO)
+
+
+def failed_lines(out: str, name: str) -> list[str]:
+    lines = out.splitlines()
+    return [f"{line} || {lines[i + 1] if i + 1 < len(lines) else ''}"
+            for i, line in enumerate(lines) if line.startswith(f"[FAIL] {name}:")]
+
+
+@pytest.mark.ros
+def test_everything_present_exits_0(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--profile", str(DEV)]) == 0
+    out = capsys.readouterr().out
+    assert "[FAIL]" not in out
+    for name in ("python", "onnxruntime", "models", "cores", "rclpy", "ros distro", "rmw",
+                 "control_msgs", "ble", "camera"):
+        assert f"] {name}:" in out, name
+    assert "ros distro: jazzy" in out
+    assert "type hashes match the reference" in out
+    assert out.rstrip().endswith("the profile can run here")
+
+
+def test_missing_control_msgs_is_named_with_its_fix() -> None:
+    result = run_blocked("control_msgs", "app.doctor", "--profile", str(DEV))
+    assert result.returncode == 2, result.stdout + result.stderr
+    [line] = failed_lines(result.stdout, "control_msgs")
+    assert "No module named 'control_msgs'" in line
+    # This machine runs the PyPI wheels (x86_64): the fix is the in-project build.
+    assert "fix: pip install '.[ros,ros-build]' && python -m drivers.ros.interfaces.build" in line
+    assert "1 missing: the profile cannot run here" in result.stdout
+
+
+def test_missing_rclpy_is_named_with_its_fix() -> None:
+    result = run_blocked("rclpy", "app.doctor", "--profile", str(DEV))
+    assert result.returncode == 2, result.stdout + result.stderr
+    [line] = failed_lines(result.stdout, "rclpy")
+    assert "rclpy is not importable" in line and sys.executable in line
+    assert "fix: pip install '.[ros]'" in line and "make device-venv" in line
+    # Without rclpy nothing of ROS is checked further, and the rest is still reported.
+    assert "] rmw:" not in result.stdout and "] models:" in result.stdout
+
+
+def test_no_robots_needs_no_ros() -> None:
+    result = run_blocked("rclpy,control_msgs", "app.doctor", "--profile", str(DEV),
+                         "--no-robots")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "rclpy: not needed" in result.stdout
+
+
+def _profile_with_model(tmp_path: Path, manifest: Path) -> Path:
+    text = DEV.read_text(encoding="utf-8")
+    text = text.replace('manifest = "../models/emg-raw/manifest.json"',
+                        f'manifest = "{manifest}"')
+    text = text.replace('replay = "demo-script.toml"', f'replay = "{DEV.parent}/demo-script.toml"')
+    path = tmp_path / "dev-copy.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("damage", ["deleted", "altered"])
+def test_missing_or_altered_model_is_named_with_its_fix(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str) -> None:
+    models = tmp_path / "emg-raw"
+    shutil.copytree(REPO / "models" / "emg-raw", models)
+    int8 = models / _int8_file(load_profile(DEV).manifest_path)
+    if damage == "deleted":
+        int8.unlink()
+    else:
+        int8.write_bytes(int8.read_bytes() + b"\0")
+    profile = _profile_with_model(tmp_path, models / "manifest.json")
+    assert main(["--profile", str(profile), "--no-robots"]) == 2
+    [line] = failed_lines(capsys.readouterr().out, "models")
+    assert str(int8) in line
+    assert ("is missing" if damage == "deleted" else "differs from the manifest's") in line
+    assert "fix: make export" in line
+
+
+def _int8_file(manifest: Path) -> str:
+    from edge.manifest import load_manifest
+
+    return load_manifest(manifest).entry("int8").stages[0].file
+
+
+def test_a_missing_manifest_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    profile = _profile_with_model(tmp_path, tmp_path / "nowhere" / "manifest.json")
+    assert main(["--profile", str(profile), "--no-robots"]) == 2
+    [line] = failed_lines(capsys.readouterr().out, "models")
+    assert "nowhere" in line and "fix: make export" in line
+
+
+def test_cores_against_the_budget() -> None:
+    profile = profile_from_dict({"device": {"cores": 4}, "model": {
+        "manifest": "m.json", "intra_threads": 2}})
+    assert check_cores(profile, [0, 1, 2, 3]).status == "ok"
+    short = check_cores(profile, [0, 1])
+    assert short.status == "warn" and "device.cores = 2" in short.fix
+    starved = check_cores(profile, [0])
+    assert starved.status == "fail" and "model.intra_threads <= 1" in starved.fix
+
+
+def test_edge_run_stops_before_any_helper_with_one_line() -> None:
+    """The README's device-install failure: control_msgs missing -> one clear line, exit 2."""
+    result = run_blocked("control_msgs", "app.run", "--profile", str(DEV),
+                         "--data", str(REPO.parent / "shared" / "data"))
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("edge-run: control_msgs: not importable")
+    assert "to install: pip install '.[ros,ros-build]'" in lines[0]
+    assert "Traceback" not in result.stderr
+    # Nothing started: no decision lines, no summary.
+    assert result.stdout == ""
+
+
+# ---- Humble and Jazzy ----------------------------------------------------------------------
+
+
+def test_humble_refuses_the_parallel_gripper() -> None:
+    [p] = distro.profile_problems("humble", ("ur3", "gripper"), "ParallelGripperCommand",
+                                  "TwistStamped")
+    assert p.status == "fail" and 'gripper_interface = "GripperCommand"' in p.fix
+    assert distro.profile_problems("jazzy", ("ur3", "gripper"), "ParallelGripperCommand",
+                                   "TwistStamped") == []
+    assert distro.profile_problems("humble", ("ur3", "gripper"), "GripperCommand",
+                                   "TwistStamped") == []
+
+
+def test_a_plain_twist_base_on_jazzy_is_a_warning() -> None:
+    [p] = distro.profile_problems("jazzy", ("base",), "GripperCommand", "Twist")
+    assert p.status == "warn" and "TwistStamped" in p.fix
+    [h] = distro.profile_problems("humble", ("base",), "GripperCommand", "Twist")
+    assert h.status == "info" and "cmd_vel_unstamped" in h.detail
+
+
+def test_discovery_variable_per_distro() -> None:
+    assert distro.localhost_discovery_env("humble") == {"ROS_LOCALHOST_ONLY": "1"}
+    assert distro.localhost_discovery_env("jazzy") == {"ROS_AUTOMATIC_DISCOVERY_RANGE":
+                                                       "LOCALHOST"}
+
+
+@pytest.mark.ros
+def test_distro_detected_from_the_wheels_and_a_conflicting_env_shown(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("ROS_DISTRO", raising=False)
+    found = distro.detect()
+    assert (found.name, found.error) == ("jazzy", None)
+    assert found.distro_source == "the ros-jazzy-rclpy wheel"
+    assert found.origin == "the PyPI ROS 2 wheels in this venv" and found.has_type_hashes
+    monkeypatch.setenv("ROS_DISTRO", "humble")
+    assert "ROS_DISTRO=humble but rclpy is jazzy's" in distro.detect().conflict
+
+
+def test_needs_follow_the_command_line() -> None:
+    profile = load_profile(DEV)
+    assert Needs.of(profile).robots == ("ur3", "gripper")
+    assert Needs.of(profile, no_robots=True).robots == ()
+    assert Needs.of(profile, source="ble").source == "ble"
