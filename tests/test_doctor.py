@@ -144,8 +144,7 @@ def test_cores_against_the_budget() -> None:
 
 def test_edge_run_stops_before_any_helper_with_one_line() -> None:
     """The README's device-install failure: control_msgs missing -> one clear line, exit 2."""
-    result = run_blocked("control_msgs", "app.run", "--profile", str(DEV),
-                         "--data", str(REPO.parent / "shared" / "data"))
+    result = run_blocked("control_msgs", "app.run", "--profile", str(DEV))
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
