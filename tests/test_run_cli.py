@@ -220,8 +220,14 @@ def test_no_armband_is_a_clear_runtime_error(tmp_path: Path) -> None:
     p.write_text(f'[model]\nmanifest = "{manifest}"\n[sensor]\nsource = "ble"\nname = "NoSuchMyo"'
                  '\nconnect_timeout_s = 2.0\n[robots]\ntargets = []\n')
     proc = run_cli("--profile", str(p))
-    assert proc.returncode == 1
     assert "Traceback" not in proc.stderr
+    if not any(Path("/sys/class/bluetooth").glob("hci*")):
+        # No adapter at all: edge-run's preflight (app.doctor) refuses before connecting.
+        assert proc.returncode == 2
+        [line] = proc.stderr.strip().splitlines()
+        assert line.startswith("edge-run: bluetooth adapter: no adapter in /sys/class/bluetooth")
+        return
+    assert proc.returncode == 1
     assert proc.stderr.strip().splitlines()[-1].startswith("edge-run: armband")
     assert "warning" not in proc.stderr
 
