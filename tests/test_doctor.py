@@ -198,3 +198,47 @@ def test_needs_follow_the_command_line() -> None:
     assert Needs.of(profile).robots == ("ur3", "gripper")
     assert Needs.of(profile, no_robots=True).robots == ()
     assert Needs.of(profile, source="ble").source == "ble"
+
+
+def test_install_commands_follow_the_install_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app import doctor
+
+    system = distro.RosInstall(name="jazzy", origin="the system ROS 2 in /opt/ros/jazzy",
+                               rclpy_path=Path("/opt/ros/jazzy/lib/python3.12/site-packages"
+                                               "/rclpy/__init__.py"))
+    assert doctor.ros_install_fix(system, "control_msgs") == (
+        "sudo apt install ros-jazzy-control-msgs && source /opt/ros/jazzy/setup.bash"
+        " && make device-venv")
+    absent = distro.RosInstall(error="rclpy is not importable")
+    monkeypatch.setattr(doctor.platform, "machine", lambda: "x86_64")
+    assert doctor.ros_install_fix(absent).startswith("pip install '.[ros]'")
+    monkeypatch.setattr(doctor.platform, "machine", lambda: "aarch64")
+    assert doctor.ros_install_fix(absent).startswith(
+        "sudo apt install ros-jazzy-ros-base ros-jazzy-rmw-fastrtps-cpp ros-jazzy-control-msgs")
+    humble = distro.RosInstall(name="humble", error="rclpy is not importable")
+    assert "ros-humble-control-msgs" in doctor.ros_install_fix(humble, "control_msgs")
+
+
+@pytest.mark.ros
+def test_a_control_msgs_with_other_fields_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The installed type hashes are compared with the robots' drivers' (RIHS01, Jazzy)."""
+    from app import doctor
+
+    name = "control_msgs/action/GripperCommand"
+    other = dict(doctor.REFERENCE_HASHES, **{name: "RIHS01_" + "0" * 64})
+    monkeypatch.setattr(doctor, "REFERENCE_HASHES", other)
+    check = doctor.check_control_msgs(distro.detect(), "GripperCommand")
+    assert check.status == "fail"
+    assert name in check.detail and "RIHS01_" + "0" * 64 in check.detail
+    assert "--force" in check.fix
+
+
+@pytest.mark.ros
+def test_json_lists_every_check(capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    assert main(["--profile", str(DEV), "--json"]) == 0
+    checks = json.loads(capsys.readouterr().out)
+    assert {c["name"] for c in checks} >= {"python", "onnxruntime", "models", "rclpy",
+                                           "control_msgs"}
+    assert all(set(c) == {"name", "status", "detail", "fix"} for c in checks)

@@ -98,7 +98,7 @@ def detect() -> RosInstall:
         name, source = path.parts[3], f"rclpy's path {SYSTEM_ROOT / path.parts[3]}"
     else:
         for distro in KNOWN:
-            if _dist_version(f"ros-{distro}-rclpy") is not None:
+            if dist_version(f"ros-{distro}-rclpy") is not None:
                 name, source = distro, f"the ros-{distro}-rclpy wheel"
                 break
     env = _env_distro()
@@ -131,7 +131,8 @@ def _env_distro() -> str | None:
     return value or None
 
 
-def _dist_version(name: str) -> str | None:
+def dist_version(name: str) -> str | None:
+    """The installed version of distribution ``name``, or None."""
     try:
         return importlib.metadata.version(name)
     except importlib.metadata.PackageNotFoundError:
@@ -139,7 +140,7 @@ def _dist_version(name: str) -> str | None:
 
 
 def _wheel_version() -> str | None:
-    return _dist_version("ros-rclpy")
+    return dist_version("ros-rclpy")
 
 
 def profile_problems(distro: str | None, targets: tuple[str, ...], gripper_interface: str,
