@@ -37,7 +37,8 @@ ROS_PREFIX ?= ../ros-jazzy-prefix
 ros-prefix:
 	scripts/ros-prefix.sh $(ROS_PREFIX)
 
-doctor: $(STAMP)
+# No venv rebuild here: `make doctor VENV=.venv-device` checks a device venv as it is.
+doctor:
 	$(BIN)/edge-doctor --profile $(PROFILE)
 
 run: $(STAMP)
