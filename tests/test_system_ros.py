@@ -4,9 +4,10 @@
 The ROS 2 Jazzy wheels and control_msgs go into a prefix of their own (``scripts/ros-prefix.sh``)
 that plays the part of a device's ``/opt/ros/jazzy``; its ``setup.bash`` makes it visible the
 way the distro's does (PYTHONPATH, LD_LIBRARY_PATH, AMENT_PREFIX_PATH, ROS_DISTRO). The venv is
-made by ``scripts/device-venv.sh``, the README's device command. About 4 minutes on two busy
-cores (pip installs from the registry, a 60-80 s control_msgs build, a 30 s demo), so it is
-``slow``; ``GESTURE_EDGE_ROS_PREFIX=DIR`` reuses a prefix built before.
+made by ``scripts/device-venv.sh``, the README's device command. It took 4 min 38 s on two
+cores under a load of about 9, with an empty pip cache (pip installs, an 80 s control_msgs
+build, a 30 s demo), so it is ``slow``; ``GESTURE_EDGE_ROS_PREFIX=DIR`` reuses (or leaves) a
+prefix, and a run with one already built took 1 min 50 s.
 """
 
 from __future__ import annotations
