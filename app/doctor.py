@@ -296,23 +296,32 @@ def _scan(profile: Profile, scan_s: float) -> Check:
     return Check("armband", "ok", f"{hits[0].address} {hits[0].name!r} in range")
 
 
-def check_camera(profile: Profile) -> list[Check]:
-    videos = sorted(str(p) for p in Path("/dev").glob("video*"))
-    has_picam = _find("picamera2") is not None
-    detail = (f"picamera2 {'importable' if has_picam else 'absent'}; V4L2 devices:"
-              f" {', '.join(videos) or 'none'}")
+def camera_backend(profile: Profile) -> str | None:
+    """The camera backend a profile runs (``[camera]`` or a camera ``[sensor]``), or None."""
     camera = getattr(profile, "camera", None) or (
         profile.sensor if getattr(profile.sensor, "kind", "") == "camera" else None)
-    backend = str(getattr(getattr(camera, "backend", None), "value", "") or "")
-    if camera is None or backend in ("", "replay"):
+    backend = getattr(camera, "backend", None)
+    return None if backend is None else str(getattr(backend, "value", backend))
+
+
+def check_camera(backend: str | None, *, has_picamera2: bool | None = None,
+                 videos: list[str] | None = None) -> list[Check]:
+    """picamera2 and the V4L2 device nodes against the backend the profile runs (lists only)."""
+    if videos is None:
+        videos = sorted(str(p) for p in Path("/dev").glob("video*"))
+    if has_picamera2 is None:
+        has_picamera2 = _find("picamera2") is not None
+    detail = (f"picamera2 {'importable' if has_picamera2 else 'absent'}; V4L2 devices:"
+              f" {', '.join(videos) or 'none'}")
+    if backend in (None, "replay"):
         return [Check("camera", "info", detail + " (the profile needs no camera)")]
-    if backend == "picamera2" and not has_picam:
+    if backend == "picamera2" and not has_picamera2:
         return [Check("camera", "fail", detail, "sudo apt install python3-picamera2 (Raspberry"
                       " Pi OS / Ubuntu on a Pi) and make the venv with --system-site-packages")]
     if backend == "opencv" and not videos:
         return [Check("camera", "fail", detail, "plug in the camera; `v4l2-ctl"
                       " --list-devices` (apt install v4l-utils) shows what the kernel sees")]
-    return [Check("camera", "ok", detail)]
+    return [Check("camera", "ok", detail + f" (backend {backend})")]
 
 
 def available_cpus() -> list[int]:
@@ -372,7 +381,7 @@ def run_checks(profile: Profile, needs: Needs, *, scan_s: float | None = None,
         "cores": lambda: [check_cores(profile)],
         "ros": lambda: check_ros(needs),
         "ble": lambda: check_ble(needs, profile, scan_s),
-        "camera": lambda: check_camera(profile),
+        "camera": lambda: check_camera(camera_backend(profile)),
     }
     chosen = list(steps) if include is None else [k for k in steps if k in set(include)]
     return [c for key in chosen for c in steps[key]()]

@@ -242,3 +242,63 @@ def test_json_lists_every_check(capsys: pytest.CaptureFixture[str]) -> None:
     assert {c["name"] for c in checks} >= {"python", "onnxruntime", "models", "rclpy",
                                            "control_msgs"}
     assert all(set(c) == {"name", "status", "detail", "fix"} for c in checks)
+
+
+def test_camera_backends_against_what_is_there() -> None:
+    from app.doctor import check_camera
+
+    [none] = check_camera(None, has_picamera2=False, videos=[])
+    assert none.status == "info" and "needs no camera" in none.detail
+    [picam] = check_camera("picamera2", has_picamera2=False, videos=["/dev/video0"])
+    assert picam.status == "fail" and "sudo apt install python3-picamera2" in picam.fix
+    [usb] = check_camera("opencv", has_picamera2=False, videos=[])
+    assert usb.status == "fail" and "v4l2-ctl --list-devices" in usb.fix
+    [ok] = check_camera("opencv", has_picamera2=False, videos=["/dev/video0"])
+    assert ok.status == "ok" and "/dev/video0" in ok.detail
+
+
+def test_humble_is_checked_by_import_only() -> None:
+    from app.doctor import check_control_msgs
+
+    check = check_control_msgs(distro.RosInstall(name="humble"), "GripperCommand")
+    if check.status == "fail":  # no control_msgs in this venv: nothing to say about hashes
+        pytest.skip(check.detail)
+    assert check.status == "ok" and "humble has no type hashes" in check.detail
+
+
+# A fake system ROS: an rclpy package laid out as /opt/ros/<distro>/lib/pythonX.Y/site-packages.
+DETECT = textwrap.dedent("""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, sys.argv[2])
+    from drivers.ros import distro
+    distro.SYSTEM_ROOT = Path(sys.argv[1])
+    found = distro.detect()
+    print(found.name, "|", found.distro_source, "|", found.origin, "|", found.rclpy_version,
+          "|", found.error)
+""")
+
+
+@pytest.mark.parametrize("python", ["same", "other"])
+def test_a_system_ros_is_named_from_its_path(tmp_path: Path, python: str) -> None:
+    version = (f"python{sys.version_info.major}.{sys.version_info.minor}" if python == "same"
+               else "python3.10" if sys.version_info[:2] != (3, 10) else "python3.12")
+    root = tmp_path / "opt" / "ros"
+    site = root / "humble" / "lib" / version / "site-packages"
+    (site / "rclpy").mkdir(parents=True)
+    (site / "rclpy" / "__init__.py").write_text("")
+    (root / "humble" / "share" / "rclpy").mkdir(parents=True)
+    (root / "humble" / "share" / "rclpy" / "package.xml").write_text(
+        "<package><name>rclpy</name><version>3.3.16</version></package>")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "ROS_DISTRO"}
+    out = subprocess.run([sys.executable, "-c", DETECT, str(root), str(site)],
+                         capture_output=True, text=True, timeout=60, cwd=REPO, env=env)
+    assert out.returncode == 0, out.stderr
+    name, source, origin, rclpy_version, error = (p.strip() for p in out.stdout.split("|"))
+    assert (name, rclpy_version) == ("humble", "3.3.16")
+    assert source == f"rclpy's path {root / 'humble'}"
+    assert origin == f"the system ROS 2 in {root / 'humble'}"
+    if python == "same":
+        assert error == "None"
+    else:
+        assert f"built for {version}" in error and "distro's own python3" in error

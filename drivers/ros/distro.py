@@ -86,16 +86,21 @@ def detect() -> RosInstall:
                                 f" ({sys.executable})")
     path = Path(spec.origin).resolve()
     prefix = _prefix_of(path)
-    version = _wheel_version() or _version_from_share(prefix, "rclpy")
+    # The version the install itself records: a wheel's metadata (its share/ package.xml may
+    # be the upstream one), else the prefix's package.xml, as on a system ROS.
+    version = _version_from_share(prefix, "rclpy")
     if path.is_relative_to(Path(sys.prefix).resolve()):
+        version = _wheel_version() or version
         origin = "the PyPI ROS 2 wheels in this venv"
     elif path.is_relative_to(SYSTEM_ROOT):
         origin = f"the system ROS 2 in {prefix}"
     else:
         origin = f"the ROS 2 prefix {prefix} (outside this venv, on PYTHONPATH)"
     name, source = None, ""
-    if path.is_relative_to(SYSTEM_ROOT) and path.parts[3] in KNOWN:
-        name, source = path.parts[3], f"rclpy's path {SYSTEM_ROOT / path.parts[3]}"
+    under_system = path.relative_to(SYSTEM_ROOT).parts[0] if path.is_relative_to(SYSTEM_ROOT) \
+        else None
+    if under_system in KNOWN:
+        name, source = under_system, f"rclpy's path {SYSTEM_ROOT / under_system}"
     else:
         for distro in KNOWN:
             if dist_version(f"ros-{distro}-rclpy") is not None:
