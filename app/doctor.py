@@ -236,7 +236,7 @@ def check_control_msgs(found: ros_distro.RosInstall, interface: str) -> Check:
         return Check("control_msgs", "fail",
                      f"{where}; type hashes differ from the robots' drivers' for {differ}"
                      f" (installed {installed[differ[0]]}, expected"
-                     f" {REFERENCE_HASHES[differ[0]]}): the gripper would not match",
+                     f" {REFERENCE_HASHES[differ[0]]}): other fields, so goals would be misread",
                      "install the control_msgs your robots run (ros-<distro>-control-msgs), or"
                      " rebuild the project's: python -m drivers.ros.interfaces.build --venv"
                      f" {_venv_hint()} --force")
