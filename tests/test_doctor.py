@@ -7,6 +7,7 @@ broken model folder or a narrower CPU set.
 
 from __future__ import annotations
 
+import platform
 import shutil
 import subprocess
 import sys
@@ -45,6 +46,12 @@ def run_blocked(blocked: str, module: str, *argv: str) -> subprocess.CompletedPr
                           capture_output=True, text=True, timeout=120, cwd=REPO)
 
 
+def control_msgs_fix() -> str:
+    from app.doctor import ros_install_fix
+
+    return ros_install_fix(distro.detect(), "control_msgs")
+
+
 def failed_lines(out: str, name: str) -> list[str]:
     lines = out.splitlines()
     return [f"{line} || {lines[i + 1] if i + 1 < len(lines) else ''}"
@@ -69,8 +76,9 @@ def test_missing_control_msgs_is_named_with_its_fix() -> None:
     assert result.returncode == 2, result.stdout + result.stderr
     [line] = failed_lines(result.stdout, "control_msgs")
     assert "No module named 'control_msgs'" in line
-    # This machine runs the PyPI wheels (x86_64): the fix is the in-project build.
-    assert "fix: pip install '.[ros,ros-build]' && python -m drivers.ros.interfaces.build" in line
+    # The fix follows this machine's install path: on the PyPI wheels (x86_64) the in-project
+    # build, on a system ROS the distro's package (test_install_commands_follow_...).
+    assert f"fix: {control_msgs_fix()}" in line
     assert "1 missing: the profile cannot run here" in result.stdout
 
 
@@ -79,7 +87,10 @@ def test_missing_rclpy_is_named_with_its_fix() -> None:
     assert result.returncode == 2, result.stdout + result.stderr
     [line] = failed_lines(result.stdout, "rclpy")
     assert "rclpy is not importable" in line and sys.executable in line
-    assert "fix: pip install '.[ros]'" in line and "make device-venv" in line
+    if platform.machine() == "x86_64":
+        assert "fix: pip install '.[ros]'" in line and "make device-venv" in line
+    else:
+        assert "fix: sudo apt install ros-" in line and "make device-venv" in line
     # Without rclpy nothing of ROS is checked further, and the rest is still reported.
     assert "] rmw:" not in result.stdout and "] models:" in result.stdout
 
@@ -149,7 +160,7 @@ def test_edge_run_stops_before_any_helper_with_one_line() -> None:
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith("edge-run: control_msgs: not importable")
-    assert "to install: pip install '.[ros,ros-build]'" in lines[0]
+    assert f"to install: {control_msgs_fix()}" in lines[0]
     assert "Traceback" not in result.stderr
     # Nothing started: no decision lines, no summary.
     assert result.stdout == ""
