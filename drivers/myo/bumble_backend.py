@@ -30,8 +30,11 @@ _CENTRAL_ADDRESS = "F0:F1:F2:F3:F4:F5"
 # tried again within one connect(): a local open is cheap, and this bounds how long an adapter
 # that is back stays unused.
 ADAPTER_POLL_S = 0.2
-# A controller answers an HCI command in milliseconds; one silent for this long is gone, and
-# waiting longer would hold up stop() (bumble's own command timeout is open-ended).
+# A controller answers one HCI command in milliseconds; one silent for this long after a
+# disconnect request is gone, and waiting longer would hold up stop() (bumble's own command
+# timeout is open-ended). Used for the single disconnect command only: power-on is a sequence
+# of about 25 commands, each a round trip through the controller's process, and is bounded by
+# the connect timeout instead (see _open).
 HCI_REPLY_TIMEOUT_S = 2.0
 
 
@@ -89,14 +92,26 @@ class BumbleTransport(Transport):
                 await asyncio.sleep(ADAPTER_POLL_S)
         device = Device.with_hci("gesture-edge", hci.Address(_CENTRAL_ADDRESS),
                                  self._hci.source, self._hci.sink)
+        started = asyncio.get_running_loop().time()
         try:
-            await asyncio.wait_for(device.power_on(), HCI_REPLY_TIMEOUT_S)
+            # Bounded by the whole attempt's timeout, not by one command's: power-on is ~25
+            # HCI round trips through the controller's process (the simulator's, busy with
+            # its own loop), which on a loaded machine take seconds in all. Cutting it off
+            # early is worse than slow: the replies still in flight then arrive on the next
+            # connection to the same controller and trip that host's command matching
+            # (bumble: "Exception in on_packet", a later command never answered), so every
+            # retry fails again. A controller process that dies is seen at once
+            # (TransportLostError), so only one that is alive and silent waits this long.
+            await asyncio.wait_for(device.power_on(), timeout_s)
         except Exception as exc:  # a transport that opens but does not answer HCI commands
             await self._release()
             raise DeviceError(
                 f"the controller behind {self.hci_spec!r} did not answer its power-on commands"
-                f" ({type(exc).__name__}: {exc}); is it a Bluetooth controller?"
+                f" within {timeout_s:g} s ({type(exc).__name__}: {exc}); is it a Bluetooth"
+                " controller?"
             ) from exc
+        logger.debug("HCI transport %s opened and powered on in %.3f s", self.hci_spec,
+                     asyncio.get_running_loop().time() - started)
         self._device = device
         return device
 
@@ -170,11 +185,15 @@ class BumbleTransport(Transport):
             raise
 
     async def _connect(self, timeout_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        started = loop.time()
         device = await self._open(timeout_s)
         # Scan even when the address is known: only an advertising armband can be connected,
         # and bumble's virtual controller never completes a cancelled connection attempt to
         # one that is not advertising (asleep), which would wedge every later attempt.
         self._address = await self._scan(device, timeout_s)
+        logger.debug("armband %s found %.3f s into connect()", self._address,
+                     loop.time() - started)
         try:
             connection = await device.connect(
                 hci.Address(self._address), timeout=timeout_s
@@ -197,6 +216,8 @@ class BumbleTransport(Transport):
         # bumble's UUID compares 16-bit and 128-bit forms alike, so keep a flat list
         self._chars = [char for service in peer.services for char in service.characteristics]
         self._peer = peer
+        logger.debug("armband %s connected and discovered %.3f s into connect()",
+                     self._address, loop.time() - started)
 
     def _on_disconnection(self, _reason: int) -> None:
         self._connection = None

@@ -440,9 +440,12 @@ class MyoDriver(Sensor):
         assert self._link_down is not None
         self._link_down.clear()
         self._configured_ns = 0
+        started = time.monotonic()
         await self.transport.connect(self.connect_timeout_s)
+        logger.debug("setup: connected in %.3f s", time.monotonic() - started)
         self.firmware = p.parse_firmware_version(await self.transport.read(p.FIRMWARE_VERSION))
         self.battery = p.parse_battery(await self.transport.read(p.BATTERY_LEVEL)).percent
+        logger.debug("setup: facts read at %.3f s", time.monotonic() - started)
         self._emg_tracker.reset()
         self._imu_tracker.reset()
         # data of a new link after an earlier one: the first sample marks the outage's gap
@@ -459,6 +462,7 @@ class MyoDriver(Sensor):
             await self.transport.subscribe(p.IMU_DATA, self._on_imu)
         if self.classifier:
             await self.transport.subscribe(p.CLASSIFIER_EVENT, self._on_classifier)
+        logger.debug("setup: subscribed at %.3f s", time.monotonic() - started)
         await self.transport.write(p.COMMAND, p.encode_set_sleep_mode(
             p.SleepMode.NEVER_SLEEP if self.never_sleep else p.SleepMode.NORMAL))
         self._configured = True
@@ -466,6 +470,7 @@ class MyoDriver(Sensor):
             self.emg_mode, p.ImuMode.DATA if self.imu else p.ImuMode.NONE,
             p.ClassifierMode.ENABLED if self.classifier else p.ClassifierMode.DISABLED))
         self._configured_ns = time.monotonic_ns()
+        logger.debug("setup: modes set at %.3f s", time.monotonic() - started)
 
     async def _watchdog(self) -> None:
         """Turn silence into ``stalled``, and long silence into a reconnect."""
