@@ -168,7 +168,9 @@ class BumbleTransport(Transport):
 
     async def connect(self, timeout_s: float = 10.0) -> None:
         """See :meth:`Transport.connect`. A dead HCI transport is reopened first (waiting up
-        to ``timeout_s`` for it to come back); a failure that shows the transport is dead
+        to ``timeout_s`` for it to come back, and up to ``timeout_s`` more for the controller
+        to answer its power-on commands: milliseconds when idle, seconds through a loaded
+        simulator process); a failure that shows the transport is dead
         (closed by its far end, or a command left unanswered) closes it, so the next call
         opens a fresh one."""
         try:
