@@ -47,7 +47,11 @@ def test_device_profiles_state_what_issue_4_asks_rather_than_lean_on_defaults(
         path: Path) -> None:
     """Each names sensor, mode, model, threads, decision settings, robot targets, topics."""
     table = tomllib.loads(path.read_text(encoding="utf-8"))
-    for section, key in (("device", "cores"), ("sensor", "source"), ("sensor", "mode"),
+    # what names the sensor depends on its kind: an armband's source and mode, a camera's
+    # backend and size
+    kind = table.get("sensor", {}).get("kind", "myo")
+    sensor_keys = {"myo": ("source", "mode"), "camera": ("backend", "width", "height")}[kind]
+    for section, key in (("device", "cores"), *(("sensor", k) for k in sensor_keys),
                          ("model", "manifest"), ("model", "variant"),
                          ("model", "intra_threads"), ("decision", "threshold"),
                          ("robots", "targets"), ("robots", "watchdog_ms")):
