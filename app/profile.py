@@ -33,6 +33,9 @@ Schema (every table and field optional unless marked; see ``profiles/*.toml`` fo
 - ``[topics]`` every ROS topic / action name the node uses
 - ``[qos]`` ``reliability`` reliable, ``durability`` volatile, ``depth`` 1 (the only safe
   combination for robot commands; see ``drivers.ros.config.QosConfig``)
+- ``[sentences]`` sign sentences (``edge.sentences.SentenceSettings``: ``codebook`` and
+  ``signs`` required, ``confusion``, ``actions``, ``gesture_commands``, ``speak``, ...; paths
+  relative to the profile's folder); example ``profiles/dev-2core-sentences.toml``
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ from typing import Any, Literal
 import drivers.myo  # noqa: F401  (registers sensor kind "myo" and its [sensor] section)
 from drivers.myo.config import MyoSensorConfig
 from drivers.ros.config import QosConfig, RobotsConfig, TopicsConfig
-from edge.commands import Command
+from edge.commands import Command, Stop
 from edge.config import build, read_toml
 from edge.config import require as _require
 from edge.decision import DecisionConfig, DecisionSettings
@@ -61,6 +64,7 @@ from edge.mapping import (
     decision_config,
 )
 from edge.sensor import sensor_config_type
+from edge.sentences import SentenceLayer, SentenceSettings, build_layer, sentence_settings_from_dict
 
 DEFAULT_SENSOR_KIND = "myo"
 
@@ -166,6 +170,8 @@ class Profile:
     robots: RobotsConfig = RobotsConfig()
     topics: TopicsConfig = TopicsConfig()
     qos: QosConfig = QosConfig()
+    # Sign sentences on top of the decisions (issue 14); None: gestures command directly.
+    sentences: SentenceSettings | None = None
     path: Path = Path("profile.toml")
 
     def resolve(self, relative: str) -> Path:
@@ -201,8 +207,28 @@ class Profile:
         return decision_config(self.decision, self.map,
                                tuple(labels) if labels is not None else self.labels)
 
-    def mapper(self) -> GestureMapper:
-        return GestureMapper(self.actions(), DriveLimits(**dataclasses.asdict(self.drive)))
+    def mapper(self, *, stops_only: bool = False) -> GestureMapper:
+        """The gesture map's mapper; with ``stops_only`` only the stop gestures command."""
+        actions = self.actions()
+        if stops_only:
+            actions = {g: a for g, a in actions.items() if isinstance(a, Stop)}
+        return GestureMapper(actions, DriveLimits(**dataclasses.asdict(self.drive)))
+
+    @property
+    def signs_only(self) -> bool:
+        """Whether gestures are signs of sentences and command nothing but a stop themselves
+        (a ``[sentences]`` section with ``gesture_commands = false``)."""
+        return self.sentences is not None and not self.sentences.gesture_commands
+
+    def sentence_layer(self, labels: tuple[str, ...] | None = None) -> SentenceLayer | None:
+        """The ``[sentences]`` layer for a model with class names ``labels`` (None without the
+        section). Reads the codebook and confusion files it names, relative to the profile's
+        folder; ``ConfigError`` naming the field or file that is wrong."""
+        if self.sentences is None:
+            return None
+        labels = tuple(labels) if labels is not None else self.labels
+        return build_layer(self.sentences, labels, base=self.path.parent,
+                           decision=self.decision_config(labels))
 
 
 def load_profile(path: str | Path) -> Profile:
@@ -227,11 +253,17 @@ def profile_from_dict(table: Mapping[str, Any], path: str | Path = "profile.toml
     try:
         rest = dict(table)
         sensor = _sensor_section(rest.pop("sensor", {}))
+        sentences = rest.pop("sentences", None)
+        if sentences is not None:
+            if not isinstance(sentences, Mapping):
+                raise ConfigError(f"[sentences] must be a table, got {sentences!r}")
+            sentences = sentence_settings_from_dict(sentences)
         built: Profile = build("", Profile, rest)
-        profile = dataclasses.replace(built, sensor=sensor, path=path)
+        profile = dataclasses.replace(built, sensor=sensor, sentences=sentences, path=path)
         profile.actions()  # parse the map now, so a bad action fails at load
         if profile.labels:  # otherwise checked against the model's labels when it loads
             profile.decision_config()
+            profile.sentence_layer()
     except ConfigError as exc:
         raise ConfigError(f"profile {path}: {exc}") from None
     return profile

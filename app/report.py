@@ -14,6 +14,7 @@ import numpy as np
 from edge.commands import Command, command_to_dict
 from edge.decision import Decision
 from edge.errors import SafetyError
+from edge.sentences import SentenceEvent
 
 # Latencies kept for the summary: the newest 100 000 decisions (about 40 minutes).
 LATENCY_KEEP = 100_000
@@ -60,6 +61,7 @@ class Reporter:
         self.gestures: Counter[str] = Counter()
         self.commands: Counter[str] = Counter()
         self.refused: dict[int, str] = {}
+        self.sentences: Counter[str] = Counter()
 
     def on_sensor_state(self, old: str, new: str) -> None:
         """A line for every change of the sensor link (the sensor's thread)."""
@@ -93,6 +95,18 @@ class Reporter:
             if self.events is not None:
                 self.events.write(json.dumps(decision_json(decision, refused)) + "\n")
 
+    def on_sentence(self, event: SentenceEvent) -> None:
+        """A decision line and an ``--events`` record (``type`` "sentence") per sentence.
+
+        Printed even with ``--quiet``: a sentence is what the person said to the robot.
+        """
+        with self.lock:
+            self.sentences["repeat" if event.repeat else event.sentence or "-"] += 1
+            t = (event.t_ns - self.t0_ns) / 1e9
+            self.out.write(f"{t:8.3f} s  {event.line()}\n")
+            if self.events is not None:
+                self.events.write(json.dumps(event.to_json()) + "\n")
+
     def recent_latency_ms(self, n: int = 200) -> dict[str, float]:
         """p50/p99 of sample-to-sent over the last ``n`` decisions, for diagnostics."""
         with self.lock:
@@ -121,6 +135,9 @@ class Reporter:
         if self.commands:
             lines.append("  commands " + ", ".join(f"{g} {c}" for g, c in
                                                     self.commands.most_common()))
+        if self.sentences:
+            lines.append("  sentences " + ", ".join(f"{g} {c}" for g, c in
+                                                     self.sentences.most_common()))
         for key in ["total", *[k for k in self.latencies_ns if k != "total"]]:
             values = self.latencies_ns.get(key)
             if values:

@@ -5,6 +5,9 @@
 
 It prints one line per decision (time, gesture, confidence, command, latency) and a summary at
 the end (counts, drops, latency percentiles). ``--events`` writes one JSON object per decision.
+A profile with a ``[sentences]`` section spells sign sentences from the decisions
+(``edge.sentences``): one line and one record (``"type": "sentence"``) per sentence, also on
+the events topic; only the stop gestures and the sentences' own actions command the robots.
 With ``--source sim`` it starts the simulated armband (``firmware_sim.myo``, HCI over TCP on a
 free loopback port) and, when the profile's ``robots.simulate`` is true, the simulated robots
 (``edge-sim-robots``), both as subprocesses, and ends by itself when the replay script ends.
@@ -56,6 +59,7 @@ from edge.kinematics import StepLimits, cartesian_step_target
 from edge.pipeline import NullSink, Pipeline
 from edge.ringbuffer import SampleRing
 from edge.sensor import Sensor, sensor_factory
+from edge.sentences import SentenceEvent, SentenceLayer, SentenceSink, Speaker
 
 # How long the simulator may take to print READY (it imports bumble and opens a socket).
 SIM_READY_TIMEOUT_S = 20.0
@@ -112,6 +116,48 @@ class RosSink:
             )
         if outcome is not None and outcome.status == "refused":
             raise SafetyError(outcome.detail)
+
+
+def sentence_sink(inner: Any, layer: SentenceLayer, profile: Profile, reporter: Reporter,
+                  node: Any) -> SentenceSink:
+    """Wrap the command sink in the profile's sentence layer (``[sentences]``, issue 14).
+
+    Sentences are printed, written to ``--events`` and, with robots, published on the events
+    topic; a sentence that ``sentences.actions`` maps goes to ``inner`` as one more decision.
+    """
+    def on_event(event: SentenceEvent) -> None:
+        reporter.on_sentence(event)
+        if node is not None:
+            node.report_event(event.to_json())
+
+    settings = profile.sentences
+    assert settings is not None
+    # A mapper of its own, with every action: the pipeline's belongs to the decision thread
+    # (its drive ramp has state) and may hold the stops only; this one runs in the sink's.
+    return SentenceSink(_ReportActions(inner, reporter), layer, on_event=on_event,
+                        command_for=profile.mapper().command,
+                        speaker=Speaker.find() if settings.speak else None)
+
+
+class _ReportActions:
+    """Sends on; a sentence's own action decision (reason "sentence") is also reported like
+    the pipeline's decisions (decision line, ``--events`` record, summary counts)."""
+
+    def __init__(self, inner: Any, reporter: Reporter) -> None:
+        self.inner = inner
+        self.reporter = reporter
+
+    def send(self, decision: Decision) -> None:
+        if decision.reason != "sentence":
+            self.inner.send(decision)
+            return
+        try:
+            self.inner.send(decision)
+        except SafetyError as exc:
+            self.reporter.on_refused(decision, exc)
+            raise
+        finally:
+            self.reporter.on_decision(decision)
 
 
 # ---- model, data, sensor, robots ---------------------------------------------------------
@@ -225,7 +271,11 @@ def _run(args: argparse.Namespace) -> int:
     source = args.source or sensor_cfg.source
     model = load_model(profile)
     decision_cfg = profile.decision_config(model.labels)
-    mapper = profile.mapper()
+    # While spelling, a sign's own command never leaves the pipeline (a stop does).
+    mapper = profile.mapper(stops_only=profile.signs_only)
+    # Built before anything starts, so a bad codebook or confusion file fails first.
+    sentences = profile.sentence_layer(model.labels)
+    sentence_out: SentenceSink | None = None
     ring = SampleRing(int(profile.pipeline.ring_s * sensor_cfg.rate_hz), sensor_cfg.channels,
                       sensor_cfg.dtype)
     helpers: list[Subprocess] = []
@@ -302,6 +352,8 @@ def _run(args: argparse.Namespace) -> int:
             if node is not None:
                 driver.add_state_listener(lambda old, new: node.set_sensor_link(new))
             driver.add_state_listener(reporter.on_sensor_state)
+            if sentences is not None:
+                sink = sentence_out = sentence_sink(sink, sentences, profile, reporter, node)
             windows = RingWindows(ring, window=model.window, stride=profile.pipeline.stride,
                                   reset_after_ns=sensor_cfg.silence_reset_ms * 1_000_000)
             pipeline = Pipeline(
@@ -336,6 +388,10 @@ def _run(args: argparse.Namespace) -> int:
                 steps.append(("armband driver stop", driver.stop))
             if pipeline is not None:
                 steps.append(("pipeline stop", lambda: alive.extend(pipeline.stop(drain=True))))
+            if sentence_out is not None:
+                # A sentence still open is reported (never acted on: the run is stopping).
+                steps.append(("sentence finish", lambda: sentence_out.finish(
+                    time.monotonic_ns(), act=False)))
             if node is not None:
                 steps.append(("ROS node close", node.close))
             for h in reversed(helpers):

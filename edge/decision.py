@@ -166,6 +166,9 @@ class Decision:
     command: Command | None
     stage_ns: dict[str, int] = field(default_factory=dict)
     reason: str = ""
+    #: ``Verdict.accepted``: the gesture the counter holds accepted (a rest gesture too), or
+    #: None while it is still counting; the sentence layer spells from it.
+    accepted: str | None = None
 
     def latencies_ns(self) -> dict[str, int]:
         """Time spent between consecutive stages, keyed ``"<from>-><to>"``, plus ``total``."""

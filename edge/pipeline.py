@@ -291,7 +291,7 @@ class Pipeline:
                        if verdict.fire else None)
             item.stage_ns["decided"] = self.clock()
             item.decision = Decision(t, verdict.label, verdict.confidence, command,
-                                     item.stage_ns, verdict.reason)
+                                     item.stage_ns, verdict.reason, verdict.accepted)
             out.put(item)
 
     def _transmission(self) -> None:

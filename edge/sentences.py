@@ -775,19 +775,9 @@ class SentenceLayer:
         return None if observed is None else self.judge(observed)
 
     def update_decision(self, decision: Decision) -> SentenceEvent | None:
-        """``update`` for a pipeline ``Decision``.
-
-        ``Decision`` carries the window's own best label, not ``Verdict.accepted``. For the
-        firing reasons the two are equal when ``require_agreement`` is on (the profiles'
-        default); for "rest" the label may be anything, so the window counts as rest. A
-        ``Decision.accepted`` attribute, once the pipeline adds one, is used instead.
-        """
-        accepted = getattr(decision, "accepted", None)
-        if decision.reason == "rest":
-            return self._feed(decision.t_ns, None, decision.confidence, rest=True)
-        if decision.reason not in _SIGN_REASONS:
-            return self._feed(decision.t_ns, None, decision.confidence, rest=False)
-        return self.update(decision.t_ns, accepted or decision.gesture, decision.confidence)
+        """``update`` for a pipeline ``Decision`` (its ``accepted`` is ``Verdict.accepted``)."""
+        return self.update(decision.t_ns, accepted_sign_label(decision.reason, decision.accepted),
+                           decision.confidence)
 
     def update_verdict(self, verdict: Verdict) -> SentenceEvent | None:
         return self.update(verdict.t_ns, accepted_sign_label(verdict.reason, verdict.accepted),
@@ -898,18 +888,27 @@ class SentenceSink:
         if event is not None:
             self._emit(event, decision)
 
-    def finish(self, t_ns: int) -> SentenceEvent | None:
+    def finish(self, t_ns: int, *, act: bool = True) -> SentenceEvent | None:
+        """Close a sentence still open at the end of the stream and report it.
+
+        With ``act`` False its mapped robot command is not sent: at shutdown the robots are
+        being stopped, and a sentence cut short by the stop must not move one afterwards.
+        Blocks as long as ``inner.send`` does (``act``) or not at all.
+        """
         event = self.layer.finish(t_ns)
         if event is not None:
-            self._emit(event, None)
+            self._emit(event, None, act=act)
         return event
 
-    def _emit(self, event: SentenceEvent, decision: Decision | None) -> None:
+    def _emit(self, event: SentenceEvent, decision: Decision | None, *,
+              act: bool = True) -> None:
         self.events.append(event)
         if self.on_event is not None:
             self.on_event(event)
         if self.speaker is not None and event.say:
             self.speaker.say(event.say)
+        if not act:
+            return
         gesture = self.layer.settings.actions.get(event.sentence or "")
         if gesture is None or self.command_for is None:
             return

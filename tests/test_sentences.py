@@ -353,7 +353,8 @@ class _Inner:
 
 
 def _decision(t_ms: int, gesture: str, reason: str, command: Any = None) -> Decision:
-    return Decision(t_ms * MS, gesture, 0.95, command, {"sample": t_ms * MS}, reason)
+    # The counter holds the gesture accepted in every reason these tests use.
+    return Decision(t_ms * MS, gesture, 0.95, command, {"sample": t_ms * MS}, reason, gesture)
 
 
 def test_the_sink_spells_from_decisions_and_sends_mapped_actions(codebook: Codebook) -> None:
@@ -450,7 +451,8 @@ def replay_demo(myo_root: Path, tmp_path: Path) -> tuple[list[SentenceEvent], li
         t = (k * pre.stride + pre.window - 1) * 5 * MS  # newest sample, 200 Hz
         v = decision.update(t, p)
         command = mapper.command(v.fire, t) if v.fire else None
-        sink.send(Decision(t, v.label, v.confidence, command, {"sample": t}, v.reason))
+        sink.send(Decision(t, v.label, v.confidence, command, {"sample": t}, v.reason,
+                           v.accepted))
     sink.finish(t)
     return sink.events, inner.decisions, doc["expect"]
 

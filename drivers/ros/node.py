@@ -534,6 +534,11 @@ class EdgeRosNode:
         }
         self._events_pub.publish(String(data=json.dumps(event)))
 
+    def report_event(self, record: Mapping[str, Any]) -> None:
+        """Publish any other event record (e.g. a sentence, ``type`` "sentence") as JSON on
+        the events topic. Any thread; does not block. Not a heartbeat: only decisions are."""
+        self._events_pub.publish(String(data=json.dumps(dict(record))))
+
     def publish_diagnostics(
         self,
         *,
