@@ -1,0 +1,162 @@
+"""Sign sentences wired into the runtime (issue 14): the profile section, the run's output and,
+end to end, ``edge-run`` with the simulated armband replaying real EMG that spells sentences.
+
+The end-to-end test runs everything as processes: the armband simulator (bumble, HCI over
+TCP), ``edge-run`` with the shipped int8 model, the sentence layer of
+``profiles/dev-2core-sentences.toml`` and the ROS node, the simulated UR3 and Robotiq
+(``edge-sim-robots``), and a ROS node of this test process listening on the events topic.
+The sentences it must give are the ``[[expect]]`` tables of ``demo-sentences.toml``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import tomllib
+from test_e2e_run import edge_run, ros_probe
+
+from app.profile import load_profile
+from app.report import Reporter
+from edge.sentences import SentenceEvent, sentence_settings_from_dict
+
+REPO = Path(__file__).resolve().parents[1]
+PROFILE = REPO / "profiles" / "dev-2core-sentences.toml"
+SENTENCES = REPO / "profiles" / "sentences"
+DEMO = SENTENCES / "demo-sentences.toml"
+MANIFEST = REPO / "models" / "emg-raw" / "manifest.json"
+EXPECT_KEYS = ("sentence", "signs", "corrected", "next_state", "repeat")
+
+
+def test_the_sentence_profile_carries_the_emg_section_of_emg_signs() -> None:
+    """dev-2core-sentences.toml repeats emg-signs.toml's [sentences] (where its numbers are
+    explained); the two must name the same files and the same settings."""
+    profile = load_profile(PROFILE)
+    table = tomllib.loads((SENTENCES / "emg-signs.toml").read_text(encoding="utf-8"))
+    alone = sentence_settings_from_dict(table["sentences"])
+    ours = profile.sentences
+    assert ours is not None
+    assert ours.resolve(ours.codebook, PROFILE.parent).resolve() == \
+        alone.resolve(alone.codebook, SENTENCES).resolve()
+    assert ours.confusion is not None and alone.confusion is not None
+    assert ours.resolve(ours.confusion, PROFILE.parent).resolve() == \
+        alone.resolve(alone.confusion, SENTENCES).resolve()
+    assert {**vars(ours), "codebook": "", "confusion": ""} == \
+        {**vars(alone), "codebook": "", "confusion": ""}
+    assert profile.signs_only
+    # While spelling, only the stop gestures command (shared7 has none).
+    assert profile.mapper(stops_only=True).actions == {}
+
+
+def test_a_profile_without_sentences_keeps_gesture_commands() -> None:
+    profile = load_profile(REPO / "profiles" / "dev-2core.toml")
+    assert profile.sentences is None and not profile.signs_only
+    assert profile.sentence_layer() is None
+
+
+def test_a_bad_sentences_section_fails_at_load_naming_the_field(tmp_path: Path) -> None:
+    from edge.errors import ConfigError
+
+    text = PROFILE.read_text(encoding="utf-8")
+    # The map preset names the labels, so the codebook is read when the profile loads.
+    with pytest.raises(ConfigError, match="nowhere.toml"):
+        load_profile_text(tmp_path, text.replace('codebook = "sentences/codebook.toml"',
+                                                 'codebook = "nowhere.toml"'))
+    with pytest.raises(ConfigError, match="sentences.min_ratio = 0.5"):
+        load_profile_text(tmp_path, text.replace("min_ratio = 4.0", "min_ratio = 0.5"))
+    with pytest.raises(ConfigError, match="unknown field 'colour'"):
+        load_profile_text(tmp_path, text.replace("speak = false", "speak = false\ncolour = 1"))
+
+
+def load_profile_text(tmp_path: Path, text: str) -> Any:
+    path = tmp_path / "q.toml"
+    path.write_text(text, encoding="utf-8")
+    return load_profile(path)
+
+
+def test_the_reporter_prints_a_sentence_line_and_writes_its_record() -> None:
+    out, events = io.StringIO(), io.StringIO()
+    reporter = Reporter(out, events, quiet=True, t0_ns=0)
+    event = SentenceEvent(2_500_000_000, 1_000_000_000, "no", "no", ("5",), True, 0.95,
+                          (("no", 0.95), ("yes", 0.01)), False, "offered", "idle", "", "rest",
+                          "understood")
+    reporter.on_sentence(event)
+    assert out.getvalue() == f"   2.500 s  {event.line()}\n"  # printed even when quiet
+    assert json.loads(events.getvalue()) == event.to_json()
+    assert "sentences no 1" in reporter.summary({}, {})
+
+
+# ---- end to end ----------------------------------------------------------------------------
+
+
+def expected_sentences() -> list[dict[str, Any]]:
+    return [{k: ex.get(k, False if k in ("corrected", "repeat") else None) for k in EXPECT_KEYS}
+            for ex in tomllib.loads(DEMO.read_text(encoding="utf-8"))["expect"]]
+
+
+def sentence_view(record: dict[str, Any]) -> dict[str, Any]:
+    return {k: record[k] for k in EXPECT_KEYS}
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.skipif(not MANIFEST.is_file(), reason="no exported model in models/emg-raw")
+def test_edge_run_spells_the_demo_sentences_and_only_the_sentence_moves_a_robot(
+    tmp_path: Path, shared_data: Path
+) -> None:
+    from std_msgs.msg import String
+
+    from drivers.ros import qos
+
+    expected = expected_sentences()
+    on_topic: list[dict[str, Any]] = []
+
+    def subscribe(node: Any) -> None:
+        topic = load_profile(PROFILE).topics.events
+        node.create_subscription(String, topic, lambda m: on_topic.append(json.loads(m.data)),
+                                 qos.EVENTS)
+
+    with ros_probe("sentence_events_probe", subscribe):
+        proc, records, robots = edge_run(tmp_path, PROFILE, "--data", str(shared_data))
+        # edge-run has ended; what it published may still be on its way to this process.
+        deadline = time.monotonic() + 20.0
+        while (sum(r.get("type") == "sentence" for r in on_topic) < len(expected)
+               and time.monotonic() < deadline):
+            time.sleep(0.05)
+        received = list(on_topic)
+
+    # The --events file: one record per sentence, as the script expects, in order.
+    sentences = [r for r in records if r.get("type") == "sentence"]
+    assert [sentence_view(r) for r in sentences] == expected, proc.stdout[-3000:]
+    corrected = next(r for r in sentences if r["corrected"])
+    assert corrected["sentence"] == "no" and corrected["candidates"][0]["sentence"] == "no"
+    garbled = sentences[-1]
+    assert garbled["repeat"] and garbled["sentence"] is None
+    # The events topic carries the same sentences.
+    assert [sentence_view(r) for r in received if r.get("type") == "sentence"] == expected
+    # The decision lines print them.
+    assert proc.stdout.count(" sentence [") == len(expected)
+    assert "please repeat" in proc.stdout
+
+    # Only the sentence "place it in my hand" commanded, through the ordinary command path:
+    # the sign gestures' own commands (wrist flexion / extension jog the arm in shared7)
+    # never left the pipeline.
+    commands = [r for r in records if r.get("type") != "sentence" and r["command"] is not None]
+    assert [(r["gesture"], r["command"]["type"]) for r in commands] == [
+        ("sentence:place_hand", "GripperCommand")]
+    place = next(r for r in sentences if r["sentence"] == "place_hand")
+    assert commands[0]["t_ns"] == place["t_ns"]
+    assert [(r["gesture"], r["command"]["type"]) for r in received
+            if r.get("type") != "sentence" and r.get("command")] == [
+        ("sentence:place_hand", "GripperCommand")]
+    # The robots' own records: the gripper got one goal, open; the arm stayed at home.
+    from firmware_sim.robots.ur3 import HOME
+
+    assert robots["violations"] == 0
+    assert [h["goal_rad"] for h in robots["robotiq"]["history"]] == [0.0]
+    for got, home in zip(robots["ur3"]["positions"], HOME, strict=True):
+        assert got == pytest.approx(home, abs=1e-3)
