@@ -38,6 +38,7 @@ from export.metrics import merge_scores, scores
 from export.train import Log
 
 VARIANTS = ("fp32", "int8", "baseline")
+PIPELINES = ("windows", "sentences")
 
 
 def predict_recordings(clf: Classifier, recordings: Sequence[Recording],
@@ -219,7 +220,19 @@ def _parse_cycles(text: str) -> list[int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # ``--pipeline sentences`` hands every other argument to the sentence evaluator.
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--pipeline", choices=PIPELINES, default="windows")
+    known, rest = pre.parse_known_args(argv)
+    if known.pipeline == "sentences":
+        from export.sentences_eval import main as sentences_main
+
+        return sentences_main(rest, prog="edge-eval --pipeline sentences")
     ap = argparse.ArgumentParser(prog="edge-eval", description=__doc__.split("\n")[0])
+    ap.add_argument("--pipeline", choices=PIPELINES, default="windows",
+                    help="windows: per-window accuracy (this command's protocols); sentences:"
+                         " sign sentences through the sentence layer (export.sentences_eval;"
+                         " see `edge-eval --pipeline sentences --help`)")
     ap.add_argument("--model", required=True, help="model folder or its manifest.json")
     ap.add_argument("--dataset", required=True, type=Path,
                     help="root laid out as <person>/<session>/classe_<i>.dat")

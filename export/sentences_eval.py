@@ -1,5 +1,5 @@
-"""Sentence accuracy on held-out people: ``python -m export.sentences_eval`` (the function
-``evaluate_sentences_per_user`` is what ``edge-eval --pipeline sentences`` is to call).
+"""Sentence accuracy on held-out people: ``edge-eval --pipeline sentences`` (the same command
+line as ``python -m export.sentences_eval``; the function is ``evaluate_sentences_per_user``).
 
 For each person: calibrate the shipped model on the calibration cycles with ``edge-calibrate``'s
 method (as ``edge-eval --protocol per-user`` does), then spell every sentence of a script by
@@ -267,8 +267,10 @@ def confusion_text(conf: Confusion) -> str:
             f'{json.dumps(doc["source"])},\n  "counts": [\n{rows}\n  ]\n}}\n')
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m export.sentences_eval",
+def main(argv: Sequence[str] | None = None,
+         prog: str = "python -m export.sentences_eval") -> int:
+    """The sentence evaluator's command line (also ``edge-eval --pipeline sentences``)."""
+    ap = argparse.ArgumentParser(prog=prog,
                                  description=__doc__.split("\n")[0])
     ap.add_argument("--model", required=True, help="model folder or its manifest.json")
     ap.add_argument("--dataset", required=True, type=Path,
@@ -278,7 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "persons (JSON for sentences.confusion) and exit")
     ap.add_argument("--sentences", type=Path,
                     help="TOML file with the [sentences] section (profiles/sentences/"
-                         "emg-signs.toml)")
+                         "emg-signs.toml; default: --profile when it has one)")
     ap.add_argument("--profile", type=Path,
                     help="device profile whose [decision] settings to use")
     ap.add_argument("--script", type=Path, help="sentence script TOML")
@@ -295,6 +297,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="also write the result as JSON here")
     args = ap.parse_args(argv)
     try:
+        if args.write_confusion is None:  # checked before the (slow) dataset is read
+            if (args.sentences is None and args.profile is not None
+                    and "sentences" in read_toml(args.profile, "profile")):
+                args.sentences = args.profile
+            missing = [f"--{n}" for n in ("sentences", "profile", "script")
+                       if getattr(args, n) is None]
+            if missing:
+                raise ConfigError(f"{', '.join(missing)} required (unless --write-confusion)")
         manifest = load_manifest(args.model)
         ds = load_dataset(args.dataset, channels=manifest.preprocessing.channels)
         persons = eval_persons(manifest, ds, args.persons.split(",") if args.persons else None,
@@ -304,10 +314,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.write_confusion.write_text(confusion_text(conf))
             print(f"wrote {args.write_confusion}: {conf.source}")
             return 0
-        missing = [f"--{n}" for n in ("sentences", "profile", "script")
-                   if getattr(args, n) is None]
-        if missing:
-            raise ConfigError(f"{', '.join(missing)} required (unless --write-confusion)")
         table = read_toml(args.sentences, "sentences settings")
         if "sentences" not in table:
             raise ConfigError(f"{args.sentences} has no [sentences] table")
@@ -320,7 +326,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.script, calibration_cycles=cycles, calibration_session=args.calibration_session,
             variant=args.variant, confusion_source=args.confusion, threads=args.threads)
     except (GestureEdgeError, ValueError) as exc:
-        print(f"sentences_eval: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     p = result["pooled"]
     print(f"pooled: {p['sentences']} sentences: {p['sentence_accuracy'] * 100:.1f} % right, "

@@ -160,3 +160,19 @@ def test_edge_run_spells_the_demo_sentences_and_only_the_sentence_moves_a_robot(
     assert [h["goal_rad"] for h in robots["robotiq"]["history"]] == [0.0]
     for got, home in zip(robots["ur3"]["positions"], HOME, strict=True):
         assert got == pytest.approx(home, abs=1e-3)
+
+
+@pytest.mark.parametrize(("profile", "missing"), [
+    ("dev-2core.toml", "--sentences, --script required"),
+    # A profile with a [sentences] section supplies it.
+    ("dev-2core-sentences.toml", "edge-eval --pipeline sentences: --script required"),
+])
+def test_edge_eval_hands_the_sentences_pipeline_to_the_sentence_evaluator(
+    profile: str, missing: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from export.evaluate import main
+
+    status = main(["--pipeline", "sentences", "--model", str(MANIFEST.parent), "--dataset",
+                   "unused", "--profile", str(REPO / "profiles" / profile)])
+    assert status == 2
+    assert missing in capsys.readouterr().err
