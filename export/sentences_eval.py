@@ -19,10 +19,11 @@ accuracy, per person and pooled.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -33,13 +34,14 @@ from edge.config import build, read_toml
 from edge.decision import DecisionConfig, DecisionLayer, DecisionSettings
 from edge.errors import ConfigError, DatasetError, GestureEdgeError
 from edge.inference import Classifier
-from edge.manifest import load_manifest
+from edge.manifest import Manifest, load_manifest
 from edge.mapping import MapConfig, decision_config
 from edge.preprocess import sliding_windows
 from edge.sentences import (
     Codebook,
     Confusion,
     ScriptedSentence,
+    SentenceEvent,
     SentenceSettings,
     build_layer,
     load_codebook,
@@ -200,32 +202,15 @@ def evaluate_sentences_per_user(model: str | Path, ds: Dataset, persons: Sequenc
     codebook = load_codebook(settings.resolve(settings.codebook, settings_base))
     script = load_script(script_path, codebook)
     per_person: dict[str, Any] = {}
-    pooled_script: list[ScriptedSentence] = []
-    pooled_events = []
-    shift = 0
+    streams = []
     with tempfile.TemporaryDirectory(prefix="sentences-eval-") as tmpdir:
-        tmp = Path(tmpdir)
         for person in persons:
-            cal, test, protocol = split_for_person(ds, person, calibration_session,
-                                                   calibration_cycles)
-            folder = calibrate(manifest, cal, classes, tmp / person,
-                               CalibrationConfig(threads=threads), log=lambda s: None)
-            clf = Classifier.from_manifest(folder.out, variant, threads=threads, force=True)
-            if confusion_source == "calibration-cv":
-                confusion: Confusion | None = calibration_confusion(
-                    manifest.path, cal, classes, tmp / f"{person}-cv", variant, threads)
-            elif confusion_source == "calibration-fit":
-                pred, y, _ = predict_recordings(clf, cal)
-                confusion = Confusion.from_predictions(y, pred, classes, "calibration fit")
-            else:
-                confusion = None
-            layer = build_layer(settings, classes, base=settings_base, decision=decision_cfg,
-                                confusion=confusion)
-            samples, sentences = spell(script, codebook, settings, test, classes)
-            t, probs = stream_probabilities(clf, samples)
-            events = replay_sentences(t, probs, layer, DecisionLayer(decision_cfg), sentences)
-            score = score_sentences(sentences, events, codebook)
-            score["protocol"] = protocol
+            stream = prepare_person(manifest, ds, person, settings, codebook, script,
+                                    Path(tmpdir), calibration_cycles=calibration_cycles,
+                                    calibration_session=calibration_session, variant=variant,
+                                    confusion_source=confusion_source, threads=threads)
+            streams.append(stream)
+            score = stream.score(settings, settings_base, decision_cfg, codebook)
             per_person[person] = score
             log(f"  {person}: sentences {score['sentence_accuracy'] * 100:.1f} % right, "
                 f"{score['repeat_rate'] * 100:.1f} % repeat, "
@@ -233,19 +218,126 @@ def evaluate_sentences_per_user(model: str | Path, ds: Dataset, persons: Sequenc
                 f"{score['missed_rate'] * 100:.1f} % missed; signs "
                 f"{score['sign_accuracy'] * 100:.1f} % ({score['sentences']} sentences, "
                 f"{score['corrected_right']} right after correction)")
-            # Pool on one time line so intervals of different persons never overlap.
-            pooled_script += [ScriptedSentence(s.command, s.state, s.t_start_ns + shift,
-                                               s.t_end_ns + shift) for s in sentences]
-            pooled_events += [replace(e, t_ns=e.t_ns + shift, t_start_ns=e.t_start_ns + shift)
-                              for e in events]
-            shift += int(t[-1]) + 10**12
-    pooled = score_sentences(pooled_script, pooled_events, codebook)
-    pooled.pop("rows")
+    pooled = pooled_score(streams, settings, settings_base, decision_cfg, codebook)
     for p in per_person.values():
         p.pop("rows")
     return {"pooled": pooled, "per_person": per_person, "variant": variant,
             "confusion_source": confusion_source, "script": str(script_path),
             "profile": str(profile_path), "model": str(model)}
+
+
+@dataclass
+class PersonStream:
+    """One person's spelled test stream through their calibrated model: what the sentence
+    layer's settings are compared on without calibrating again."""
+
+    person: str
+    protocol: str
+    confusion: Confusion | None
+    t_ns: np.ndarray
+    probabilities: np.ndarray
+    sentences: list[ScriptedSentence]
+
+    def events(self, settings: SentenceSettings, base: Path, decision_cfg: DecisionConfig
+               ) -> list[SentenceEvent]:
+        layer = build_layer(settings, decision_cfg.labels, base=base, decision=decision_cfg,
+                            confusion=self.confusion)
+        return replay_sentences(self.t_ns, self.probabilities, layer,
+                                DecisionLayer(decision_cfg), self.sentences)
+
+    def score(self, settings: SentenceSettings, base: Path, decision_cfg: DecisionConfig,
+              codebook: Codebook) -> dict[str, Any]:
+        score = score_sentences(self.sentences, self.events(settings, base, decision_cfg),
+                                codebook)
+        score["protocol"] = self.protocol
+        return score
+
+
+def prepare_person(manifest: Manifest, ds: Dataset, person: str, settings: SentenceSettings,
+                   codebook: Codebook, script: SentenceScript, tmp: Path, *,
+                   calibration_cycles: Sequence[int], calibration_session: str | None,
+                   variant: str, confusion_source: str, threads: int) -> PersonStream:
+    """Calibrate on the person's calibration data, count the confusions as
+    ``confusion_source`` says, spell the script from the test recordings and run the model
+    over every window. Blocks about a minute on two cores (three calibrations)."""
+    classes = tuple(ds.classes)
+    cal, test, protocol = split_for_person(ds, person, calibration_session, calibration_cycles)
+    folder = calibrate(manifest, cal, classes, tmp / person, CalibrationConfig(threads=threads),
+                       log=lambda s: None)
+    clf = Classifier.from_manifest(folder.out, variant, threads=threads, force=True)
+    if confusion_source == "calibration-cv":
+        confusion: Confusion | None = calibration_confusion(
+            manifest.path, cal, classes, tmp / f"{person}-cv", variant, threads)
+    elif confusion_source == "calibration-fit":
+        pred, y, _ = predict_recordings(clf, cal)
+        confusion = Confusion.from_predictions(y, pred, classes, "calibration fit")
+    else:
+        confusion = None
+    samples, sentences = spell(script, codebook, settings, test, classes)
+    t, probs = stream_probabilities(clf, samples)
+    return PersonStream(person, protocol, confusion, t, probs, sentences)
+
+
+def pooled_score(streams: Sequence[PersonStream], settings: SentenceSettings, base: Path,
+                 decision_cfg: DecisionConfig, codebook: Codebook) -> dict[str, Any]:
+    """Every person's sentences scored together, on one time line so that the intervals of
+    different persons never overlap."""
+    script: list[ScriptedSentence] = []
+    events: list[SentenceEvent] = []
+    shift = 0
+    for st in streams:
+        script += [ScriptedSentence(s.command, s.state, s.t_start_ns + shift, s.t_end_ns + shift)
+                   for s in st.sentences]
+        events += [replace(e, t_ns=e.t_ns + shift, t_start_ns=e.t_start_ns + shift)
+                   for e in st.events(settings, base, decision_cfg)]
+        shift += int(st.t_ns[-1]) + 10**12
+    pooled = score_sentences(script, events, codebook)
+    pooled.pop("rows")
+    return pooled
+
+
+def sweep_sentences(model: str | Path, ds: Dataset, persons: Sequence[str],
+                    settings: SentenceSettings, settings_base: Path, profile_path: Path,
+                    script_path: Path, grid: Mapping[str, Sequence[Any]], *,
+                    calibration_cycles: Sequence[int] = (0, 1),
+                    calibration_session: str | None = None, variant: str = "int8",
+                    confusion_source: str = "calibration-cv", threads: int = 2,
+                    log: Log = print) -> dict[str, Any]:
+    """Compare sentence settings (every combination of ``grid``: field -> values) on
+    ``persons``, pooled; for choosing settings on people who are not test people.
+
+    Each person is calibrated once (``prepare_person``); each setting then costs one replay
+    of the decision and sentence layers (seconds). The choice: the most sentences right, then
+    the fewest wrong commands, then the fewest repeats. Blocks for the whole sweep.
+    """
+    unknown = sorted(set(grid) - set(SentenceSettings.__dataclass_fields__))
+    if unknown:
+        raise ConfigError(f"grid names {unknown}, not [sentences] fields")
+    manifest = load_manifest(model)
+    decision_cfg = profile_decision_config(profile_path, tuple(ds.classes))
+    codebook = load_codebook(settings.resolve(settings.codebook, settings_base))
+    script = load_script(script_path, codebook)
+    with tempfile.TemporaryDirectory(prefix="sentences-sweep-") as tmpdir:
+        streams = [prepare_person(manifest, ds, person, settings, codebook, script,
+                                  Path(tmpdir), calibration_cycles=calibration_cycles,
+                                  calibration_session=calibration_session, variant=variant,
+                                  confusion_source=confusion_source, threads=threads)
+                   for person in persons]
+    names = sorted(grid)
+    rows = []
+    for values in itertools.product(*(grid[n] for n in names)):
+        changed = dict(zip(names, values, strict=True))
+        trial = replace(settings, **changed)  # validated by SentenceSettings itself
+        p = pooled_score(streams, trial, settings_base, decision_cfg, codebook)
+        rows.append({"settings": changed, **{k: p[k] for k in (
+            "sentences", "sentence_accuracy", "repeat_rate", "wrong_command_rate",
+            "missed_rate", "sign_accuracy")}})
+        log(f"  {changed}: {p['sentence_accuracy'] * 100:.1f} % right, "
+            f"{p['wrong_command_rate'] * 100:.2f} % wrong, {p['repeat_rate'] * 100:.1f} % "
+            f"repeat, {p['missed_rate'] * 100:.1f} % missed")
+    best = max(rows, key=lambda r: (r["sentence_accuracy"], -r["wrong_command_rate"],
+                                    -r["repeat_rate"]))
+    return {"persons": list(persons), "rows": rows, "choice": best, "grid": dict(grid)}
 
 
 def shipped_confusion(model: str | Path, ds: Dataset, persons: Sequence[str], variant: str,
@@ -295,6 +387,9 @@ def main(argv: Sequence[str] | None = None,
     ap.add_argument("--confusion", default="calibration-cv", choices=list(CONFUSION_SOURCES))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, help="also write the result as JSON here")
+    ap.add_argument("--grid", type=Path,
+                    help="TOML [grid] table of [sentences] field = [values]: compare every "
+                         "combination on --persons (never the test persons) instead")
     args = ap.parse_args(argv)
     try:
         if args.write_confusion is None:  # checked before the (slow) dataset is read
@@ -321,6 +416,17 @@ def main(argv: Sequence[str] | None = None,
         cycles = [int(c) for c in args.calibration_cycles.split(",") if c.strip()]
         print(f"sentences: {len(persons)} person(s) of {ds.root}, {args.variant}, "
               f"confusion from {args.confusion}")
+        if args.grid is not None:
+            grid = read_toml(args.grid, "grid").get("grid", {})
+            sweep = sweep_sentences(
+                args.model, ds, persons, settings, args.sentences.parent, args.profile,
+                args.script, grid, calibration_cycles=cycles,
+                calibration_session=args.calibration_session, variant=args.variant,
+                confusion_source=args.confusion, threads=args.threads)
+            print(f"choice: {sweep['choice']}")
+            if args.json:
+                args.json.write_text(json.dumps(sweep, indent=2, sort_keys=True) + "\n")
+            return 0
         result = evaluate_sentences_per_user(
             args.model, ds, persons, settings, args.sentences.parent, args.profile,
             args.script, calibration_cycles=cycles, calibration_session=args.calibration_session,

@@ -176,3 +176,16 @@ def test_edge_eval_hands_the_sentences_pipeline_to_the_sentence_evaluator(
                    "unused", "--profile", str(REPO / "profiles" / profile)])
     assert status == 2
     assert missing in capsys.readouterr().err
+
+
+def test_a_sweep_names_a_grid_field_that_is_no_sentence_setting() -> None:
+    from edge.errors import ConfigError
+    from export.sentences_eval import sweep_sentences
+
+    profile = load_profile(PROFILE)
+    assert profile.sentences is not None
+    with pytest.raises(ConfigError, match=r"grid names \['colour'\]"):
+        # The grid is checked before anything is read (the dataset is not needed).
+        sweep_sentences(MANIFEST.parent, None, [],  # type: ignore[arg-type]
+                        profile.sentences, PROFILE.parent, PROFILE,
+                        SENTENCES / "eval-script.toml", {"colour": [1]})
