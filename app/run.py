@@ -389,8 +389,9 @@ def _run(args: argparse.Namespace) -> int:
             if pipeline is not None:
                 steps.append(("pipeline stop", lambda: alive.extend(pipeline.stop(drain=True))))
             if sentence_out is not None:
-                # A sentence still open is reported (never acted on: the run is stopping).
-                steps.append(("sentence finish", lambda: sentence_out.finish(
+                # A sentence still open is reported (never acted on: the run is stopping);
+                # not while a pipeline thread that did not stop may still be using the layer.
+                steps.append(("sentence finish", lambda: None if alive else sentence_out.finish(
                     time.monotonic_ns(), act=False)))
             if node is not None:
                 steps.append(("ROS node close", node.close))

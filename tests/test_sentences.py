@@ -503,3 +503,22 @@ def test_the_evaluator_spells_a_script_from_recordings(codebook: Codebook,
     bad.write_text('[[sentence]]\ncommand = "yes"\nstate = "idle"\n', encoding="utf-8")
     with pytest.raises(ConfigError, match="not expected in state 'idle'"):
         load_script(bad, codebook)
+
+
+def test_a_sentence_open_at_shutdown_is_reported_but_moves_nothing(codebook: Codebook) -> None:
+    inner, events = _Inner(), []
+    lay = layer(codebook, actions={"place_hand": "hand_open"})
+    lay.set_state("holding")
+    sink = SentenceSink(inner, lay, on_event=events.append,
+                        command_for=lambda g, t: GripperCommand(0.0))
+    t = 0
+    for gesture, reason, n in [("neutral", "rest", 4), ("wrist_extension", "held", 20),
+                               ("ulnar_deviation", "held", 20)]:
+        for _ in range(n):
+            t += 25
+            sink.send(_decision(t, gesture, reason))
+    assert events == []  # still open: no rest after the last sign yet
+    (e,) = [sink.finish(t * MS, act=False)]
+    assert e is not None and e.sentence == "place_hand" and e.ended_by == "finish"
+    assert events == [e]
+    assert all(d.command is None for d in inner.decisions)
