@@ -307,8 +307,9 @@ def sweep_sentences(model: str | Path, ds: Dataset, persons: Sequence[str],
     ``persons``, pooled; for choosing settings on people who are not test people.
 
     Each person is calibrated once (``prepare_person``); each setting then costs one replay
-    of the decision and sentence layers (seconds). The choice: the most sentences right, then
-    the fewest wrong commands, then the fewest repeats. Blocks for the whole sweep.
+    of the decision and sentence layers (seconds). The choice (``choose_setting``): no more
+    wrong commands than ``settings`` give, then the most sentences right, then the fewest
+    repeats. Blocks for the whole sweep.
     """
     unknown = sorted(set(grid) - set(SentenceSettings.__dataclass_fields__))
     if unknown:
@@ -324,20 +325,39 @@ def sweep_sentences(model: str | Path, ds: Dataset, persons: Sequence[str],
                                   confusion_source=confusion_source, threads=threads)
                    for person in persons]
     names = sorted(grid)
+    current = _sweep_row({}, pooled_score(streams, settings, settings_base, decision_cfg,
+                                          codebook))
     rows = []
     for values in itertools.product(*(grid[n] for n in names)):
         changed = dict(zip(names, values, strict=True))
         trial = replace(settings, **changed)  # validated by SentenceSettings itself
         p = pooled_score(streams, trial, settings_base, decision_cfg, codebook)
-        rows.append({"settings": changed, **{k: p[k] for k in (
-            "sentences", "sentence_accuracy", "repeat_rate", "wrong_command_rate",
-            "missed_rate", "sign_accuracy")}})
+        rows.append(_sweep_row(changed, p))
         log(f"  {changed}: {p['sentence_accuracy'] * 100:.1f} % right, "
             f"{p['wrong_command_rate'] * 100:.2f} % wrong, {p['repeat_rate'] * 100:.1f} % "
             f"repeat, {p['missed_rate'] * 100:.1f} % missed")
-    best = max(rows, key=lambda r: (r["sentence_accuracy"], -r["wrong_command_rate"],
-                                    -r["repeat_rate"]))
-    return {"persons": list(persons), "rows": rows, "choice": best, "grid": dict(grid)}
+    return {"persons": list(persons), "rows": rows, "current": current,
+            "choice": choose_setting(rows, current), "grid": dict(grid)}
+
+
+def _sweep_row(changed: Mapping[str, Any], pooled: Mapping[str, Any]) -> dict[str, Any]:
+    return {"settings": dict(changed), **{k: pooled[k] for k in (
+        "sentences", "sentence_accuracy", "repeat_rate", "wrong_command_rate", "missed_rate",
+        "sign_accuracy")}}
+
+
+def choose_setting(rows: Sequence[Mapping[str, Any]], current: Mapping[str, Any]
+                   ) -> Mapping[str, Any]:
+    """The sweep's choice: a wrong command moves a robot, so never more of them than the
+    current settings give; among those the most sentences right, then the fewest repeats
+    (``current`` when no row does better)."""
+    safe = [r for r in rows if r["wrong_command_rate"] <= current["wrong_command_rate"]]
+
+    def key(r: Mapping[str, Any]) -> tuple[float, float]:
+        return (r["sentence_accuracy"], -r["repeat_rate"])
+
+    best = max(safe, key=key, default=current)
+    return best if key(best) > key(current) else current
 
 
 def shipped_confusion(model: str | Path, ds: Dataset, persons: Sequence[str], variant: str,

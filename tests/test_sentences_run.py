@@ -189,3 +189,19 @@ def test_a_sweep_names_a_grid_field_that_is_no_sentence_setting() -> None:
         sweep_sentences(MANIFEST.parent, None, [],  # type: ignore[arg-type]
                         profile.sentences, PROFILE.parent, PROFILE,
                         SENTENCES / "eval-script.toml", {"colour": [1]})
+
+
+def test_the_sweep_never_chooses_more_wrong_commands_than_the_current_settings() -> None:
+    from export.sentences_eval import choose_setting
+
+    def row(name: str, right: float, wrong: float, repeat: float) -> dict[str, Any]:
+        return {"settings": {"x": name}, "sentence_accuracy": right,
+                "wrong_command_rate": wrong, "repeat_rate": repeat}
+
+    current = row("current", 0.93, 0.003, 0.06)
+    riskier, better, fewer_repeats = (row("riskier", 0.97, 0.008, 0.02),
+                                      row("better", 0.95, 0.003, 0.04),
+                                      row("fewer repeats", 0.95, 0.0, 0.03))
+    assert choose_setting([riskier, better, fewer_repeats], current) is fewer_repeats
+    assert choose_setting([riskier], current) is current
+    assert choose_setting([row("same", 0.93, 0.0, 0.06)], current) is current
