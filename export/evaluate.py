@@ -54,6 +54,10 @@ ORIENTATIONS = ("as-worn", "auto", "stream")
 #: windows overlap by 90 %; a quarter of them carries the same information at a quarter of
 #: the 16-fold cost).
 AUTO_EVERY = 4
+#: What ``edge-eval --pipeline`` evaluates: EMG windows (``emg``, also ``windows``), the hand
+#: models (``landmarks``, ``photos``: export.hands_eval), motion-history models (``mhi``:
+#: export.mhi_eval) or sign sentences (``sentences``: export.sentences_eval).
+PIPELINES = ("emg", "windows", "landmarks", "photos", "mhi", "sentences")
 
 
 def predict_recordings(clf: Classifier, recordings: Sequence[Recording], batch: int = 4096,
@@ -388,20 +392,26 @@ def _parse_cycles(text: str) -> list[int]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    pre.add_argument("--pipeline", choices=["emg", "landmarks", "photos", "mhi"], default="emg")
+    pre.add_argument("--pipeline", choices=PIPELINES, default="emg")
     known, rest = pre.parse_known_args(argv)
     if known.pipeline == "mhi":  # the motion-history gesture models: export.mhi_eval
         from export.mhi_eval import main as mhi_main
 
         return mhi_main(rest)
-    if known.pipeline != "emg":  # the hand models: export.hands_eval
+    if known.pipeline == "sentences":  # every other argument goes to the sentence evaluator
+        from export.sentences_eval import main as sentences_main
+
+        return sentences_main(rest, prog="edge-eval --pipeline sentences")
+    if known.pipeline in ("landmarks", "photos"):  # the hand models: export.hands_eval
         from export.hands_eval import main as hands_main
 
         return hands_main(argv)
     ap = argparse.ArgumentParser(prog="edge-eval", description=__doc__.split("\n")[0])
-    ap.add_argument("--pipeline", choices=["emg", "landmarks", "photos", "mhi"], default="emg",
-                    help="emg (default); landmarks or photos evaluate a hand model "
-                         "(export.hands_eval), mhi a motion-history model (export.mhi_eval)")
+    ap.add_argument("--pipeline", choices=PIPELINES, default="emg",
+                    help="emg (default; also 'windows'): per-window accuracy of an EMG model;"
+                         " landmarks or photos: a hand model (export.hands_eval); mhi: a"
+                         " motion-history model (export.mhi_eval); sentences: sign sentences"
+                         " (see `edge-eval --pipeline sentences --help`)")
     ap.add_argument("--model", required=True, help="model folder or its manifest.json")
     ap.add_argument("--dataset", required=True, type=Path,
                     help="root laid out as <person>/<session>/classe_<i>.dat")

@@ -353,7 +353,8 @@ class _Inner:
 
 
 def _decision(t_ms: int, gesture: str, reason: str, command: Any = None) -> Decision:
-    return Decision(t_ms * MS, gesture, 0.95, command, {"sample": t_ms * MS}, reason)
+    # The counter holds the gesture accepted in every reason these tests use.
+    return Decision(t_ms * MS, gesture, 0.95, command, {"sample": t_ms * MS}, reason, gesture)
 
 
 def test_the_sink_spells_from_decisions_and_sends_mapped_actions(codebook: Codebook) -> None:
@@ -450,7 +451,8 @@ def replay_demo(myo_root: Path, tmp_path: Path) -> tuple[list[SentenceEvent], li
         t = (k * pre.stride + pre.window - 1) * 5 * MS  # newest sample, 200 Hz
         v = decision.update(t, p)
         command = mapper.command(v.fire, t) if v.fire else None
-        sink.send(Decision(t, v.label, v.confidence, command, {"sample": t}, v.reason))
+        sink.send(Decision(t, v.label, v.confidence, command, {"sample": t}, v.reason,
+                           v.accepted))
     sink.finish(t)
     return sink.events, inner.decisions, doc["expect"]
 
@@ -501,3 +503,22 @@ def test_the_evaluator_spells_a_script_from_recordings(codebook: Codebook,
     bad.write_text('[[sentence]]\ncommand = "yes"\nstate = "idle"\n', encoding="utf-8")
     with pytest.raises(ConfigError, match="not expected in state 'idle'"):
         load_script(bad, codebook)
+
+
+def test_a_sentence_open_at_shutdown_is_reported_but_moves_nothing(codebook: Codebook) -> None:
+    inner, events = _Inner(), []
+    lay = layer(codebook, actions={"place_hand": "hand_open"})
+    lay.set_state("holding")
+    sink = SentenceSink(inner, lay, on_event=events.append,
+                        command_for=lambda g, t: GripperCommand(0.0))
+    t = 0
+    for gesture, reason, n in [("neutral", "rest", 4), ("wrist_extension", "held", 20),
+                               ("ulnar_deviation", "held", 20)]:
+        for _ in range(n):
+            t += 25
+            sink.send(_decision(t, gesture, reason))
+    assert events == []  # still open: no rest after the last sign yet
+    (e,) = [sink.finish(t * MS, act=False)]
+    assert e is not None and e.sentence == "place_hand" and e.ended_by == "finish"
+    assert events == [e]
+    assert all(d.command is None for d in inner.decisions)
