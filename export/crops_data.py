@@ -28,7 +28,8 @@ import numpy as np
 from edge.crops import crop_hand
 from edge.hand_models import tracker_from_manifest
 from edge.hands import RotatedRect
-from export.hands_data import Photo, file_sha256, load_photos, photo_group
+from edge.manifest import sha256_file as file_sha256
+from export.hands_data import Photo, load_photos, photo_group
 from export.hands_eval import in_box, photo_split
 
 DEFAULT_CACHE = Path.home() / ".cache" / "gesture-edge"

@@ -25,7 +25,8 @@ import numpy as np
 
 from edge.errors import ConfigError
 from edge.image_models import HandView, load_recogniser, read_manifest, tracker_for
-from export.hands_data import file_sha256, load_photos, photo_group
+from edge.manifest import sha256_file as file_sha256
+from export.hands_data import load_photos, photo_group
 from export.hands_eval import classification_scores, in_box, photo_split
 
 Log = Callable[[str], None]
