@@ -1,13 +1,16 @@
 """``edge-run``: armband -> recogniser -> decisions -> robots, as a device profile says.
 
     edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--duration S]
-             [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet]
+             [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet] [--cores 0,1]
 
 It prints one line per decision (time, gesture, confidence, command, latency) and a summary at
 the end (counts, drops, latency percentiles). ``--events`` writes one JSON object per decision.
 With ``--source sim`` it starts the simulated armband (``firmware_sim.myo``, HCI over TCP on a
 free loopback port) and, when the profile's ``robots.simulate`` is true, the simulated robots
 (``edge-sim-robots``), both as subprocesses, and ends by itself when the replay script ends.
+
+``--cores 0,1`` pins the runtime (and the simulators it starts, which inherit it) to those cores
+with ``os.sched_setaffinity`` before the model loads, the way ``edge-profile --cores`` measures.
 
 Errors (profile, model, data, sensor, robots) are reported on stderr in one clear message and
 a non-zero exit status: 2 for what the user must fix before starting (profile, model, data),
@@ -29,6 +32,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from app.affinity import parse_cores, pin_to_cores
 from app.launch import (
     Subprocess,
     describe_sim_robots,
@@ -187,6 +191,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-robots", action="store_true",
                     help="do not start or talk to robots (decisions are only printed)")
     ap.add_argument("--quiet", action="store_true", help="print only decisions with a command")
+    ap.add_argument("--cores", type=parse_cores, help="pin to these CPU cores, e.g. 0,1")
+    # For edge-profile: run another variant / thread count than the profile's (VARIANT:THREADS);
+    # forced, so an unfit int8 is measured too (the profiler's recommendation skips it).
+    ap.add_argument("--model-override", help=argparse.SUPPRESS)
     # For tests: the robots' stats file, and faults for the armband simulator.
     ap.add_argument("--sim-robot-stats", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--sim-myo-arg", action="append", default=[], help=argparse.SUPPRESS)
@@ -217,7 +225,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.cores:
+        pin_to_cores(args.cores)  # first: ORT's and DDS's threads inherit the affinity
     profile = load_profile(args.profile)
+    if args.model_override:
+        variant, _, threads = args.model_override.partition(":")
+        profile = dataclasses.replace(profile, model=dataclasses.replace(
+            profile.model, variant=variant, intra_threads=int(threads or 1), force=True))
     sensor_cfg = profile.sensor
     if sensor_cfg.kind != "myo":
         raise ConfigError(f"edge-run wires sensor kind 'myo' only; {profile.path.name} has"

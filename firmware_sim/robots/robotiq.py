@@ -10,6 +10,7 @@ motor current. Feedback and result carry position (rad), effort, stalled and rea
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -70,6 +71,8 @@ class RobotiqSim:
         self.node = Node("robotiq_sim", context=context)
         self.reg = Registers(rSP=cfg.speed)
         self.violations = ViolationLog(self.node, "robotiq")
+        # Bounded: about 3 hours of commands at one a second; a long session keeps the newest.
+        self.receipts_ns: deque[int] = deque(maxlen=10_000)
         self.counts = {"goals": 0, "succeeded": 0, "aborted": 0, "canceled": 0}
         self.history: list[dict[str, Any]] = []
         self._done: Future | None = None
@@ -161,6 +164,8 @@ class RobotiqSim:
         return float(goal.command.position[0])
 
     def _on_goal(self, goal: Any) -> GoalResponse:
+        # Receipt stamp on CLOCK_MONOTONIC (shared by every process), for edge-profile.
+        self.receipts_ns.append(time.monotonic_ns())
         position = self._goal_position(goal)
         closed = self.config.closed_position_rad
         if not (0.0 <= position <= closed + 1e-9):
@@ -225,4 +230,5 @@ class RobotiqSim:
             "status_bytes": self.reg.status_bytes().hex(),
             "history": self.history,
             "violations": self.violations.items,
+            "receipts_ns": list(self.receipts_ns),
         }

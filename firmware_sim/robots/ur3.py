@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -76,6 +77,8 @@ class UR3Sim:
         self.program_running = cfg.program_running
         self.segments: list[_Segment] = []
         self.violations = ViolationLog(self.node, "ur3")
+        # Bounded: about 3 hours of commands at one a second; a long session keeps the newest.
+        self.receipts_ns: deque[int] = deque(maxlen=10_000)
         self.counts = {"trajectories": 0, "ignored_not_running": 0, "rejected": 0,
                        "joint_states": 0}
         self.max_speed = [0.0] * 6
@@ -103,6 +106,9 @@ class UR3Sim:
         self._running_pub.publish(Bool(data=self.program_running))
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
+        # Receipt stamp on CLOCK_MONOTONIC, which every process of the machine shares: edge-profile
+        # subtracts the runtime's publish stamp from it (window -> received by the robot).
+        self.receipts_ns.append(time.monotonic_ns())
         t_now = time.monotonic()
         self.counts["trajectories"] += 1
         if not self.program_running:
@@ -181,4 +187,5 @@ class UR3Sim:
             "max_speed": [round(v, 4) for v in self.max_speed],
             "program_running": self.program_running,
             "violations": self.violations.items,
+            "receipts_ns": list(self.receipts_ns),
         }
