@@ -20,10 +20,11 @@ for this device and the numbers behind it.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
-import threading
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,14 +32,15 @@ from typing import Any
 
 import numpy as np
 
+from app.affinity import CpuQuota, StressLoad, parse_cores, pin_to_cores
+from app.benchreport import goals, heaviest_ops, run_entry, write_report
+from app.benchrun import run_system
+from app.benchstats import PERCENTILE_SOURCE, stage_series
 from app.profile import Profile, check_model_fits_sensor, load_profile
 from drivers.myo.recordings import find_recordings, read_recording
-from edge.acquisition import RingWindows
 from edge.config import read_toml
-from edge.decision import DecisionLayer
-from edge.errors import ConfigError, DatasetError, GestureEdgeError, ModelError
-from edge.pipeline import Pipeline, RecordingSink
-from edge.ringbuffer import SampleRing
+from edge.cputime import machine_load
+from edge.errors import ConfigError, DatasetError, DeviceError, GestureEdgeError, ModelError
 
 MIN_QUERIES = 1024  # MLPerf single-stream minimum
 # Two variants whose accuracies differ by less than this are "as accurate" (points of %):
@@ -96,15 +98,13 @@ class VariantResult:
     cpu_us: float | None = None  # mean CPU time per predict, all threads
 
 
-def pin_cores(n: int) -> list[int]:
-    """Restrict this process to the first ``n`` cores it may use; returns them."""
+def pick_cores(n: int) -> list[int]:
+    """The first ``n`` cores this process may use (all of them, with a warning, if fewer)."""
     allowed = sorted(os.sched_getaffinity(0))
     if n > len(allowed):
         print(f"edge-profile: the profile asks for {n} cores but only {len(allowed)} are"
               f" available; measuring on {len(allowed)}", file=sys.stderr)
-    chosen = allowed[:n]
-    os.sched_setaffinity(0, chosen)
-    return chosen
+    return allowed[:n]
 
 
 def real_windows(profile: Profile, data: Path | None, window: int, count: int) -> np.ndarray:
@@ -200,74 +200,6 @@ def stream_format(profile: Profile) -> tuple[float, int, np.dtype]:
             np.dtype(profile.sensor.dtype))
 
 
-def end_to_end(profile: Profile, windows_signal: np.ndarray, seconds: float,
-               variant: str, threads: int) -> tuple[Latency, dict[str, Latency], dict[str, Any]]:
-    """Sample arrival to decision sent, over a ``seconds`` pipeline run fed at the model's rate.
-
-    A feeder thread writes samples in pairs every 10 ms (as the armband's notifications
-    arrive), stamped on write like the driver does; the sink only records.
-    """
-    from edge.inference import Classifier
-
-    clf = Classifier.from_manifest(profile.manifest_path, variant=variant, threads=threads,
-                                   spinning=profile.model.spinning, force=True)
-    rate_hz, channels, dtype = stream_format(profile)
-    ring = SampleRing(int(profile.pipeline.ring_s * rate_hz), channels, dtype)
-    sink = RecordingSink()
-    source = RingWindows(ring, window=clf.window, stride=profile.pipeline.stride,
-                         reset_after_ns=profile.sensor.silence_reset_ms * 1_000_000)
-    pipe = Pipeline(
-        source, clf, DecisionLayer(profile.decision_config(tuple(clf.classes))),
-        profile.mapper(), sink, queue_depth=profile.pipeline.queue_depth,
-    )
-    stop = threading.Event()
-
-    def feed() -> None:
-        period = round(2 * 1e9 / rate_hz)
-        nxt = time.monotonic_ns()
-        i = 0
-        n = len(windows_signal)
-        while not stop.is_set():
-            nxt += period
-            delay = (nxt - time.monotonic_ns()) / 1e9
-            if delay > 0:
-                time.sleep(delay)
-            now = time.monotonic_ns()
-            pair = windows_signal[[i % n, (i + 1) % n]]
-            ring.write(pair, np.array([now - period // 2, now], dtype=np.int64))
-            i += 2
-
-    feeder = threading.Thread(target=feed, name="profile-feeder", daemon=True)
-    pipe.start()
-    feeder.start()
-    time.sleep(seconds)
-    stop.set()
-    feeder.join(1.0)
-    pipe.stop(drain=True)
-    if pipe.failure is not None:
-        raise ModelError(f"the pipeline failed during the end-to-end run: {pipe.failure}")
-    decisions = sink.decisions[20:]  # the first half second is warm-up
-    total = [d.stage_ns["sent"] - d.stage_ns["sample"] for d in decisions if "sent" in
-             d.stage_ns]
-    stages: dict[str, list[int]] = {}
-    for d in decisions:
-        for k, v in d.latencies_ns().items():
-            if k != "total":
-                stages.setdefault(k, []).append(v)
-    # Two populations: windows ending on the newer sample of a pair (stamped at arrival) and
-    # on the older one (stamped 5 ms before it arrived); report each separately.
-    split_ns = 2_500_000
-    newer = [d.stage_ns["sent"] - d.stage_ns["sample"] for d in decisions
-             if d.stage_ns["acquired"] - d.stage_ns["sample"] < split_ns]
-    older = [d.stage_ns["sent"] - d.stage_ns["sample"] for d in decisions
-             if d.stage_ns["acquired"] - d.stage_ns["sample"] >= split_ns]
-    stats: dict[str, Any] = pipe.stats.as_dict()
-    stats["modes"] = {name: Latency.from_ns(v) for name, v in
-                      (("newer sample of a pair", newer), ("older sample of a pair", older))
-                      if v}
-    return (Latency.from_ns(total), {k: Latency.from_ns(v) for k, v in stages.items()}, stats)
-
-
 def choose(results: list[VariantResult], preferred: str = "int8", period_us: float = 25_000.0
            ) -> tuple[VariantResult, list[str]]:
     """The variant (and thread count) to run, and the reasons, in words with numbers.
@@ -335,120 +267,6 @@ def worst_or(r: VariantResult) -> float:
     return float(value or 0.0)
 
 
-def _row(r: VariantResult, period_us: float) -> str:
-    acc = f"{r.accuracy:.1f} / {worst_or(r):.1f}" if r.accuracy is not None else "n/a"
-    p, q = r.prepare, r.predict
-    cpu = f"{r.cpu_us:.0f}" if r.cpu_us is not None else "n/a"
-    return (f"| {r.variant} | {r.kind} | {r.threads} | {'yes' if r.fit else '**no**'} | {acc} "
-            f"| {p.p50:.0f} / {p.p99:.0f} | {q.p50:.0f} | {q.p90:.0f} | {q.p99:.0f} "
-            f"| {q.max:.0f} | {cpu} | {100 * q.mean / period_us:.1f} % |")
-
-
-def report(profile: Profile, cores: list[int], results: list[VariantResult], notes: list[str],
-           best: VariantResult, reasons: list[str], e2e: tuple[Latency, dict[str, Latency],
-                                                             dict[str, Any]] | None,
-           e2e_variant: str, queries: int, warmup: int, command: str,
-           load: tuple[float, float] = (0.0, 0.0), rate_hz: float = 200.0) -> str:
-    """The Markdown report; ``rate_hz`` is the stream's sample rate (the manifest's)."""
-    period_us = profile.pipeline.stride / rate_hz * 1e6
-    lines = [
-        f"# Latency report: {profile.device.name}",
-        "",
-        f"Generated by `{command}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
-        "",
-        "## Set-up",
-        "",
-        f"- CPU: {_cpu_name()}, pinned to cores {cores}"
-        f" (`os.sched_setaffinity`) of {os.cpu_count()}; profile budget {profile.device.cores}"
-        " cores.",
-        f"- Python {platform.python_version()}, onnxruntime {_ort_version()}, numpy"
-        f" {np.__version__}; sessions with explicit `intra_op_num_threads`, one inter-op"
-        " thread, sequential execution, spinning off.",
-        f"- Model: `{profile.model.manifest}` (profile variant `{profile.model.variant}`).",
-        f"- Queries: {warmup} untimed warm-up, then {queries} timed batch-1 queries per row, on"
-        " real windows of the shared recordings; percentiles from an HDR histogram (us).",
-        f"- Decision period: stride {profile.pipeline.stride} samples at {rate_hz:g} Hz ="
-        f" {period_us / 1000:.0f} ms; \"share\" is mean predict time / period, i.e. the part"
-        " of one core recognition takes.",
-        f"- Load average (1 min) {load[0]:.2f} before and {load[1]:.2f} after the model"
-        " measurements."
-        + (f" **The machine was busy (more than {LOAD_WARN:g} x {len(cores)} cores): other"
-           " processes shared these cores, so the figures are pessimistic; re-run on an idle"
-           " machine before acting on small differences.**"
-           if max(load) > LOAD_WARN * len(cores) else ""),
-        "",
-        "## Per model (batch 1, microseconds)",
-        "",
-        "| variant | kind | threads | fit | accuracy % mean / worst | preprocess p50 / p99"
-        " | predict p50 | p90 | p99 | max | CPU mean | share |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-        *[_row(r, period_us) for r in results],
-        "",
-        "`predict` includes preprocessing (high-pass, normalisation or features) and the"
-        " onnxruntime call. \"CPU mean\" is the process CPU time per predict (all threads):"
-        " unlike the wall-clock percentiles it barely moves when other processes compete, and"
-        " a second thread that costs more CPU than it saves wall time is wasted on 2 cores.",
-    ]
-    if notes:
-        lines += ["", *[f"- {n}" for n in notes]]
-    if e2e is not None:
-        total, stages, stats = e2e
-        lines += [
-            "",
-            f"## End to end (sample arrival to decision sent, `{e2e_variant}`)",
-            "",
-            f"A {total.count + 20}-decision pipeline run fed at 200 Hz in pairs every 10 ms"
-            " (as the armband's notifications arrive), samples stamped on arrival; the first"
-            " 20 decisions are warm-up. With a stride of 5, every other window ends on the"
-            " first sample of a pair, stamped 5 ms before its notification arrived (that is"
-            " when it was measured), so about 2.5 ms of `sample->acquired` on average is the"
-            " armband's own batching, not this runtime.",
-            "",
-            "| span | p50 ms | p90 ms | p99 ms | max ms |",
-            "|---|---|---|---|---|",
-            f"| sample -> sent | {total.p50 / 1000:.2f} | {total.p90 / 1000:.2f} |"
-            f" {total.p99 / 1000:.2f} | {total.max / 1000:.2f} |",
-            *[f"| sample -> sent, window ends on the {k} ({v.count}) | {v.p50 / 1000:.2f} |"
-              f" {v.p90 / 1000:.2f} | {v.p99 / 1000:.2f} | {v.max / 1000:.2f} |"
-              for k, v in stats.get("modes", {}).items()],
-            *[f"| {k} | {v.p50 / 1000:.2f} | {v.p90 / 1000:.2f} | {v.p99 / 1000:.2f} |"
-              f" {v.max / 1000:.2f} |" for k, v in stages.items()],
-            "",
-            "The distribution is bimodal, so its p50 can land in either mode from run to run:"
-            " read the two split rows. The runtime's own share is everything after"
-            " `sample->acquired`.",
-            "",
-            f"Pipeline counters: windows {stats['windows']}, decisions {stats['decisions']},"
-            f" dropped {stats['dropped']}, skipped windows {stats['skipped_windows']}.",
-        ]
-    lines += [
-        "",
-        "## Recommendation",
-        "",
-        f"**Run `variant = \"{best.variant}\"` with `intra_threads = {best.threads}`,"
-        " `spinning = false`** on this device.",
-        "",
-        *[f"- {r}" for r in reasons],
-        f"- Recognition takes {100 * best.predict.mean / period_us:.1f} % of one core at one"
-        f" decision every {period_us / 1000:.0f} ms, p99 {best.predict.p99:.0f} us: far inside"
-        " the period, so the queues do not drop work.",
-    ]
-    if profile.model.variant != best.variant or profile.model.intra_threads != best.threads:
-        mine = next((r for r in results if r.variant == profile.model.variant
-                     and r.threads == profile.model.intra_threads), None)
-        lines.append(
-            f"- The profile says `variant = \"{profile.model.variant}\"`, `intra_threads ="
-            f" {profile.model.intra_threads}`"
-            + (f": p90 {mine.predict.p90:.0f} us, {mine.predict.p90 - best.predict.p90:+.0f} us"
-               f" against the choice ({100 * (mine.predict.p90 - best.predict.p90) / period_us:.2f}"
-               " % of the period)" if mine is not None else "")
-            + f". Change `[model]` in `{profile.path.name}` to the above, or keep it where"
-            " another reason outweighs that difference."
-        )
-    lines += ["", "Re-run `make profile` after a new export or on new hardware.", ""]
-    return "\n".join(lines)
-
-
 def _cpu_name() -> str:
     """The CPU model from /proc/cpuinfo (Linux), else what ``platform`` knows."""
     try:
@@ -471,57 +289,216 @@ def _ort_version() -> str:
     return str(onnxruntime.__version__)
 
 
+
+
+# ---- models: load time and ONNX Runtime's per-node profile ------------------------------
+
+
+def model_facts(profile: Profile, windows: np.ndarray, queries: int, tmp: Path
+                ) -> dict[str, dict[str, Any]]:
+    """Per variant: load time (us), fit, accuracy and the heaviest operators by kernel time.
+
+    Blocks for one load and ``queries`` profiled predictions per variant (about a second).
+    """
+    import onnxruntime as ort
+
+    from edge.inference import Classifier, session_options
+    from edge.manifest import load_manifest, verify_file
+
+    manifest = load_manifest(profile.manifest_path)
+    out: dict[str, dict[str, Any]] = {}
+    for variant in ("fp32", "int8", "baseline"):
+        if variant not in manifest.models:
+            continue
+        entry = manifest.entry(variant)
+        t0 = time.perf_counter_ns()
+        Classifier.from_manifest(profile.manifest_path, variant=variant, threads=1, force=True)
+        load_us = (time.perf_counter_ns() - t0) / 1000
+        sessions = []
+        for i, stage in enumerate(entry.stages):
+            so = session_options(1)
+            so.enable_profiling = True
+            so.profile_file_prefix = str(tmp / f"ort-{variant}-{i}")
+            sessions.append(ort.InferenceSession(str(verify_file(stage, manifest)), so,
+                                                 providers=["CPUExecutionProvider"]))
+        clf = Classifier(manifest, variant, sessions)
+        for k in range(queries):
+            clf.predict(windows[k % len(windows)])
+        events: list[dict[str, Any]] = []
+        for sess in sessions:
+            events += json.loads(Path(sess.end_profiling()).read_text())
+        mean, low = _accuracy(entry.accuracy)
+        out[variant] = {"kind": entry.kind, "fit": entry.fit, "accuracy_pct": mean,
+                        "accuracy_worst_pct": low, "load_time_us": round(load_us),
+                        "heaviest_ops": heaviest_ops(events)}
+    return out
+
+
+# ---- the real system, every setting ---------------------------------------------------------
+
+
+def settings_to_run(facts: dict[str, dict[str, Any]], cores: int) -> list[tuple[str, int]]:
+    """(variant, threads) pairs: every variant at 1 thread and, with 2+ cores, at 2."""
+    return [(v, t) for v in facts for t in sorted({1, min(2, cores)})]
+
+
+def _latency(values_ns: list[int]) -> Latency:
+    """A ``Latency`` for ``choose`` from one span's samples (HDR percentiles, numpy mean)."""
+    lat = Latency.from_ns(values_ns)
+    lat.mean = float(np.mean(values_ns)) / 1000 if values_ns else 0.0
+    return lat
+
+
+def recommend(runs: list[dict[str, Any]], stage_ns: dict[str, list[dict[str, int]]],
+              preferred: str, period_us: float) -> tuple[str, list[str]]:
+    """The id of the run to recommend and why: ``choose``'s rule (only variants that pass the
+    manifest's accuracy gate, accuracy first, then the fastest) on the inference stage measured
+    inside the real system."""
+    results = []
+    for run in runs:
+        series = stage_series(stage_ns[run["id"]])
+        results.append(VariantResult(
+            run["model"], run["threads"], run["kind"], run["fit"], run["accuracy_pct"],
+            _latency(series["window_ready"]), _latency(series["inference"]),
+            run["accuracy_worst_pct"]))
+    best, reasons = choose(results, preferred, period_us)
+    return f"{best.variant}/{best.threads}t", reasons
+
+
+def _edge_run_args(args: argparse.Namespace, cores: list[int], variant: str, threads: int
+                   ) -> list[str]:
+    out = ["--profile", str(args.profile), "--cores", ",".join(map(str, cores)),
+           "--model-override", f"{variant}:{threads}"]
+    if args.data is not None:
+        out += ["--data", str(args.data)]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run ``edge-profile``; returns the exit status (2 for a profile, model or data error)."""
+    """Run ``edge-profile``; returns the exit status (2 for a profile, model or data error,
+    1 when a run failed). Blocks for every setting's run (about a minute each by default)."""
     ap = argparse.ArgumentParser(prog="edge-profile", description=__doc__.split("\n")[0])
     ap.add_argument("--profile", required=True, type=Path)
-    ap.add_argument("--out", type=Path, help="write the Markdown report here (default: print)")
+    ap.add_argument("--out", type=Path, help="folder for report.md, report.json and the plots"
+                                             " (default profiles/reports/<device name>)")
     ap.add_argument("--data", type=Path, help="root of the shared data (default: the profile's"
                                               " replay script's recordings)")
-    ap.add_argument("--queries", type=int, default=2000, help=f"timed queries (>= {MIN_QUERIES})")
-    ap.add_argument("--warmup", type=int, default=200)
-    ap.add_argument("--e2e-seconds", type=float, default=8.0,
-                    help="length of the end-to-end pipeline run (0: skip)")
+    ap.add_argument("--cores", type=parse_cores,
+                    help="pin to these cores (default: the first device.cores allowed)")
+    ap.add_argument("--duration", type=float, default=30.0,
+                    help="seconds measured per setting, after the warm-up")
+    ap.add_argument("--warmup", type=float, default=5.0,
+                    help="seconds after the first decision before measuring")
+    ap.add_argument("--stress", type=int, default=0,
+                    help="busy processes on the same cores (a loaded device)")
+    ap.add_argument("--quota", type=float, help="a cgroup v2 CPU quota, in CPUs (e.g. 1.5)")
+    ap.add_argument("--queries", type=int, default=2000,
+                    help=f"batch-1 queries per model and thread count (>= {MIN_QUERIES})")
+    ap.add_argument("--settings", help="only these, e.g. fp32:1,int8:1 (default: every variant"
+                                       " at 1 and 2 threads)")
     args = ap.parse_args(argv)
+    stress: StressLoad | None = None
+    quota: CpuQuota | None = None
     try:
         if args.queries < MIN_QUERIES:
             raise ConfigError(f"--queries {args.queries}: at least {MIN_QUERIES} (MLPerf"
                               " single-stream minimum) for a trustworthy p99")
+        if not (args.duration > 0 and args.warmup >= 0):
+            raise ConfigError(f"--duration {args.duration} must be > 0 and --warmup"
+                              f" {args.warmup} >= 0 seconds")
         profile = load_profile(args.profile)
-        cores = pin_cores(profile.device.cores)
+        cores = args.cores or pick_cores(profile.device.cores)
+        pin_to_cores(cores)  # before any thread: ORT's pools and the runs inherit it
+        out = args.out or Path("profiles/reports") / profile.device.name
         from edge.manifest import load_manifest
 
         manifest = load_manifest(profile.manifest_path)
         rate_hz, channels, _ = stream_format(profile)
-        window = manifest.preprocessing.window
-        windows = real_windows(profile, args.data, window, 256)
-        load_before = os.getloadavg()[0]
-        results, notes = measure_variants(profile, windows, len(cores), args.warmup,
-                                          args.queries)
-        if not results:
-            raise ModelError(f"{profile.manifest_path}: no model variant to measure")
         period_us = profile.pipeline.stride / rate_hz * 1e6
-        best, reasons = choose(results, profile.model.variant, period_us)
-        e2e = None
-        e2e_variant = f"{profile.model.variant}, {profile.model.intra_threads} thread(s)"
-        if args.e2e_seconds > 0:
-            signal = windows.reshape(-1, channels)
-            e2e = end_to_end(profile, signal, args.e2e_seconds, profile.model.variant,
-                             profile.model.intra_threads)
-        load = (load_before, os.getloadavg()[0])
+        windows = real_windows(profile, args.data, manifest.preprocessing.window, 256)
+        load_before = machine_load()["loadavg"]
+        notes: list[str] = []
+        with tempfile.TemporaryDirectory(prefix="edge-profile-") as tmpdir:
+            tmp = Path(tmpdir)
+            facts = model_facts(profile, windows, args.queries // 4, tmp)
+            if not facts:
+                raise ModelError(f"{profile.manifest_path}: no model variant to measure")
+            micro, micro_notes = measure_variants(profile, windows, len(cores), 200,
+                                                  args.queries)
+            notes += micro_notes
+            for r in micro:
+                if r.threads == 1:
+                    facts[r.variant]["predict_1_thread_us"] = {
+                        "p50": r.predict.p50, "p99": r.predict.p99, "count": r.predict.count}
+            settings = (_parse_settings(args.settings) if args.settings
+                        else settings_to_run(facts, len(cores)))
+            if args.quota is not None:
+                quota = CpuQuota.open(args.quota)
+            if args.stress:
+                stress = StressLoad(args.stress, cores)
+                stress.start()
+            runs: list[dict[str, Any]] = []
+            stage_ns: dict[str, list[dict[str, int]]] = {}
+            for variant, threads in settings:
+                if variant not in facts:
+                    raise ConfigError(f"--settings {variant}:{threads}: the manifest has no"
+                                      f" {variant!r}; it has {sorted(facts)}")
+                run_id = f"{variant}/{threads}t"
+                print(f"edge-profile: running {run_id} ({args.warmup:g} + {args.duration:g} s)",
+                      file=sys.stderr)
+                run = run_system(_edge_run_args(args, cores, variant, threads), tmp,
+                                 args.warmup, args.duration, quota, run_id.replace("/", "-"))
+                f = facts[variant]
+                runs.append(run_entry(run_id, variant, threads, run, round(period_us * 1000), {
+                    "kind": f["kind"], "fit": f["fit"], "accuracy_pct": f["accuracy_pct"],
+                    "accuracy_worst_pct": f["accuracy_worst_pct"]}))
+                stage_ns[run_id] = run.stage_ns
+        best, reasons = recommend(runs, stage_ns, profile.model.variant, period_us)
         command = "edge-profile " + " ".join(argv if argv is not None else sys.argv[1:])
-        text = report(profile, cores, results, notes, best, reasons, e2e, e2e_variant,
-                      args.queries, args.warmup, command, load, rate_hz)
+        report = {
+            "schema": 1, "profile": profile.device.name, "command": command,
+            "generated_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "machine": {"cpu": _cpu_name(), "cpus": os.cpu_count(),
+                        "python": platform.python_version(), "onnxruntime": _ort_version(),
+                        "numpy": np.__version__},
+            "settings": {
+                "cores": cores, "duration_s": args.duration, "warmup_s": args.warmup,
+                "stress": args.stress, "pipeline": "emg-window", "rate_hz": rate_hz,
+                "stride": profile.pipeline.stride, "period_us": period_us,
+                "replay": str(profile.replay_path.name if profile.replay_path else "-"),
+                "percentiles": PERCENTILE_SOURCE,
+                "quota": {"requested_cpus": args.quota,
+                          "applied": quota is not None and quota.path is not None,
+                          "reason": quota.reason if quota is not None else "none asked"},
+            },
+            "load_before": load_before, "load_after": machine_load()["loadavg"],
+            "runs": runs, "models": facts, "recommended": best,
+            "recommendation_reasons": reasons, "notes": notes,
+        }
+        report["goals"] = goals(runs, best, args.stress)
+        written = write_report(out, report, stage_ns)
     except GestureEdgeError as exc:
         print(f"edge-profile: {exc}", file=sys.stderr)
-        return 2
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text, encoding="utf-8")
-        print(f"edge-profile: wrote {args.out}", file=sys.stderr)
-    else:
-        sys.stdout.write(text)
+        return 1 if isinstance(exc, DeviceError) else 2
+    finally:
+        if stress is not None:
+            stress.stop()
+        if quota is not None:
+            quota.close()
+    for path in written:
+        print(f"edge-profile: wrote {path}", file=sys.stderr)
     return 0
+
+
+def _parse_settings(text: str) -> list[tuple[str, int]]:
+    out = []
+    for part in text.split(","):
+        variant, _, threads = part.strip().partition(":")
+        if not threads.isdigit() or int(threads) < 1:
+            raise ConfigError(f"--settings {text!r}: give VARIANT:THREADS pairs, e.g."
+                              " fp32:1,int8:2")
+        out.append((variant, int(threads)))
+    return out
 
 
 if __name__ == "__main__":

@@ -1,0 +1,325 @@
+"""What ``edge-profile`` writes: ``report.json`` (every figure), ``report.md`` and PNG plots.
+
+``run_entry`` turns one measured setting (``app.benchrun.SystemRun``) into one entry of the
+JSON's ``runs``; ``write_report`` writes the three outputs into a folder. Units are in the keys
+(``_us``, ``_pct``, ``_mb``, ``_s``); every latency object holds ``p50 p90 p95 p99 p999 max
+count`` in microseconds. Plots need matplotlib (the export extra); without it the report says
+so and the JSON and Markdown are still written.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from app.benchrun import SystemRun
+from app.benchstats import PERCENTILE_SOURCE, latency_table, missed_deadlines, stage_series
+
+# Goals of issue 12 for EMG at 200 Hz, stride 5, on 2 pinned cores (reported, never asserted).
+GOAL_WINDOW_TO_PUBLISH_P99_US = 2000.0
+GOAL_RUNTIME_CPU_PCT = 10.0
+GOAL_START_TO_FIRST_DECISION_S = 3.0
+GOAL_MISSED_PCT_UNDER_STRESS = 0.1   # no missed deadline in 99.9 % of windows
+# Heaviest operators listed per model.
+TOP_OPS = 6
+
+
+def run_entry(run_id: str, model: str, threads: int, run: SystemRun, period_ns: int,
+              extra: dict[str, Any]) -> dict[str, Any]:
+    """One ``runs`` entry of ``report.json`` (``extra`` adds fields such as fit, accuracy)."""
+    lat, unmatched = latency_table(run.stage_ns, run.command_ns, run.receipts_ns)
+    c = run.counters
+    drops = {k.removeprefix("dropped_"): v for k, v in c.items() if k.startswith("dropped_")}
+    # Drops and skips are whole-run counts; the deadline share is over the window's decisions.
+    missed = missed_deadlines(run.stage_ns, period_ns)
+    cpu = run.runtime_cpu
+    return {
+        "id": run_id, "model": model, "threads": threads, **extra,
+        "window_s": round((run.window_ns[1] - run.window_ns[0]) / 1e9, 2),
+        "latency_us": {k: v.as_dict() for k, v in lat.items()},
+        "receipts_unmatched": unmatched,
+        "missed_deadlines": missed["count"],
+        "missed_deadlines_pct": missed["missed_pct"],
+        "windows_in_window": missed["windows"],
+        "queue_drops_whole_run": drops,
+        "skipped_windows_whole_run": c.get("skipped_windows"),
+        "windows_whole_run": c.get("windows"),
+        "cpu_pct_of_one_core": round(cpu.total_percent, 2),
+        "cpu_pct_of_one_core_by_thread": cpu.by_name(),
+        "simulators_cpu_pct_of_one_core": run.simulators_cpu,
+        "simulators_cpu_pct_of_one_core_total": round(sum(run.simulators_cpu.values()), 2),
+        "rss_mb": run.rss_mb, "peak_rss_mb": run.peak_rss_mb,
+        "simulators_rss_mb": run.simulators_rss_mb,
+        "start_to_first_decision_us": _since(run.started_ns, run.first_decision_ns),
+        "start_to_first_command_published_us": _since(run.started_ns, run.first_command_ns),
+        "start_to_first_command_received_us": _since(run.started_ns, run.first_receipt_ns),
+        "load_avg_before": run.load_before, "load_avg_after": run.load_after,
+        "machine_busy_pct_of_all_cpus": run.machine_busy_pct,
+        "cpu_timeline": run.timeline,
+        "missed_times_s": [round((t - run.window_ns[0]) / 1e9, 3) for t in missed["times_ns"]],
+        "exit_status": run.exit_status,
+        "notes": run.notes,
+    }
+
+
+def _since(start: int, t: int | None) -> float | None:
+    return None if t is None else round((t - start) / 1000.0, 0)
+
+
+def goals(runs: list[dict[str, Any]], recommended: str, stress: int) -> list[dict[str, Any]]:
+    """The issue's figures for the recommended run: value, goal and whether it is met."""
+    r = next(x for x in runs if x["id"] == recommended)
+    p99 = r["latency_us"]["window_to_publish"]["p99"]
+    first = r["start_to_first_decision_us"]
+    out = [
+        {"figure": "window ready -> published p99", "value": p99, "unit": "us",
+         "goal": GOAL_WINDOW_TO_PUBLISH_P99_US, "met": p99 <= GOAL_WINDOW_TO_PUBLISH_P99_US},
+        {"figure": "runtime CPU (ROS publishing included)", "value": r["cpu_pct_of_one_core"],
+         "unit": "% of one core", "goal": GOAL_RUNTIME_CPU_PCT,
+         "met": r["cpu_pct_of_one_core"] <= GOAL_RUNTIME_CPU_PCT},
+        {"figure": "start to first decision", "value": None if first is None else first / 1e6,
+         "unit": "s", "goal": GOAL_START_TO_FIRST_DECISION_S,
+         "met": first is not None and first / 1e6 <= GOAL_START_TO_FIRST_DECISION_S},
+    ]
+    if stress > 0:
+        out.append({"figure": f"missed deadlines with --stress {stress}",
+                    "value": r["missed_deadlines_pct"], "unit": "% of windows",
+                    "goal": GOAL_MISSED_PCT_UNDER_STRESS,
+                    "met": r["missed_deadlines_pct"] <= GOAL_MISSED_PCT_UNDER_STRESS})
+    return out
+
+
+def heaviest_ops(profile_json: list[dict[str, Any]], top: int = TOP_OPS) -> list[dict[str, Any]]:
+    """The operators with the most kernel time in an ONNX Runtime profile (its JSON events)."""
+    total: dict[str, list[float]] = {}
+    for ev in profile_json:
+        if ev.get("cat") != "Node" or not str(ev.get("name", "")).endswith("_kernel_time"):
+            continue
+        op = str(ev.get("args", {}).get("op_name", "?"))
+        acc = total.setdefault(op, [0.0, 0])
+        acc[0] += float(ev.get("dur", 0))
+        acc[1] += 1
+    whole = sum(v[0] for v in total.values()) or 1.0
+    ranked = sorted(total.items(), key=lambda kv: -kv[1][0])[:top]
+    return [{"op": op, "total_us": round(us, 1), "share_pct": round(100 * us / whole, 1),
+             "calls": int(n)} for op, (us, n) in ranked]
+
+
+# ---- writing --------------------------------------------------------------------------------
+
+
+def write_report(out: Path, report: dict[str, Any], stage_ns: dict[str, list[dict[str, int]]]
+                 ) -> list[Path]:
+    """Write ``report.json``, the plots and ``report.md`` into ``out``; the paths written.
+
+    ``stage_ns`` maps run ids to their decisions' stamps (for the CDF and histogram plots).
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    plots, note = write_plots(out, report, stage_ns)
+    report["plots"] = [p.name for p in plots]
+    if note:
+        report.setdefault("notes", []).append(note)
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+    (out / "report.md").write_text(markdown(report), encoding="utf-8")
+    return [out / "report.json", out / "report.md", *plots]
+
+
+def write_plots(out: Path, report: dict[str, Any], stage_ns: dict[str, list[dict[str, int]]]
+                ) -> tuple[list[Path], str | None]:
+    """Latency CDF per stage, end-to-end histogram, deadline-miss and CPU timeline (PNG)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:  # the export extra is not installed
+        return [], f"no plots: matplotlib is not installed ({exc}); install the export extra"
+    import numpy as np
+
+    paths = []
+    best = report["recommended"]
+    series = stage_series(stage_ns.get(best, []))
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, values in series.items():
+        if values:
+            v = np.sort(np.asarray(values) / 1000.0)
+            ax.plot(v, np.arange(1, len(v) + 1) / len(v), label=name)
+    ax.set_xscale("log")
+    ax.set_xlabel("latency (us, log)")
+    ax.set_ylabel("fraction of windows")
+    ax.set_title(f"Latency CDF per stage: {best}")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, out / "latency_cdf.png", plt))
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for run in report["runs"]:
+        values = stage_series(stage_ns.get(run["id"], []))["window_to_publish"]
+        if values:
+            ax.hist(np.asarray(values) / 1000.0, bins=60, histtype="step", label=run["id"])
+    ax.set_xlabel("window ready -> published (us)")
+    ax.set_ylabel("windows")
+    ax.set_yscale("log")
+    ax.set_title("End-to-end histogram, every setting")
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, out / "end_to_end_hist.png", plt))
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for run in report["runs"]:
+        t = [p["t_s"] for p in run["cpu_timeline"]]
+        top.plot(t, [p["runtime_pct"] for p in run["cpu_timeline"]], label=f"{run['id']} runtime")
+        misses = run["missed_times_s"]
+        bottom.plot(misses, [run["id"]] * len(misses), "x", label=run["id"])
+    top.plot([p["t_s"] for p in report["runs"][0]["cpu_timeline"]],
+             [p["simulators_pct"] for p in report["runs"][0]["cpu_timeline"]], "k--",
+             label=f"{report['runs'][0]['id']} simulators")
+    top.set_ylabel("% of one core")
+    top.legend(fontsize=7, ncol=2)
+    top.set_title("CPU each second, and missed deadlines (x), over the measured window")
+    bottom.set_xlabel("seconds into the measured window")
+    bottom.set_ylabel("missed")
+    paths.append(_save(fig, out / "timeline.png", plt))
+    return paths, None
+
+
+def _save(fig: Any, path: Path, plt: Any) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _ms(us: float | None) -> str:
+    return "-" if us is None else f"{us / 1000:.2f}"
+
+
+def markdown(r: dict[str, Any]) -> str:
+    """The readable report: set-up, goals, per-setting tables, CPU, models, recommendation."""
+    m, s = r["machine"], r["settings"]
+    best = next(x for x in r["runs"] if x["id"] == r["recommended"])
+    lines = [
+        f"# Latency profile: {r['profile']}", "",
+        f"Generated by `{r['command']}` on {r['generated_utc']}.", "",
+        "## Set-up", "",
+        f"- CPU: {m['cpu']}; {m['cpus']} CPUs visible, the runtime and its simulators pinned to"
+        f" cores {s['cores']} (`os.sched_setaffinity`, `edge-run --cores`).",
+        f"- Python {m['python']}, onnxruntime {m['onnxruntime']}, numpy {m['numpy']}.",
+        f"- Each setting is a real `edge-run`: the simulated armband (bumble, HCI over TCP)"
+        f" looping `{s['replay']}` at {s['rate_hz']:g} Hz, the pipeline, ROS 2 (rclpy, Fast DDS)"
+        " to the simulated robots in their own processes, which stamp each command they"
+        " receive on CLOCK_MONOTONIC. Stamps of every decision come from `--events`.",
+        f"- Warm-up {s['warmup_s']:g} s after the first decision, then {s['duration_s']:g} s"
+        f" measured per setting; a window every {s['period_us'] / 1000:g} ms (stride"
+        f" {s['stride']}).",
+        f"- Percentiles: {PERCENTILE_SOURCE}. p99.9 of n samples rests on n/1000 of them; with"
+        f" {best['windows_in_window']} windows per setting it is near the maximum, not a"
+        " stable tail.",
+        f"- Stress: {s['stress']} busy process(es) on the same cores."
+        f" Quota: {s['quota']['reason']}.",
+        f"- Load average (1, 5, 15 min) before: {r['load_before']}, after: {r['load_after']}."
+        + (" **The machine was shared with other work (load above the pinned cores), so every"
+           " figure is pessimistic; re-measure on an idle device before acting on small"
+           " differences.**" if r["load_before"][0] > len(s["cores"]) * 0.5 else ""),
+        "",
+        "## Goals (recommended setting)", "",
+        "| figure | value | goal | met |", "|---|---:|---:|---|",
+        *[f"| {g['figure']} | {_fmt(g['value'])} {g['unit']} | <= {g['goal']:g} | "
+          f"{'yes' if g['met'] else '**no**'} |" for g in r["goals"]],
+        "",
+        "`window ready -> published` is the runtime's own latency (the window was cut, then"
+        " recognised, decided and handed to ROS 2). The armband's batching (two samples per"
+        " notification) and the 260 ms window come before it; the users' tolerance for the"
+        " whole controller delay is about 100-125 ms (Farrell and Weir, 2007).",
+        "",
+        "## Latency per setting (ms)", "",
+        "| setting | span | p50 | p90 | p95 | p99 | p99.9 | max | n |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for run in r["runs"]:
+        for span, v in run["latency_us"].items():
+            lines.append(f"| {run['id']} | {span} | {_ms(v['p50'])} | {_ms(v['p90'])} |"
+                         f" {_ms(v['p95'])} | {_ms(v['p99'])} | {_ms(v['p999'])} |"
+                         f" {_ms(v['max'])} | {v['count']} |")
+    lines += [
+        "",
+        "`window_ready` is sample arrival -> window cut: every other window ends on the older"
+        " sample of a notification pair, stamped when it was measured, 5 ms before it arrived,"
+        " so this span is bimodal by the armband's design. `window_to_receive` has one sample"
+        " per command the robots received (decisions without a command publish nothing to a"
+        " robot), so its tail rests on few values.",
+        "",
+        "## Deadlines, drops, CPU and memory per setting", "",
+        "| setting | missed (of windows) | drops (whole run) | runtime CPU % of one core |"
+        " simulators CPU % | RSS MB (peak) | simulators RSS MB | start -> first decision s"
+        " | start -> first command received s |",
+        "|---|---|---|---:|---:|---|---:|---:|---:|",
+    ]
+    for run in r["runs"]:
+        d = run["queue_drops_whole_run"]
+        lines.append(
+            f"| {run['id']} | {run['missed_deadlines']} ({run['missed_deadlines_pct']:g} % of"
+            f" {run['windows_in_window']}) | {sum(d.values()) if d else '-'}, skipped"
+            f" {run['skipped_windows_whole_run']} | {run['cpu_pct_of_one_core']:.1f} |"
+            f" {run['simulators_cpu_pct_of_one_core_total']:.1f} | {run['rss_mb']:.0f}"
+            f" ({run['peak_rss_mb']:.0f}) | {run['simulators_rss_mb']:.0f} |"
+            f" {_s(run['start_to_first_decision_us'])} |"
+            f" {_s(run['start_to_first_command_received_us'])} |")
+    lines += [
+        "",
+        "A deadline is missed when a window is published more than one period after its newest"
+        " sample arrived (the next window is due then); dropped and skipped windows would count"
+        " too. Start is the moment `edge-profile` started `edge-run` (Python imports, model"
+        " load, simulators, BLE connection, ROS discovery); the first command also waits for"
+        " the replay's first gesture (the script opens with rest).",
+        "",
+        f"### CPU per thread of the runtime ({best['id']})", "",
+        "| thread | % of one core |", "|---|---:|",
+        *[f"| {k} | {v:.1f} |" for k, v in best["cpu_pct_of_one_core_by_thread"].items()
+          if v >= 0.05],
+        f"| **runtime process** | **{best['cpu_pct_of_one_core']:.1f}** |",
+        "", "Simulators (separate processes, not the runtime's cost on a device):", "",
+        "| process | % of one core |", "|---|---:|",
+        *[f"| {k} | {v:.1f} |" for k, v in best["simulators_cpu_pct_of_one_core"].items()],
+        "",
+        "## Models", "",
+        "| variant | load ms | fit | accuracy % mean / worst | batch-1 predict p50 / p99 us"
+        " (1 thread) | heaviest operators (share of kernel time) |",
+        "|---|---:|---|---|---|---|",
+    ]
+    for name, mod in r["models"].items():
+        ops = ", ".join(f"{o['op']} {o['share_pct']:g} %" for o in mod["heaviest_ops"])
+        acc = mod.get("accuracy_pct")
+        worst = mod.get("accuracy_worst_pct")
+        b = mod.get("predict_1_thread_us") or {}
+        fit = "yes" if mod["fit"] else "no"
+        lines.append(f"| {name} | {mod['load_time_us'] / 1000:.0f} | {fit}"
+                     f" | {_fmt(acc)} / {_fmt(worst)} | {_fmt(b.get('p50'))} /"
+                     f" {_fmt(b.get('p99'))} | {ops or '-'} |")
+    lines += [
+        "",
+        "Load is `Classifier.from_manifest` (hash check, graph optimisation), the first load of"
+        " that file in `edge-profile`'s process; the batch-1 figures time `predict` alone there,"
+        " and the operators come from ONNX Runtime's own profiler over the same windows.",
+        "",
+        "## Recommendation", "",
+        f"**Run `{r['recommended']}`** (`variant = \"{best['model']}\"`, `intra_threads ="
+        f" {best['threads']}`).", "",
+        *[f"- {x}" for x in r["recommendation_reasons"]],
+        "",
+    ]
+    if r.get("plots"):
+        lines += ["## Plots", "", *[f"![{p}]({p})" for p in r["plots"]], ""]
+    if r.get("notes"):
+        lines += ["## Notes", "", *[f"- {n}" for n in r["notes"]], ""]
+    lines += ["Camera pipelines get their own profile and report once the camera path runs in"
+              " `edge-run` (`settings.pipeline` names the acquisition).", ""]
+    return "\n".join(lines)
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else (f"{v:.0f}" if abs(v) >= 100 else f"{v:.2f}")
+
+
+def _s(us: float | None) -> str:
+    return "-" if us is None else f"{us / 1e6:.1f}"
