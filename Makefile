@@ -32,8 +32,9 @@ test: $(STAMP)
 export: $(STAMP)
 	$(BIN)/edge-export --data $(DATA)
 
+# Writes profiles/reports/<device name>/{report.md,report.json,*.png} (a minute per setting).
 profile: $(STAMP)
-	$(BIN)/edge-profile --profile $(PROFILE)
+	$(BIN)/edge-profile --profile $(PROFILE) --data $(DATA)
 
 lint: $(STAMP)
 	$(BIN)/ruff check app edge export firmware_sim drivers tests

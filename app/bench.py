@@ -1,20 +1,31 @@
-"""``edge-profile`` (``app.bench``): latency of every model variant here, and which to run.
+"""``edge-profile`` (``app.bench``): the whole system's latency, CPU and memory, per setting.
 
-    edge-profile --profile profiles/NAME.toml [--out profiles/reports/NAME.md] [--data ROOT]
-                 [--queries N] [--warmup N] [--e2e-seconds S]
+    edge-profile --profile profiles/NAME.toml [--cores 0,1] [--duration S] [--warmup S]
+                 [--stress N] [--quota CPUS] [--out DIR] [--data ROOT] [--settings V:T,...]
+                 [--queries N]
 
-Measured the MLPerf single-stream way: one query at a time, warm-up untimed, at least 1024
-timed queries, percentiles from an HDR histogram (microsecond resolution), on real windows
-from the shared recordings. The process is pinned to ``device.cores`` cores with
-``os.sched_setaffinity`` and every onnxruntime session gets explicit thread counts, so a
-2-core budget is a 2-core measurement even on a bigger machine (a cgroup quota would not be:
-it throttles, which shows up as tail latency).
+For every model variant of the manifest (fp32, int8, baseline) at 1 and 2 inference threads
+(``--settings`` picks some), it runs the real ``edge-run`` (``app.benchrun``): the simulated
+armband looping the profile's replay at its true rate, the pipeline, ROS 2 publishing to the
+simulated robots in their own processes, which stamp each command on CLOCK_MONOTONIC. All of it
+is pinned to the given cores (``--cores``, default the first ``device.cores``); ``--stress N``
+adds N busy processes on the same cores; ``--quota`` puts the runtime in a cgroup v2 group with
+``cpu.max`` where the machine allows it, and the report says plainly when it does not. After
+``--warmup`` seconds past the first decision, ``--duration`` seconds are measured: per-stage and
+end-to-end percentiles (``app.benchstats``), missed deadlines, queue drops, CPU per thread and
+per process, resident memory, start to first decision and command.
 
-Per variant (fp32, int8, baseline) and thread count (1, and 2 when the budget allows):
-preprocessing alone, the whole ``predict``, and its share of the decision period. Then the
-end-to-end latency, sample arrival to decision sent, from a short pipeline run with the
-profile's variant, fed at the armband's real rate. The Markdown report ends with the choice
-for this device and the numbers behind it.
+Before the runs, in this process: each variant's load time, batch-1 ``predict`` at 1 and 2
+threads (MLPerf single-stream: warm-up untimed, at least 1024 queries) and ONNX Runtime's own
+per-node profile, summarised as the heaviest operators. The recommendation is ``choose``'s rule
+on the inference stage measured inside the real system: only variants that pass the manifest's
+accuracy gate, the most accurate, then the fastest. ``DIR`` (default
+``profiles/reports/<device name>``) gets ``report.md``, ``report.json`` and PNG plots
+(``app.benchreport``). Blocks for about a minute per setting.
+
+Camera pipelines: ``settings.pipeline`` in the JSON names the acquisition (``emg-window``);
+a camera profile gets the same runs once ``edge-run`` wires the camera sensor (it refuses other
+sensor kinds today, and so does this tool, with that message).
 """
 
 from __future__ import annotations
@@ -53,8 +64,6 @@ SAME_SPEED_US = 10.0
 # A variant whose p99 exceeds this share of the decision period is too slow for the device:
 # recognition must leave the cores to the sensor, ROS and the other stages.
 LATENCY_BUDGET = 0.2
-# A 1-minute load average above this fraction of the pinned cores means other work competed.
-LOAD_WARN = 0.5
 
 
 @dataclass
@@ -407,6 +416,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--duration {args.duration} must be > 0 and --warmup"
                               f" {args.warmup} >= 0 seconds")
         profile = load_profile(args.profile)
+        if profile.sensor.kind != "myo":
+            raise ConfigError(f"{profile.path.name}: sensor.kind {profile.sensor.kind!r};"
+                              " edge-profile runs the system through edge-run, which wires"
+                              " the 'myo' sensor only so far (a camera profile comes with"
+                              " the camera path)")
         cores = args.cores or pick_cores(profile.device.cores)
         pin_to_cores(cores)  # before any thread: ORT's pools and the runs inherit it
         out = args.out or Path("profiles/reports") / profile.device.name

@@ -21,6 +21,8 @@ GOAL_WINDOW_TO_PUBLISH_P99_US = 2000.0
 GOAL_RUNTIME_CPU_PCT = 10.0
 GOAL_START_TO_FIRST_DECISION_S = 3.0
 GOAL_MISSED_PCT_UNDER_STRESS = 0.1   # no missed deadline in 99.9 % of windows
+# A 1-minute load average above this fraction of the pinned cores means other work competed.
+LOAD_WARN = 0.5
 # Heaviest operators listed per model.
 TOP_OPS = 6
 
@@ -220,7 +222,7 @@ def markdown(r: dict[str, Any]) -> str:
         f"- Load average (1, 5, 15 min) before: {r['load_before']}, after: {r['load_after']}."
         + (" **The machine was shared with other work (load above the pinned cores), so every"
            " figure is pessimistic; re-measure on an idle device before acting on small"
-           " differences.**" if r["load_before"][0] > len(s["cores"]) * 0.5 else ""),
+           " differences.**" if r["load_before"][0] > len(s["cores"]) * LOAD_WARN else ""),
         "",
         "## Goals (recommended setting)", "",
         "| figure | value | goal | met |", "|---|---:|---:|---|",
