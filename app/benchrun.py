@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -238,8 +239,13 @@ def _wait_first_decision(proc: subprocess.Popen[str], events: Path, err_path: Pa
                              f" of starting; see {err_path}")
 
 
-def _measure(pid: int, names: Path, seconds: float) -> dict[str, Any]:
-    """CPU per thread (runtime) and per process (simulators), memory and load over ``seconds``."""
+def _measure(pid: int, names: Path, seconds: float,
+             until: Callable[[], bool] | None = None) -> dict[str, Any]:
+    """CPU per thread (runtime) and per process (simulators), memory and load over ``seconds``.
+
+    Blocks ``seconds`` and, when given, until ``until()`` is true too (checked once a second
+    after that; the tests use it to wait for a known amount of work).
+    """
     sims = {p: _label(p) for p in _children(pid)}
 
     def read_sims() -> dict[int, float]:
@@ -258,8 +264,9 @@ def _measure(pid: int, names: Path, seconds: float) -> dict[str, Any]:
     sims0 = read_sims()
     timeline = []
     last_rt, last_sim, last_t = _cpu_s(runtime0), sum(sims0.values()), t0
-    while time.monotonic() - t0 < seconds:
-        time.sleep(min(TIMELINE_STEP_S, max(0.0, seconds - (time.monotonic() - t0))))
+    while not (time.monotonic() - t0 >= seconds and (until is None or until())):
+        left = seconds - (time.monotonic() - t0)
+        time.sleep(min(TIMELINE_STEP_S, left) if left > 0 else TIMELINE_STEP_S)
         now = time.monotonic()
         rt, sim = _cpu_s(read_thread_times(pid)), sum(read_sims().values())
         timeline.append({"t_s": round(now - t0, 2),

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 import pytest
-from fake_models import write_model_folder
 
 from app.bench import Latency, VariantResult, choose, main
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def result(variant: str, p90: float, threads: int = 1, fit: bool = True,
@@ -65,22 +67,30 @@ def test_latency_percentiles_from_the_histogram() -> None:
     assert lat.p50 == pytest.approx(500, abs=1) and lat.p99 == pytest.approx(990, abs=1)
 
 
-def test_short_profile_run_writes_an_actionable_report(tmp_path: Path) -> None:
-    manifest = write_model_folder(tmp_path / "m")
-    profile = tmp_path / "p.toml"
-    demo = Path(__file__).resolve().parents[1] / "profiles" / "demo-script.toml"
-    profile.write_text(f'[device]\nname = "test"\ncores = 2\n[model]\nmanifest = "{manifest}"\n'
-                       f'[sensor]\nreplay = "{demo}"\n')
-    out = tmp_path / "report.md"
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_short_system_profile_writes_json_markdown_and_plots(tmp_path: Path,
+                                                               shared_data: Path) -> None:
+    """One setting of the real system (edge-run, simulated armband and robots), briefly."""
+    out = tmp_path / "report"
     before = os.sched_getaffinity(0)
     try:
-        assert main(["--profile", str(profile), "--out", str(out), "--queries", "1024",
-                     "--warmup", "50", "--e2e-seconds", "1.5"]) == 0
+        assert main(["--profile", str(REPO / "profiles" / "dev-2core.toml"), "--data",
+                     str(shared_data), "--settings", "baseline:1", "--duration", "3",
+                     "--warmup", "0.5", "--queries", "1024", "--out", str(out)]) == 0
     finally:
         os.sched_setaffinity(0, before)  # the profiler pins the process; undo for other tests
-    text = out.read_text()
-    for fragment in ("# Latency report: test", "| fp32 |", "| int8 |", "| baseline |",
-                     "sample -> sent", "## Recommendation", "intra_threads"):
+    data = json.loads((out / "report.json").read_text())
+    (run,) = data["runs"]
+    assert data["recommended"] == run["id"] == "baseline/1t"
+    assert run["latency_us"]["window_to_publish"]["count"] > 0
+    assert run["cpu_pct_of_one_core"] > 0 and run["rss_mb"] > 0
+    assert "firmware_sim.myo" in run["simulators_cpu_pct_of_one_core"]
+    assert set(data["models"]) >= {"fp32", "int8", "baseline"}
+    assert all(m["heaviest_ops"] for m in data["models"].values())
+    text = (out / "report.md").read_text()
+    for fragment in ("# Latency profile: dev-2core", "## Goals", "## Recommendation",
+                     "| baseline/1t | inference |"):
         assert fragment in text, fragment
 
 
