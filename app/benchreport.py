@@ -14,7 +14,13 @@ from pathlib import Path
 from typing import Any
 
 from app.benchrun import SystemRun
-from app.benchstats import PERCENTILE_SOURCE, latency_table, missed_deadlines, stage_series
+from app.benchstats import (
+    PERCENTILE_SOURCE,
+    latency_table,
+    lost_windows,
+    missed_deadlines,
+    stage_series,
+)
 
 # Goals of issue 12 for EMG at 200 Hz, stride 5, on 2 pinned cores (reported, never asserted).
 GOAL_WINDOW_TO_PUBLISH_P99_US = 2000.0
@@ -33,8 +39,8 @@ def run_entry(run_id: str, model: str, threads: int, run: SystemRun, period_ns: 
     lat, unmatched = latency_table(run.stage_ns, run.command_ns, run.receipts_ns)
     c = run.counters
     drops = {k.removeprefix("dropped_"): v for k, v in c.items() if k.startswith("dropped_")}
-    # Drops and skips are whole-run counts; the deadline share is over the window's decisions.
-    missed = missed_deadlines(run.stage_ns, period_ns)
+    # Drops and skips are whole-run counts; inside the window, lost windows show as gaps.
+    missed = missed_deadlines(run.stage_ns, period_ns, lost_windows(run.stage_ns, period_ns))
     cpu = run.runtime_cpu
     return {
         "id": run_id, "model": model, "threads": threads, **extra,
@@ -43,6 +49,8 @@ def run_entry(run_id: str, model: str, threads: int, run: SystemRun, period_ns: 
         "receipts_unmatched": unmatched,
         "missed_deadlines": missed["count"],
         "missed_deadlines_pct": missed["missed_pct"],
+        "late_windows": missed["late"],
+        "lost_windows": missed["lost_windows"],
         "windows_in_window": missed["windows"],
         "queue_drops_whole_run": drops,
         "skipped_windows_whole_run": c.get("skipped_windows"),
@@ -261,7 +269,8 @@ def markdown(r: dict[str, Any]) -> str:
         d = run["queue_drops_whole_run"]
         lines.append(
             f"| {run['id']} | {run['missed_deadlines']} ({run['missed_deadlines_pct']:g} % of"
-            f" {run['windows_in_window']}) | {sum(d.values()) if d else '-'}, skipped"
+            f" {run['windows_in_window']}; late {run['late_windows']}, lost"
+            f" {run['lost_windows']}) | {sum(d.values()) if d else '-'}, skipped"
             f" {run['skipped_windows_whole_run']} | {run['cpu_pct_of_one_core']:.1f} |"
             f" {run['simulators_cpu_pct_of_one_core_total']:.1f} | {run['rss_mb']:.0f}"
             f" ({run['peak_rss_mb']:.0f}) | {run['simulators_rss_mb']:.0f} |"
@@ -270,8 +279,9 @@ def markdown(r: dict[str, Any]) -> str:
     lines += [
         "",
         "A deadline is missed when a window is published more than one period after its newest"
-        " sample arrived (the next window is due then); dropped and skipped windows would count"
-        " too. Start is the moment `edge-profile` started `edge-run` (Python imports, model"
+        " sample arrived (the next window is due then), or lost: a gap of k periods between two"
+        " decided windows counts k - 1 (queue drops, skipped windows, lost samples). Start is"
+        " the moment `edge-profile` started `edge-run` (Python imports, model"
         " load, simulators, BLE connection, ROS discovery); the first command also waits for"
         " the replay's first gesture (the script opens with rest).",
         "",

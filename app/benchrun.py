@@ -184,7 +184,11 @@ def run_system(edge_run_args: list[str], tmp: Path, warmup_s: float, seconds: fl
         proc = subprocess.Popen(argv, stdout=out, stderr=err, text=True)
     try:
         if quota is not None:
-            quota.add(proc.pid)
+            try:
+                quota.add(proc.pid)
+            except OSError as exc:
+                raise DeviceError(f"cannot move edge-run into {quota.path}: {exc.strerror}")\
+                    from None
         first = _wait_first_decision(proc, events, err_path)
         time.sleep(warmup_s)
         measured = _measure(proc.pid, names, seconds)

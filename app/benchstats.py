@@ -135,6 +135,17 @@ def missed_deadlines(stage_ns: Sequence[Mapping[str, int]], period_ns: int,
     }
 
 
+def lost_windows(stage_ns: Sequence[Mapping[str, int]], period_ns: int) -> int:
+    """Windows that never became a decision, from the gaps between consecutive sample stamps.
+
+    A gap of k periods (rounded) between two decisions' windows means k - 1 windows were lost
+    (a queue drop, a skipped window or samples the sensor lost); the armband's two-sample
+    notifications jitter a window's stamp by 5 ms, far below the rounding.
+    """
+    t = sorted(int(s["sample"]) for s in stage_ns)
+    return sum(max(0, round((b - a) / period_ns) - 1) for a, b in zip(t, t[1:], strict=False))
+
+
 def latency_table(stage_ns: Sequence[Mapping[str, int]], command_ns: Sequence[Mapping[str, int]],
                   receipts_ns: Iterable[int]) -> tuple[dict[str, Percentiles], int]:
     """Percentiles of every span plus ``window_to_receive``, and the unmatched receipts."""

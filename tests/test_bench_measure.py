@@ -18,6 +18,7 @@ from app.benchreport import run_entry, write_report
 from app.benchrun import SystemRun, _children, _measure, parse_summary
 from app.benchstats import (
     Percentiles,
+    lost_windows,
     match_receipts,
     missed_deadlines,
     stage_series,
@@ -110,6 +111,9 @@ def test_missed_deadlines_count_late_and_lost_windows() -> None:
     assert (got["count"], got["late"], got["windows"]) == (3, 1, 5)
     assert got["missed_pct"] == pytest.approx(60.0)
     assert got["times_ns"] == [100]
+    # Windows every period, then one gap of three periods: two windows never decided.
+    stamps = [{"sample": k * PERIOD_NS} for k in (0, 1, 2, 5, 6)]
+    assert lost_windows(stamps, PERIOD_NS) == 2
 
 
 def test_receipts_match_the_newest_command_decided_before_them() -> None:
