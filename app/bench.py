@@ -34,6 +34,7 @@ import argparse
 import json
 import os
 import platform
+import random
 import sys
 import tempfile
 import time
@@ -423,6 +424,10 @@ def main(argv: list[str] | None = None) -> int:
                               " the camera path)")
         cores = args.cores or pick_cores(profile.device.cores)
         pin_to_cores(cores)  # before any thread: ORT's pools and the runs inherit it
+        if profile.robots.simulate and "ROS_DOMAIN_ID" not in os.environ:
+            # Simulated robots get a domain of their own: another `make run` or test on this
+            # machine must not answer this run's commands (215-232: ports clear of ephemeral).
+            os.environ["ROS_DOMAIN_ID"] = str(random.randint(215, 232))
         out = args.out or Path("profiles/reports") / profile.device.name
         from edge.manifest import load_manifest
 
@@ -481,6 +486,7 @@ def main(argv: list[str] | None = None) -> int:
                 "stride": profile.pipeline.stride, "period_us": period_us,
                 "replay": str(profile.replay_path.name if profile.replay_path else "-"),
                 "percentiles": PERCENTILE_SOURCE,
+                "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0"),
                 "quota": {"requested_cpus": args.quota,
                           "applied": quota is not None and quota.path is not None,
                           "reason": quota.reason if quota is not None else "none asked"},

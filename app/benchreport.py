@@ -218,7 +218,8 @@ def markdown(r: dict[str, Any]) -> str:
         f"- Each setting is a real `edge-run`: the simulated armband (bumble, HCI over TCP)"
         f" looping `{s['replay']}` at {s['rate_hz']:g} Hz, the pipeline, ROS 2 (rclpy, Fast DDS)"
         " to the simulated robots in their own processes, which stamp each command they"
-        " receive on CLOCK_MONOTONIC. Stamps of every decision come from `--events`.",
+        " receive on CLOCK_MONOTONIC. Stamps of every decision come from `--events`. ROS"
+        f" domain {s.get('ros_domain_id', '0')}.",
         f"- Warm-up {s['warmup_s']:g} s after the first decision, then {s['duration_s']:g} s"
         f" measured per setting; a window every {s['period_us'] / 1000:g} ms (stride"
         f" {s['stride']}).",
