@@ -234,9 +234,10 @@ def markdown(r: dict[str, Any]) -> str:
            " differences.**" if r["load_before"][0] > len(s["cores"]) * LOAD_WARN else ""),
         "",
         "## Goals (recommended setting)", "",
-        "| figure | value | goal | met |", "|---|---:|---:|---|",
-        *[f"| {g['figure']} | {_fmt(g['value'])} {g['unit']} | <= {g['goal']:g} | "
-          f"{'yes' if g['met'] else '**no**'} |" for g in r["goals"]],
+        "| figure | value | goal | value / goal | met |", "|---|---:|---:|---:|---|",
+        *[f"| {g['figure']} | {_fmt(g['value'])} {g['unit']} | <= {g['goal']:g} |"
+          f" {_ratio(g['value'], g['goal'])} | {'yes' if g['met'] else '**no**'} |"
+          for g in r["goals"]],
         "",
         "`window ready -> published` is the runtime's own latency (the window was cut, then"
         " recognised, decided and handed to ROS 2). The armband's batching (two samples per"
@@ -332,6 +333,10 @@ def markdown(r: dict[str, Any]) -> str:
 
 def _fmt(v: float | None) -> str:
     return "-" if v is None else (f"{v:.0f}" if abs(v) >= 100 else f"{v:.2f}")
+
+
+def _ratio(value: float | None, goal: float) -> str:
+    return "-" if value is None or not goal else f"{value / goal:.2f}"
 
 
 def _s(us: float | None) -> str:
