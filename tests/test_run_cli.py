@@ -258,3 +258,23 @@ def test_ctrl_c_during_the_model_load_exits_130(tmp_path: Path, monkeypatch: pyt
     err = capsys.readouterr().err
     assert status == 130, err
     assert "stopped by SIGINT" in err and "model" not in err
+
+
+def test_cores_that_are_not_available_are_refused_by_name(tmp_path: Path) -> None:
+    allowed = sorted(os.sched_getaffinity(0))
+    missing = max(allowed) + 1
+    proc = run_cli("--profile", str(profile(tmp_path, write_model_folder(tmp_path / "m"))),
+                   "--cores", f"0,{missing}", "--no-robots")
+    assert_clean_error(proc, f"core(s) [{missing}] are not available", str(allowed))
+    assert proc.returncode == 2
+
+
+def test_cores_pin_the_runtime_before_the_model_loads(tmp_path: Path) -> None:
+    # Core 0 only; the missing manifest then fails after pinning, so nothing else starts.
+    code = ("import os, sys; from app.run import main; status = main(sys.argv[1:]);"
+            " print(sorted(os.sched_getaffinity(0))); sys.exit(status)")
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "--profile", str(profile(tmp_path, tmp_path / "none")),
+         "--cores", "0", "--no-robots"], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 2 and "not found" in proc.stderr
+    assert proc.stdout.strip() == "[0]"
