@@ -220,6 +220,9 @@ def markdown(r: dict[str, Any]) -> str:
         " to the simulated robots in their own processes, which stamp each command they"
         " receive on CLOCK_MONOTONIC. Stamps of every decision come from `--events`. ROS"
         f" domain {s.get('ros_domain_id', '0')}.",
+        "- The settings run one after the other on the same replay (the armband loops it), so"
+        " load from other processes can differ between them; the CPU figures (time the kernel"
+        " counted) move less with it than the latency tails do.",
         f"- Warm-up {s['warmup_s']:g} s after the first decision, then {s['duration_s']:g} s"
         f" measured per setting; a window every {s['period_us'] / 1000:g} ms (stride"
         f" {s['stride']}).",

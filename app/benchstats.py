@@ -115,35 +115,38 @@ def match_receipts(commands: Sequence[Mapping[str, int]], receipts_ns: Iterable[
 
 
 def missed_deadlines(stage_ns: Sequence[Mapping[str, int]], period_ns: int,
-                     lost_windows: int = 0) -> dict[str, Any]:
+                     lost_ns: Sequence[int] = ()) -> dict[str, Any]:
     """Windows not handled before the next one was due, and when they happened.
 
     A window is due every ``period_ns`` (stride / rate); it is late when it was published more
     than one period after its newest sample arrived, because by then the next window waits.
-    ``lost_windows`` (queue drops and windows the acquisition skipped) count as missed too.
-    ``times_ns`` holds each late window's sample stamp, for the timeline plot.
+    Lost windows (``lost_ns``, their due stamps, from ``lost_windows``) count as missed too.
+    ``times_ns`` holds the stamp of every missed window, for the timeline plot.
     """
     late = [int(s["sample"]) for s in stage_ns
             if "sent" in s and int(s["sent"]) - int(s["sample"]) > period_ns]
-    handled = len(stage_ns)
-    total = handled + lost_windows
-    missed = len(late) + lost_windows
+    total = len(stage_ns) + len(lost_ns)
+    missed = len(late) + len(lost_ns)
     return {
-        "count": missed, "late": len(late), "lost_windows": lost_windows, "windows": total,
+        "count": missed, "late": len(late), "lost_windows": len(lost_ns), "windows": total,
         "missed_pct": round(100.0 * missed / total, 4) if total else 0.0,
-        "period_us": period_ns / 1000.0, "times_ns": late,
+        "period_us": period_ns / 1000.0, "times_ns": sorted([*late, *lost_ns]),
     }
 
 
-def lost_windows(stage_ns: Sequence[Mapping[str, int]], period_ns: int) -> int:
-    """Windows that never became a decision, from the gaps between consecutive sample stamps.
+def lost_windows(stage_ns: Sequence[Mapping[str, int]], period_ns: int) -> list[int]:
+    """Windows that never became a decision, found in the gaps between decided windows.
 
-    A gap of k periods (rounded) between two decisions' windows means k - 1 windows were lost
-    (a queue drop, a skipped window or samples the sensor lost); the armband's two-sample
-    notifications jitter a window's stamp by 5 ms, far below the rounding.
+    A gap of k periods (rounded) between two consecutive sample stamps means k - 1 windows
+    were lost (a queue drop, a skipped window or samples the sensor lost); each is returned as
+    the stamp where it was due. The armband's two-sample notifications jitter a window's stamp
+    by 5 ms, far below the rounding.
     """
     t = sorted(int(s["sample"]) for s in stage_ns)
-    return sum(max(0, round((b - a) / period_ns) - 1) for a, b in zip(t, t[1:], strict=False))
+    out: list[int] = []
+    for a, b in zip(t, t[1:], strict=False):
+        out += [a + k * period_ns for k in range(1, round((b - a) / period_ns))]
+    return out
 
 
 def latency_table(stage_ns: Sequence[Mapping[str, int]], command_ns: Sequence[Mapping[str, int]],

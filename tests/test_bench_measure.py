@@ -107,13 +107,13 @@ def test_missed_deadlines_count_late_and_lost_windows() -> None:
     ok = {"sample": 0, "acquired": 1, "recognised": 2, "decided": 3, "sent": PERIOD_NS}
     late = {"sample": 100, "acquired": 101, "recognised": 102, "decided": 103,
             "sent": 100 + PERIOD_NS + 1}
-    got = missed_deadlines([ok, late, ok], PERIOD_NS, lost_windows=2)
+    got = missed_deadlines([ok, late, ok], PERIOD_NS, [7, 8])
     assert (got["count"], got["late"], got["windows"]) == (3, 1, 5)
     assert got["missed_pct"] == pytest.approx(60.0)
-    assert got["times_ns"] == [100]
+    assert got["times_ns"] == [7, 8, 100]
     # Windows every period, then one gap of three periods: two windows never decided.
     stamps = [{"sample": k * PERIOD_NS} for k in (0, 1, 2, 5, 6)]
-    assert lost_windows(stamps, PERIOD_NS) == 2
+    assert lost_windows(stamps, PERIOD_NS) == [3 * PERIOD_NS, 4 * PERIOD_NS]
 
 
 def test_receipts_match_the_newest_command_decided_before_them() -> None:
