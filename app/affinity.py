@@ -9,13 +9,14 @@ container usually may not: ``CpuQuota.open`` then returns the reason, never rais
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
+import subprocess
+import sys
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from edge.errors import ConfigError
+from edge.errors import ConfigError, DeviceError
 
 CGROUP_ROOT = Path("/sys/fs/cgroup")
 # cpu.max period: the kernel's default 100 ms; the quota is CPUS x this per period.
@@ -48,17 +49,18 @@ def pin_to_cores(cores: list[int]) -> None:
     os.sched_setaffinity(0, cores)
 
 
-def _spin(cores: list[int]) -> None:
-    os.sched_setaffinity(0, cores)
-    while True:  # a loaded device: this process wants its core all the time
-        pass
+# What each stress process runs: pin itself to the cores it is given, then spin for ever.
+SPIN_CODE = ("import os, sys\n"
+             "os.sched_setaffinity(0, [int(c) for c in sys.argv[1].split(',')])\n"
+             "while True:\n    pass\n")
 
 
 class StressLoad:
     """``n`` processes that each busy-loop on ``cores`` until ``stop`` (a loaded device).
 
-    ``start`` returns at once; ``stop`` terminates exactly these processes and waits for them
-    (at most about a second each).
+    ``start`` returns at once; ``check`` raises ``DeviceError`` when one has ended (the load
+    would be missing from the figures); ``stop`` terminates exactly these processes and waits
+    for them (at most about a second each).
     """
 
     def __init__(self, n: int, cores: list[int]) -> None:
@@ -66,28 +68,32 @@ class StressLoad:
             raise ConfigError(f"--stress {n}: give the number of busy processes, 0 or more")
         self.n = n
         self.cores = list(cores)
-        self._procs: list[multiprocessing.process.BaseProcess] = []
+        self._procs: list[subprocess.Popen[bytes]] = []
 
     @property
     def pids(self) -> list[int]:
-        return [p.pid for p in self._procs if p.pid is not None]
+        return [p.pid for p in self._procs]
 
     def start(self) -> None:
-        ctx = multiprocessing.get_context("spawn")  # no copy of this process's threads
-        for i in range(self.n):
-            proc = ctx.Process(target=_spin, args=(self.cores,), name=f"edge-stress-{i}",
-                               daemon=True)
-            proc.start()
-            self._procs.append(proc)
+        arg = ",".join(map(str, self.cores))
+        for _ in range(self.n):
+            self._procs.append(subprocess.Popen([sys.executable, "-c", SPIN_CODE, arg]))
+
+    def check(self) -> None:
+        ended = [(p.pid, p.returncode) for p in self._procs if p.poll() is not None]
+        if ended:
+            raise DeviceError(f"--stress: busy process(es) ended (pid, status) {ended}; the"
+                              " figures would miss their load")
 
     def stop(self) -> None:
         for proc in self._procs:
             proc.terminate()
         for proc in self._procs:
-            proc.join(1.0)
-            if proc.is_alive():
+            try:
+                proc.wait(1.0)
+            except subprocess.TimeoutExpired:
                 proc.kill()
-                proc.join(1.0)
+                proc.wait(1.0)
         self._procs = []
 
 

@@ -472,6 +472,8 @@ def main(argv: list[str] | None = None) -> int:
                     "kind": f["kind"], "fit": f["fit"], "accuracy_pct": f["accuracy_pct"],
                     "accuracy_worst_pct": f["accuracy_worst_pct"]}))
                 stage_ns[run_id] = run.stage_ns
+                if stress is not None:
+                    stress.check()
         best, reasons = recommend(runs, stage_ns, profile.model.variant, period_us)
         command = "edge-profile " + " ".join(argv if argv is not None else sys.argv[1:])
         report = {

@@ -4,6 +4,7 @@ has the schema issue 12 names. No speed is asserted; upper bounds only catch a w
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.affinity import CpuQuota, parse_cores
+from app.affinity import CpuQuota, StressLoad, parse_cores
 from app.benchreport import run_entry, write_report
 from app.benchrun import SystemRun, _children, _measure, parse_summary
 from app.benchstats import (
@@ -24,7 +25,7 @@ from app.benchstats import (
     stage_series,
 )
 from edge.acquisition import RingWindows
-from edge.cputime import CLOCK_TICK_S, ThreadTime, compare
+from edge.cputime import CLOCK_TICK_S, ThreadTime, compare, read_thread_times
 from edge.decision import DecisionConfig, DecisionLayer
 from edge.mapping import DEFAULT_MAPS, SHARED7_LABELS, DriveLimits, GestureMapper
 from edge.pipeline import Pipeline, RecordingSink
@@ -39,22 +40,29 @@ WAIT_S = 30.0  # how long a condition may take on a loaded machine; never a spee
 
 
 class SleepingRecogniser:
-    """Sleeps 3 ms per window (a known inference delay), then answers 'neutral'."""
+    """Sleeps 3 ms per window (a known inference delay), then answers 'neutral'; keeps how long
+    each call took by its own clock (longer than 3 ms when the machine is busy)."""
+
+    def __init__(self) -> None:
+        self.own_ns: list[int] = []
 
     def predict(self, window: np.ndarray) -> np.ndarray:
+        t = time.monotonic_ns()
         time.sleep(SLEEP_S)
+        self.own_ns.append(time.monotonic_ns() - t)
         p = np.full(len(SHARED7_LABELS), 0.01)
         p[0] = 0.94
         return p
 
 
-def _synthetic_run(decisions_wanted: int) -> list[dict[str, int]]:
+def _synthetic_run(decisions_wanted: int, recogniser: SleepingRecogniser | None = None
+                   ) -> list[dict[str, int]]:
     """A real Pipeline fed at 200 Hz in strides; the stage stamps of its decisions."""
     ring = SampleRing(4096, 2)
     cfg = DecisionConfig(labels=SHARED7_LABELS, rest=("neutral",), vote_window=3)
     sink = RecordingSink()
     pipe = Pipeline(RingWindows(ring, window=W, stride=STRIDE, reset_after_ns=10**9),
-                    SleepingRecogniser(), DecisionLayer(cfg),  # type: ignore[arg-type]
+                    recogniser or SleepingRecogniser(), DecisionLayer(cfg),  # type: ignore[arg-type]
                     GestureMapper(DEFAULT_MAPS["shared7"], DriveLimits()), sink)
     stop = threading.Event()
 
@@ -79,14 +87,18 @@ def _synthetic_run(decisions_wanted: int) -> list[dict[str, int]]:
 
 
 def test_a_stage_that_sleeps_3_ms_shows_about_3_ms_in_that_stage_only() -> None:
-    stamps = _synthetic_run(60)
+    recogniser = SleepingRecogniser()
+    stamps = _synthetic_run(60, recogniser)
     lat = {k: Percentiles.from_ns(v) for k, v in stage_series(stamps).items()}
     inference = lat["inference"]
     assert inference.count >= 60
-    # time.sleep never returns early; the upper bound only says the span is the right one
-    # (a span that held two sleeps or the 25 ms period would exceed it).
-    assert 3000 <= inference.p50 < 3000 + 2500
-    assert lat["decision"].p50 < 3000 and lat["publish"].p50 < 3000
+    # time.sleep never returns early, so the stage is at least 3 ms; and it is the sleep, as
+    # the recogniser's own clock saw it (however long a busy machine made it), not more: the
+    # stamps around the call add only the queue hand-over, far below one sleep.
+    own = Percentiles.from_ns(recogniser.own_ns)
+    assert inference.p50 >= 3000
+    assert inference.p50 - own.p50 < SLEEP_S * 1e6 / 3
+    assert lat["decision"].p50 < own.p50 and lat["publish"].p50 < own.p50
     assert lat["window_to_publish"].p50 >= 3000
     # window_to_publish is the sum of its stages, sample by sample.
     s = stage_series(stamps)
@@ -134,6 +146,7 @@ class Burner:
         "if role == 'parent':\n"
         "    kid = subprocess.Popen([sys.executable, '-c', sys.argv[5], 'child', go,\n"
         "                            done + '.child', str(seconds / 2), sys.argv[5]])\n"
+        "open(done + '.ready', 'w').close()\n"
         "while not os.path.exists(go): time.sleep(0.01)\n"
         "t = time.process_time()\n"
         "while time.process_time() - t < seconds: sum(range(1000))\n"
@@ -161,9 +174,12 @@ class Burner:
 def test_a_known_busy_loop_shows_its_cpu_share_in_its_own_process(tmp_path: Path) -> None:
     burner = Burner(tmp_path, 0.4)
     try:
+        # Both interpreters started (their start-up CPU is before the window), waiting for go.
+        ready = [Path(f"{burner.done}.ready"), Path(f"{burner.done}.child.ready")]
         deadline = time.monotonic() + WAIT_S
-        while not _children(burner.proc.pid) and time.monotonic() < deadline:
+        while not all(p.exists() for p in ready) and time.monotonic() < deadline:
             time.sleep(0.05)
+        assert all(p.exists() for p in ready), "the burner processes did not start"
         m = _measure(burner.proc.pid, tmp_path / "no-names.json", 0.0, burner.until)
         burnt = float(burner.done.read_text())
         burnt_child = float(Path(f"{burner.done}.child").read_text())
@@ -243,6 +259,27 @@ def test_the_report_has_the_issue_schema(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     assert {p.name for p in pngs} == {"latency_cdf.png", "end_to_end_hist.png", "timeline.png"}
     assert all(p.stat().st_size > 0 for p in pngs)
+
+
+def test_stress_processes_spin_on_the_given_cores_until_stopped() -> None:
+    cores = sorted(os.sched_getaffinity(0))[:1]
+    load = StressLoad(2, cores)
+    load.start()
+    try:
+        deadline = time.monotonic() + WAIT_S
+        pids = load.pids
+        # Each pins itself first thing; wait for that, then for CPU time to accrue.
+        while time.monotonic() < deadline and not all(
+                os.sched_getaffinity(p) == set(cores) and read_thread_times(p)[p].cpu_s > 0.05
+                for p in pids):
+            time.sleep(0.05)
+        assert all(os.sched_getaffinity(p) == set(cores) for p in pids)
+        load.check()
+    finally:
+        load.stop()
+    assert load.pids == []
+    assert all(not Path(f"/proc/{p}").exists() or "Z" in Path(f"/proc/{p}/stat").read_text()
+               for p in pids)
 
 
 def test_cores_and_quota_say_what_is_wrong() -> None:
