@@ -381,6 +381,10 @@ def _edge_run_args(args: argparse.Namespace, cores: list[int], variant: str, thr
            "--model-override", f"{variant}:{threads}"]
     if args.data is not None:
         out += ["--data", str(args.data)]
+    if args.source is not None:
+        out += ["--source", args.source]
+    if args.replay is not None:
+        out += ["--replay", str(args.replay)]
     return out
 
 
@@ -404,6 +408,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quota", type=float, help="a cgroup v2 CPU quota, in CPUs (e.g. 1.5)")
     ap.add_argument("--queries", type=int, default=2000,
                     help=f"batch-1 queries per model and thread count (>= {MIN_QUERIES})")
+    ap.add_argument("--source", choices=("sim", "ble"),
+                    help="override sensor.source (sim: the simulated armband and the replay)")
+    ap.add_argument("--replay", type=Path, help="override sensor.replay (simulator script)")
+    ap.add_argument("--real-robots", action="store_true",
+                    help="allow a profile whose robots.simulate is false (commands real robots)")
     ap.add_argument("--settings", help="only these, e.g. fp32:1,int8:1 (default: every variant"
                                        " at 1 and 2 threads)")
     args = ap.parse_args(argv)
@@ -422,6 +431,12 @@ def main(argv: list[str] | None = None) -> int:
                               " edge-profile runs the system through edge-run, which wires"
                               " the 'myo' sensor only so far (a camera profile comes with"
                               " the camera path)")
+        if profile.robots.targets and not profile.robots.simulate and not args.real_robots:
+            # A profile run sends the replay's gestures as commands: never to real robots by
+            # surprise.
+            raise ConfigError(f"{profile.path.name}: robots.simulate is false, so the profile"
+                              " runs would command the real robots; pass --real-robots to do"
+                              " that knowingly, or profile a copy with simulate = true")
         cores = args.cores or pick_cores(profile.device.cores)
         pin_to_cores(cores)  # before any thread: ORT's pools and the runs inherit it
         if profile.robots.simulate and "ROS_DOMAIN_ID" not in os.environ:

@@ -97,3 +97,14 @@ def test_a_short_system_profile_writes_json_markdown_and_plots(tmp_path: Path,
 def test_too_few_queries_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--profile", str(tmp_path / "x.toml"), "--queries", "100"]) == 2
     assert "1024" in capsys.readouterr().err
+
+
+def test_a_profile_with_real_robots_is_refused_without_real_robots(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    before = os.sched_getaffinity(0)
+    try:
+        status = main(["--profile", str(REPO / "profiles" / "rpi4.toml")])
+    finally:
+        os.sched_setaffinity(0, before)
+    assert status == 2
+    assert "--real-robots" in capsys.readouterr().err

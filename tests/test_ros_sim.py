@@ -332,6 +332,12 @@ def test_simulated_robots_recorded_no_violation(world: tuple[EdgeRosNode, Probe,
     ur3 = stats["ur3"]
     assert ur3["ignored_not_running"] == 0  # the node sent nothing while not running
     assert ur3["trajectories"] >= 4
+    # Every trajectory and gripper goal is stamped on receipt on this machine's monotonic
+    # clock (edge-profile's window -> received): in order, and before now.
+    receipts = ur3["receipts_ns"]
+    assert len(receipts) == ur3["trajectories"] and receipts == sorted(receipts)
+    assert 0 < receipts[0] and receipts[-1] < time.monotonic_ns()
+    assert len(stats["robotiq"]["receipts_ns"]) >= len(stats["robotiq"]["history"])
     for lim, speed in zip(UR3_LIMITS, ur3["max_speed"], strict=True):
         assert speed <= lim.max_velocity * node.config.arm_limits.speed_fraction * 1.5 + 1e-6
     assert ur3["joint_state_rate_hz"] > 60  # 125 Hz asked; the figure itself is reported
