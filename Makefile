@@ -67,8 +67,9 @@ export-hands: $(HANDS_VENV)/.installed $(STAMP)
 	$(BIN)/edge-export --pipeline hands --data $(DATA)
 	$(PY) -m export.hands_int8 --photos $(DATA)/hand-photos
 
+# Writes profiles/reports/<device name>/{report.md,report.json,*.png} (a minute per setting).
 profile: $(STAMP)
-	$(BIN)/edge-profile --profile $(PROFILE)
+	$(BIN)/edge-profile --profile $(PROFILE) --data $(DATA)
 
 lint: $(STAMP)
 	$(BIN)/ruff check app edge export firmware_sim drivers tests
