@@ -51,11 +51,10 @@ from edge.hands import (
     point_history_features,
 )
 from edge.inference import sha256_file
-from edge.manifest import parse_manifest
+from edge.manifest import parse_manifest, read_manifest_json
 from edge.modelkinds import ModelKind, register_model_kind
 
 SCHEMA_VERSION = 2
-MANIFEST_NAME = "manifest.json"
 KINDS = {"landmarks": "keypoint-42", "trajectory": "point-history-32"}
 FEATURE_SIZES = {"keypoint-42": 42, "point-history-32": 32}
 CHAIN_ROLES = ("palm_detection", "hand_landmark", "classifier")
@@ -152,16 +151,8 @@ def parse_hand_manifest(data: Any, path: Path) -> HandManifest:
 
 def load_hand_manifest(path: str | Path) -> HandManifest:
     """Read and validate a hand model's ``manifest.json`` (or the one in folder ``path``)."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / MANIFEST_NAME
-    if not p.is_file():
-        raise ModelError(f"hand manifest {p} not found; pass a folder such as models/hand-shape "
-                         "(edge-export --pipeline hands writes them)")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"manifest {p} is not valid JSON ({exc})") from exc
+    p, data = read_manifest_json(path, "hand manifest", "pass a folder such as models/hand-shape"
+                                 " (edge-export --pipeline hands writes them)")
     return parse_hand_manifest(data, p)
 
 

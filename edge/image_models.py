@@ -28,7 +28,6 @@ folder; its ``kind`` picks the builder, ``RECOGNISER_KINDS``).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -44,9 +43,9 @@ from edge.errors import ModelError
 from edge.hand_models import LandmarkClassifier, tracker_from_manifest
 from edge.hands import HandResult, HandTracker
 from edge.inference import session_options, sha256_file
+from edge.manifest import read_manifest_json
 
 SCHEMA_VERSION = 2
-MANIFEST_NAME = "manifest.json"
 VARIANTS = ("fp32", "int8")
 #: Fusion weights must sum to 1 within this (they are rounded when written).
 WEIGHT_SUM_TOLERANCE = 1e-3
@@ -75,16 +74,8 @@ class HandShapeRecogniser(Protocol):
 def read_manifest(path: str | Path) -> tuple[Path, dict[str, Any]]:
     """The decoded ``manifest.json`` (of a folder or the file) after its version and kind are
     checked against ``RECOGNISER_KINDS``."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / MANIFEST_NAME
-    if not p.is_file():
-        raise ModelError(f"manifest {p} not found; pass a model folder such as models/hand-crops"
-                         " (edge-export --pipeline crops writes them)")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"manifest {p} is not valid JSON ({exc})") from exc
+    p, data = read_manifest_json(path, "manifest", "pass a model folder such as models/hand-crops"
+                                 " (edge-export --pipeline crops writes them)")
     if not isinstance(data, Mapping) or data.get("schema_version") != SCHEMA_VERSION:
         raise ModelError(f"manifest {p}: field 'schema_version' is "
                          f"{data.get('schema_version') if isinstance(data, Mapping) else data!r}"

@@ -307,24 +307,34 @@ def parse_manifest(data: Any, path: Path) -> Manifest:
                     raw=dict(data), kind=kind.name, version=version)
 
 
-def resolve_manifest_path(path: str | Path) -> Path:
-    """A manifest file, or a folder holding ``manifest.json``."""
+def resolve_manifest_path(path: str | Path, what: str = "manifest",
+                          hint: str = f"pass a model folder holding {MANIFEST_NAME} or the file "
+                                      "itself (make export writes models/emg-raw/)") -> Path:
+    """A manifest file, or a folder holding ``manifest.json``; ``ModelError`` ``"<what> <path>
+    not found; <hint>"`` when there is none."""
     p = Path(path)
     if p.is_dir():
         p = p / MANIFEST_NAME
     if not p.is_file():
-        raise ModelError(f"manifest {p} not found; pass a model folder holding {MANIFEST_NAME} "
-                         f"or the file itself (make export writes models/emg-raw/)")
+        raise ModelError(f"{what} {p} not found; {hint}")
     return p
+
+
+def read_manifest_json(path: str | Path, what: str = "manifest",
+                       hint: str | None = None) -> tuple[Path, Any]:
+    """The manifest's path and its decoded JSON (not yet validated: each model kind's parser
+    does that); ``ModelError`` when it is missing (see ``resolve_manifest_path``) or not JSON."""
+    p = (resolve_manifest_path(path, what) if hint is None
+         else resolve_manifest_path(path, what, hint))
+    try:
+        return p, json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"manifest {p} is not valid JSON ({exc})") from exc
 
 
 def load_manifest(path: str | Path) -> Manifest:
     """Read and validate ``manifest.json`` (or the one inside folder ``path``)."""
-    p = resolve_manifest_path(path)
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"manifest {p} is not valid JSON ({exc})") from exc
+    p, data = read_manifest_json(path)
     return parse_manifest(data, p)
 
 

@@ -23,7 +23,6 @@ same on every instruction set. A pixel that moved once reads 0 after exactly
 
 from __future__ import annotations
 
-import json
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ import cv2
 import numpy as np
 
 from edge.errors import ConfigError, ModelError
+from edge.manifest import read_manifest_json
 from edge.mhi_map import MHI_NONE
 
 #: The paper's constants: 35 frames of memory (1.17 s at 30 fps) and a 10-grey-level motion
@@ -327,15 +327,8 @@ def parse_mhi_manifest(data: Any, path: Path) -> MhiManifest:
 
 def load_mhi_manifest(path: str | Path) -> MhiManifest:
     """Read and validate the ``manifest.json`` of an MHI model folder (or the file itself)."""
-    p = Path(path)
-    p = p / "manifest.json" if p.is_dir() else p
-    if not p.is_file():
-        raise ModelError(f"MHI manifest {p} not found; pass a folder written by "
-                         "python -m export.mhi_train (models/mhi)")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"manifest {p} is not valid JSON ({exc})") from exc
+    p, data = read_manifest_json(path, "MHI manifest", "pass a folder written by python -m "
+                                 "export.mhi_train (models/mhi)")
     return parse_mhi_manifest(data, p)
 
 

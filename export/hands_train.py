@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from edge.hand_models import KINDS, MANIFEST_NAME, SCHEMA_VERSION, parse_hand_manifest
+from edge.hand_models import KINDS, SCHEMA_VERSION, parse_hand_manifest
 from edge.hands import (
     ANCHOR_MAX_SCALE,
     ANCHOR_MIN_SCALE,
@@ -48,6 +48,7 @@ from edge.hands import (
     keypoint_features,
 )
 from edge.inference import sha256_file
+from edge.manifest import MANIFEST_NAME
 from export.hands_data import (
     FINGER_CLASSES,
     KEYPOINT_CLASSES,
