@@ -2,6 +2,7 @@
 
     edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--duration S]
              [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet] [--cores 0,1]
+             [--view [PORT]]
 
 The sensor is any kind in the sensor registry (``[sensor] kind``): the Myo armband (``myo``,
 with ``--source``) or a camera (``camera``, ``drivers.camera``: picamera2, V4L2 or a replay of
@@ -16,6 +17,9 @@ the events topic; only the stop gestures and the sentences' own actions command 
 With ``--source sim`` it starts the simulated armband (``firmware_sim.myo``, HCI over TCP on a
 free loopback port) and, when the profile's ``robots.simulate`` is true, the simulated robots
 (``edge-sim-robots``), both as subprocesses, and ends by itself when the replay script ends.
+
+``--view [PORT]`` serves a live view (Rerun's web viewer, ``app.view``; the ``view`` extra) on
+PORT (default 9090) and prints the page's address.
 
 ``--cores 0,1`` pins the runtime (and the simulators it starts, which inherit it) to those cores
 with ``os.sched_setaffinity`` before the model loads, the way ``edge-profile --cores`` measures.
@@ -52,6 +56,8 @@ from app.launch import (
 from app.profile import Profile, check_model_fits_sensor, load_profile
 from app.report import Reporter
 from app.signals import Interrupted, signals_raise
+from app.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
+from app.view import LiveView, RerunLogger, ViewSink, start_view
 from drivers.ros import distro as ros_distro
 from drivers.ros.config import node_config
 from drivers.ros.supervisor import CommandOutcome
@@ -257,6 +263,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="do not start or talk to robots (decisions are only printed)")
     ap.add_argument("--quiet", action="store_true", help="print only decisions with a command")
     ap.add_argument("--cores", type=parse_cores, help="pin to these CPU cores, e.g. 0,1")
+    ap.add_argument("--view", nargs="?", const=DEFAULT_VIEW_PORT, type=int, metavar="PORT",
+                    help="serve a live view in the browser (Rerun) on PORT (default"
+                         f" {DEFAULT_VIEW_PORT})")
     # For edge-profile: run another variant / thread count than the profile's (VARIANT:THREADS);
     # forced, so an unfit int8 is measured too (the profiler's recommendation skips it).
     ap.add_argument("--model-override", help=argparse.SUPPRESS)
@@ -334,6 +343,7 @@ def _run(args: argparse.Namespace) -> int:
     pipeline: Pipeline | None = None
     events: IO[str] | None = None
     robot_stats: Path | None = None
+    view: Any = None
     driver_stopped = False
     status = 0
     with tempfile.TemporaryDirectory(prefix="edge-run-") as tmpdir, contextlib.ExitStack() as st:
@@ -414,6 +424,9 @@ def _run(args: argparse.Namespace) -> int:
             if node is not None:
                 driver.add_state_listener(lambda old, new: node.set_sensor_link(new))
             driver.add_state_listener(reporter.on_sensor_state)
+            if args.view is not None:
+                view = _start_view(args.view, profile, model, ring, driver, node, t0)
+                sink = ViewSink(sink, view[0])
             if sentences is not None:
                 sink = sentence_out = sentence_sink(sink, sentences, profile, reporter, node)
             pipeline = Pipeline(
@@ -448,6 +461,8 @@ def _run(args: argparse.Namespace) -> int:
                 steps.append((f"{sensor_cfg.kind} sensor stop", driver.stop))
             if pipeline is not None:
                 steps.append(("pipeline stop", lambda: alive.extend(pipeline.stop(drain=True))))
+            if view is not None:
+                steps.append(("view stop", lambda: (view[0].stop(), view[1].close())))
             if sentence_out is not None:
                 # A sentence still open is reported (never acted on: the run is stopping);
                 # not while a pipeline thread that did not stop may still be using the layer.
@@ -480,11 +495,23 @@ def _run(args: argparse.Namespace) -> int:
             extra["robots"] = node.counts()
         if robot_stats is not None:
             extra["simulated robots"] = describe_sim_robots(robot_stats)
+        if view is not None:
+            extra["view"] = view[0].describe()
         if alive:
             extra["threads not stopped"] = alive
         sys.stdout.write(reporter.summary(pipeline.stats.as_dict(), extra))
         sys.stdout.flush()
     return status
+
+
+def _start_view(port: int, profile: Profile, model: ModelInfo, ring: SampleRing | None,
+                driver: Sensor, node: Any, t0_ns: int) -> tuple[LiveView, RerunLogger]:
+    """The live view (``app.view``) of this run: the ring or the camera's slot, the model,
+    and the node's joints."""
+    return start_view(port, labels=model.labels, window=model.window,
+                      rate_hz=float(getattr(profile.sensor, "rate_hz", 0.0)), ring=ring,
+                      frames=None if ring is not None else getattr(driver, "slot", None),
+                      recogniser=model.classifier, node=node, t0_ns=t0_ns)
 
 
 def _start_sim_robots(profile: Profile, stats: Path) -> Subprocess:

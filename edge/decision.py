@@ -169,6 +169,10 @@ class Decision:
     #: ``Verdict.accepted``: the gesture the counter holds accepted (a rest gesture too), or
     #: None while it is still counting; the sentence layer spells from it.
     accepted: str | None = None
+    #: The recogniser's class probabilities the decision was made from (the manifest's class
+    #: order), or None for a decision no window made (a sentence's action); the live view
+    #: (``app.view``) plots them. Never written after the decision is made.
+    probabilities: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def latencies_ns(self) -> dict[str, int]:
         """Time spent between consecutive stages, keyed ``"<from>-><to>"``, plus ``total``."""

@@ -278,6 +278,9 @@ class HandRecogniser:
         self._none = np.zeros(len(self.classes), np.float32)
         self._none[-1] = 1.0
         self._tips: list[np.ndarray] = []
+        #: The newest frame and the hand found in it (None: no hand), for the live view
+        #: (``app.view``), which reads the pair from its own thread; replaced, never mutated.
+        self.last_hand: tuple[np.ndarray, Any] | None = None
 
     @property
     def kind(self) -> str:
@@ -285,6 +288,7 @@ class HandRecogniser:
 
     def predict(self, frame: np.ndarray) -> np.ndarray:
         hand = self.tracker.process_one(np.asarray(frame))
+        self.last_hand = (frame, hand)
         if hand is None:
             self._tips.clear()  # a trajectory never spans a frame without the hand
             return self._none.copy()

@@ -291,7 +291,8 @@ class Pipeline:
                        if verdict.fire else None)
             item.stage_ns["decided"] = self.clock()
             item.decision = Decision(t, verdict.label, verdict.confidence, command,
-                                     item.stage_ns, verdict.reason, verdict.accepted)
+                                     item.stage_ns, verdict.reason, verdict.accepted,
+                                     item.probabilities)
             out.put(item)
 
     def _transmission(self) -> None:
