@@ -174,7 +174,7 @@ class LiveView:
         self._thread: threading.Thread | None = None
         ring = sources.ring
         self._emg_next = ring.head if ring is not None else 0
-        # The newest EMG samples read (at most one window), for the decisions' windows.
+        # The newest EMG samples read (a window and the backlog), for the decisions' windows.
         self._tail = (np.zeros((0, ring.channels) if ring is not None else (0, 0)),
                       np.zeros(0, np.int64))
         self._last_frame_ns: int | None = None
@@ -330,7 +330,9 @@ class LiveView:
         self.logger.series("emg", self._t(window.t_ns), window.data.astype(np.float64))
         self._emg_next = head
         self.stats.emg_samples += head - start
-        keep = max(1, self.sources.window)
+        # The newest decision may be some flushes older than the newest sample (the view lags
+        # the pipeline by up to a queue): keep its window and the backlog the view allows.
+        keep = self.sources.window + int(EMG_BACKLOG_S * self.sources.rate_hz)
         self._tail = (np.concatenate([self._tail[0], window.data])[-keep:],
                       np.concatenate([self._tail[1], window.t_ns])[-keep:])
 
