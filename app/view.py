@@ -431,6 +431,9 @@ class RerunLogger:
 
     def __init__(self, sources: ViewSources, web_port: int, *, camera: bool,
                  application_id: str = "gesture-edge") -> None:
+        if not 0 < web_port < 65536:
+            raise ConfigError(f"--view {web_port}: name a TCP port from 1 to 65535, e.g."
+                              f" --view {DEFAULT_PORT}")
         try:
             import rerun as rr
             import rerun.blueprint as rrb

@@ -262,3 +262,69 @@ def test_viewer_connections_counts_established_connections_to_the_port(tmp_path:
     assert viewer_connections(0x1F90, tmp_path) == 2  # the listener (0A) is not a viewer
     assert viewer_connections(0x1F92, tmp_path) == 0
     assert viewer_connections(0x1F90, tmp_path / "absent") is None
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_rerun_logger_serves_the_bundled_viewer_and_takes_every_kind_of_data() -> None:
+    """The real Rerun side without a browser: the page and the wasm come from the wheel on
+    the port asked for, the gRPC server listens, and each logging call is accepted."""
+    pytest.importorskip("rerun", reason="needs rerun-sdk (the view extra)")
+    import urllib.request
+
+    from app.view import RerunLogger
+
+    ring = SampleRing(100, 8, np.int16)
+    sources = ViewSources(labels=LABELS, window=WINDOW, rate_hz=RATE_HZ, ring=ring,
+                          channels=tuple(f"ch{i}" for i in range(8)),
+                          joints=lambda: None, joint_names=("a", "b"))
+    port = free_port()
+    logger = RerunLogger(sources, port, camera=True)
+    try:
+        url = logger.url()
+        assert url.startswith(f"http://127.0.0.1:{port}/?url=rerun%2Bhttp://127.0.0.1:"
+                              f"{logger.grpc_port}/proxy")
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=30) as r:
+            assert "Rerun" in r.read().decode()
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/re_viewer_bg.wasm",
+                                     method="HEAD")
+        with urllib.request.urlopen(req, timeout=30) as r:
+            assert r.headers["Content-Type"] == "application/wasm"
+        import socket
+
+        socket.create_connection(("127.0.0.1", logger.grpc_port), timeout=10).close()
+        t = np.arange(4) * 0.005
+        logger.series("emg", t, np.ones((4, 8)))
+        logger.window("emg_window", 0.02, np.zeros((WINDOW, 8), np.int16), RATE_HZ)
+        logger.text("decisions", 0.02, "hand_close 0.99", "INFO")
+        ok, jpeg = cv2.imencode(".jpg", np.zeros((24, 32, 3), np.uint8))
+        assert ok
+        logger.image("camera/image", 0.02, jpeg.tobytes())
+        logger.hand("camera/hand", 0.02, np.zeros((21, 2)))
+        logger.hand("camera/hand", 0.03, None)
+    finally:
+        logger.close()
+
+
+def test_a_port_that_is_taken_or_impossible_is_a_config_error() -> None:
+    pytest.importorskip("rerun", reason="needs rerun-sdk (the view extra)")
+    import socket
+
+    from app.view import RerunLogger
+    from edge.errors import ConfigError
+
+    sources = ViewSources(labels=LABELS)
+    with pytest.raises(ConfigError, match="--view 0: name a TCP port"):
+        RerunLogger(sources, 0, camera=False)
+    with socket.socket() as s:
+        s.bind(("0.0.0.0", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        with pytest.raises(ConfigError, match=f"--view {taken}: the web viewer cannot listen"):
+            RerunLogger(sources, taken, camera=False)
