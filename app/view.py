@@ -10,8 +10,8 @@ nothing installed. What it shows:
   made on (the ``window`` samples up to its newest sample's stamp, which is the decision's
   time), one trace per channel, logged once per flush (a live view's "current window", and
   the window under the time cursor when scrubbing back);
-- ``camera``: the camera frame, downscaled and rate-limited, with the hand's landmarks, or the
-  motion-history image of an MHI recogniser;
+- ``camera``: the camera frame, downscaled and rate-limited, with the hand's landmarks, and
+  the motion-history image of an MHI recogniser;
 - ``recognition/probabilities``: the class probabilities of every decision;
 - ``decisions``: a line per decision that commands, is refused or changes the gesture;
 - ``latency``: the time between the pipeline's stages of every decision, in ms;
@@ -52,11 +52,11 @@ QUEUE_DEPTH = 64
 # One columnar send per entity per 100 ms, not one log call per decision or sample: the SDK's
 # per-call cost in Python is what the view would otherwise spend most of its CPU on.
 FLUSH_S = 0.1
-# Camera and MHI images at most 5 a second, at most 320 px wide, JPEG-encoded (about 1 ms of
-# one core per image): a 640x480 RGB frame at 30 Hz would be 27 MB/s into the gRPC buffer.
+# Camera and MHI images at most 5 a second, at most 320 px wide: 1.2 MB/s of raw RGB into the
+# gRPC buffer, where a 640x480 frame at 30 Hz would be 27 MB/s. Raw, not JPEG: Rerun's web
+# viewer left JPEG images (EncodedImage) undecoded in headless chromium here.
 FRAME_HZ = 5.0
 FRAME_WIDTH = 320
-JPEG_QUALITY = 70
 # Joint states taken from the node at most 10 times a second (each take is 0.1-0.3 ms).
 JOINTS_HZ = 10.0
 # At most 2 s of EMG per flush: after a stall of the view thread, older samples are skipped
@@ -96,7 +96,9 @@ class ViewLogger(Protocol):
 
     def text(self, path: str, t_s: float, text: str, level: str) -> None: ...
 
-    def image(self, path: str, t_s: float, jpeg: bytes) -> None: ...
+    def image(self, path: str, t_s: float, image: np.ndarray) -> None:
+        """An RGB (h, w, 3) or grey (h, w) uint8 image."""
+        ...
 
     def hand(self, path: str, t_s: float, points: np.ndarray | None) -> None:
         """The 21 landmarks (21, 2) in the logged image's pixels; None clears them."""
@@ -370,13 +372,8 @@ class LiveView:
         if scale < 1.0:
             image = cv2.resize(image, (round(w * scale), round(h * scale)),
                                interpolation=cv2.INTER_AREA)
-        if image.ndim == 3:
-            image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # frames are RGB; imencode takes BGR
-        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        if not ok:
-            raise ConfigError(f"view: OpenCV could not JPEG-encode a {image.shape} image")
         t_s = float(self._t(t_ns))
-        self.logger.image(path, t_s, jpeg.tobytes())
+        self.logger.image(path, t_s, np.ascontiguousarray(image, np.uint8))
         if path == "camera/image":
             self.logger.hand("camera/hand", t_s, None if landmarks is None else landmarks * scale)
         self.stats.images += 1
@@ -495,9 +492,10 @@ class RerunLogger:
         self.rec.set_time(TIMELINE, duration=t_s)
         self.rec.log(path, self.rr.TextLog(text, level=level))
 
-    def image(self, path: str, t_s: float, jpeg: bytes) -> None:
+    def image(self, path: str, t_s: float, image: np.ndarray) -> None:
         self.rec.set_time(TIMELINE, duration=t_s)
-        self.rec.log(path, self.rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+        model = "RGB" if image.ndim == 3 else "L"
+        self.rec.log(path, self.rr.Image(image, color_model=model))
 
     def hand(self, path: str, t_s: float, points: np.ndarray | None) -> None:
         rr = self.rr

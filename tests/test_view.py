@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pytest
 
@@ -54,8 +53,8 @@ class RecordingLogger:
     def text(self, path: str, t_s: float, text: str, level: str) -> None:
         self.calls.append(("text", path, (t_s, text, level)))
 
-    def image(self, path: str, t_s: float, jpeg: bytes) -> None:
-        self.calls.append(("image", path, (t_s, jpeg)))
+    def image(self, path: str, t_s: float, image: np.ndarray) -> None:
+        self.calls.append(("image", path, (t_s, np.array(image))))
 
     def hand(self, path: str, t_s: float, points: np.ndarray | None) -> None:
         self.calls.append(("hand", path, (t_s, points)))
@@ -205,9 +204,10 @@ def test_camera_frames_are_downscaled_rate_limited_and_carry_the_landmarks() -> 
     view.flush([])
     images = logger.of("image", "camera/image")
     assert len(images) == 2
-    jpeg = cv2.imdecode(np.frombuffer(images[0][1], np.uint8), cv2.IMREAD_COLOR)
-    assert jpeg.shape == (240, FRAME_WIDTH, 3)
-    assert jpeg[75, 100, 2] > 200 and jpeg[75, 100, 0] < 60  # RGB red stays red (BGR 2 = R)
+    small = images[0][1]
+    assert small.shape == (240, FRAME_WIDTH, 3) and small.dtype == np.uint8
+    assert tuple(small[75, 100]) == (255, 0, 0)  # inside the red block, still RGB
+    assert tuple(small[10, 10]) == (0, 0, 0)
     (_, points), _ = logger.of("hand", "camera/hand")
     assert np.allclose(points, landmarks[:, :2] * 0.5)
 
@@ -217,9 +217,9 @@ def test_without_a_hand_recogniser_the_newest_camera_frame_is_shown() -> None:
     slot.put(Frame(np.full((120, 160, 3), 128, np.uint8), 0, T0 + 5_000_000, T0 + 5_000_000))
     logger = RecordingLogger()
     LiveView(logger, ViewSources(labels=LABELS, frames=slot), T0).flush([])
-    (t_s, jpeg), = logger.of("image", "camera/image")
+    (t_s, image), = logger.of("image", "camera/image")
     assert t_s == pytest.approx(0.005)
-    assert cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).shape == (120, 160, 3)
+    assert image.shape == (120, 160, 3)  # smaller than FRAME_WIDTH: as it is
     (_, points), = logger.of("hand", "camera/hand")
     assert points is None
 
@@ -303,9 +303,8 @@ def test_rerun_logger_serves_the_bundled_viewer_and_takes_every_kind_of_data() -
         logger.series("emg", t, np.ones((4, 8)))
         logger.window("emg_window", 0.02, np.zeros((WINDOW, 8), np.int16), RATE_HZ)
         logger.text("decisions", 0.02, "hand_close 0.99", "INFO")
-        ok, jpeg = cv2.imencode(".jpg", np.zeros((24, 32, 3), np.uint8))
-        assert ok
-        logger.image("camera/image", 0.02, jpeg.tobytes())
+        logger.image("camera/image", 0.02, np.zeros((24, 32, 3), np.uint8))
+        logger.image("camera/mhi", 0.02, np.zeros((48, 64), np.uint8))
         logger.hand("camera/hand", 0.02, np.zeros((21, 2)))
         logger.hand("camera/hand", 0.03, None)
     finally:
