@@ -57,7 +57,7 @@ from app.profile import Profile, check_model_fits_sensor, load_profile
 from app.report import Reporter
 from app.signals import Interrupted, signals_raise
 from app.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
-from app.view import LiveView, RerunLogger, ViewSink, start_view
+from app.view import LiveView, RerunLogger, ViewSink, start_view, stop_view
 from drivers.ros import distro as ros_distro
 from drivers.ros.config import node_config
 from drivers.ros.supervisor import CommandOutcome
@@ -461,13 +461,14 @@ def _run(args: argparse.Namespace) -> int:
                 steps.append((f"{sensor_cfg.kind} sensor stop", driver.stop))
             if pipeline is not None:
                 steps.append(("pipeline stop", lambda: alive.extend(pipeline.stop(drain=True))))
-            if view is not None:
-                steps.append(("view stop", lambda: (view[0].stop(), view[1].close())))
             if sentence_out is not None:
                 # A sentence still open is reported (never acted on: the run is stopping);
                 # not while a pipeline thread that did not stop may still be using the layer.
                 steps.append(("sentence finish", lambda: None if alive else sentence_out.finish(
                     time.monotonic_ns(), act=False)))
+            if view is not None:
+                steps.append(("view stop", lambda: None if stop_view(*view)
+                              else alive.append("edge-view")))
             if node is not None:
                 steps.append(("ROS node close", node.close))
             for h in reversed(helpers):

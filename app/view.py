@@ -509,10 +509,12 @@ class RerunLogger:
     def flush(self) -> None:
         return None  # Rerun's batcher sends on its own thread; nothing to wait for here
 
-    def close(self) -> None:
-        """Flush what is logged and stop serving (blocks until the batcher has sent it)."""
-        self.rec.flush()
-        self.rec.disconnect()
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Flush what is logged and stop serving; blocks at most ``timeout_s`` for the flush."""
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        finally:
+            self.rec.disconnect()
 
 
 def _blueprint(rrb: Any, src: ViewSources, camera: bool) -> Any:
@@ -594,3 +596,12 @@ def start_view(web_port: int, *, labels: Sequence[str], window: int, rate_hz: fl
     print(f"view: {logger.url()} (from another machine: this device's address for"
           " 127.0.0.1)", flush=True)
     return view, logger
+
+
+def stop_view(view: LiveView, logger: RerunLogger, timeout_s: float = 2.0) -> bool:
+    """End the view thread, then the servers; False (servers left running until the process
+    ends) if the thread did not end within ``timeout_s``, which is still using the logger."""
+    if not view.stop(timeout_s):
+        return False
+    logger.close(timeout_s)
+    return True

@@ -17,6 +17,7 @@ from app.view import (
     LiveView,
     ViewSink,
     ViewSources,
+    stop_view,
     viewer_connections,
 )
 from edge.commands import GripperCommand
@@ -61,6 +62,9 @@ class RecordingLogger:
 
     def flush(self) -> None:
         return None
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        self.calls.append(("close", "", timeout_s))
 
     def of(self, kind: str, path: str) -> list[Any]:
         return [c[2] for c in self.calls if c[0] == kind and c[1] == path]
@@ -138,6 +142,22 @@ def test_offer_never_waits_for_a_stalled_view_and_counts_what_it_drops() -> None
     assert view.stats.offered == 21
     assert view.stats.logged == 5  # the one taken before the stall and the newest four
 
+
+
+def test_the_servers_stay_up_while_a_stuck_view_thread_still_uses_them() -> None:
+    logger = RecordingLogger()
+    logger.gate = threading.Event()
+    view = LiveView(logger, ViewSources(labels=LABELS), T0, flush_s=0.01)
+    view.start()
+    view.offer(decision(T0))
+    deadline = time.monotonic() + 10
+    while len(view.queue) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not stop_view(view, logger, timeout_s=0.2)  # type: ignore[arg-type]
+    assert not logger.of("close", "")
+    logger.gate.set()
+    assert stop_view(view, logger, timeout_s=10.0)  # type: ignore[arg-type]
+    assert logger.of("close", "") == [10.0]
 
 def test_a_logging_error_is_counted_and_the_view_goes_on(capsys: pytest.CaptureFixture[str]
                                                          ) -> None:
