@@ -10,8 +10,8 @@ nothing installed. What it shows:
   made on (the ``window`` samples up to its newest sample's stamp, which is the decision's
   time), one trace per channel, logged once per flush (a live view's "current window", and
   the window under the time cursor when scrubbing back);
-- ``camera``: the camera frame, downscaled and rate-limited, with the hand's landmarks, and
-  the motion-history image of an MHI recogniser;
+- ``camera``: the camera frame, downscaled and rate-limited, with the hand's landmarks;
+  ``mhi``: the motion-history image of an MHI recogniser, rate-limited alike;
 - ``recognition/probabilities``: the class probabilities of every decision;
 - ``decisions``: a line per decision that commands, is refused or changes the gesture;
 - ``latency``: the time between the pipeline's stages of every decision, in ms;
@@ -21,7 +21,7 @@ nothing installed. What it shows:
 It costs the pipeline one non-blocking queue put per decision: ``ViewSink`` sits beside the
 ROS sink (it wraps it), and everything else happens on the view's own thread (``edge-view``),
 which batches what came in the last ``FLUSH_S`` into one columnar send per entity. The queue is
-bounded and drops the oldest decision when the view falls behind (counted in ``stats()``).
+bounded and drops the oldest decision when the view falls behind (``stats.dropped``).
 Rerun's own threads (the batcher, the gRPC and HTTP servers) run beside it.
 """
 
@@ -350,11 +350,11 @@ class LiveView:
 
     def _log_image(self, now: int) -> None:
         src = self.sources
-        history = getattr(src.recogniser, "history", None)
-        if history is not None and hasattr(history, "image"):
+        if has_mhi(src.recogniser):
+            history = src.recogniser.history
             # An MHI recogniser: the motion-history image (read while the recognition thread
             # may update it: a torn image is possible and harmless for a view).
-            self._send_image("camera/mhi", now, np.array(history.image), None)
+            self._send_image("mhi", now, np.array(history.image), None)
         pair = getattr(src.recogniser, "last_hand", None)
         if pair is not None:
             frame, hand = pair  # the frame and the hand found in it, as one pair
@@ -427,7 +427,7 @@ class RerunLogger:
     """
 
     def __init__(self, sources: ViewSources, web_port: int, *, camera: bool,
-                 application_id: str = "gesture-edge") -> None:
+                 mhi: bool = False, application_id: str = "gesture-edge") -> None:
         if not 0 < web_port < 65536:
             raise ConfigError(f"--view {web_port}: name a TCP port from 1 to 65535, e.g."
                               f" --view {DEFAULT_PORT}")
@@ -439,7 +439,7 @@ class RerunLogger:
                               " pip install '.[view]'") from None
         self.rr = rr
         self.rec = rr.RecordingStream(application_id)
-        blueprint = _blueprint(rrb, sources, camera)
+        blueprint = _blueprint(rrb, sources, camera, mhi)
         self.grpc_uri = self.rec.serve_grpc(grpc_port=0, default_blueprint=blueprint,
                                             server_memory_limit=SERVER_MEMORY_LIMIT)
         self.grpc_port = int(self.grpc_uri.rsplit(":", 1)[1].split("/", 1)[0])
@@ -517,7 +517,7 @@ class RerunLogger:
             self.rec.disconnect()
 
 
-def _blueprint(rrb: Any, src: ViewSources, camera: bool) -> Any:
+def _blueprint(rrb: Any, src: ViewSources, camera: bool, mhi: bool) -> Any:
     """The layout: EMG and camera on the left, probabilities, latency, robots, decisions right."""
     def last(seconds: float) -> Any:
         cursor = rrb.TimeRangeBoundary.cursor_relative
@@ -532,6 +532,8 @@ def _blueprint(rrb: Any, src: ViewSources, camera: bool) -> Any:
                                    f" ({window_ms} ms)")]
     if camera:
         left.append(rrb.Spatial2DView(origin="camera", name="camera"))
+    if mhi:
+        left.append(rrb.Spatial2DView(origin="mhi", name="motion-history image"))
     right = [
         rrb.TimeSeriesView(origin="recognition/probabilities", name="class probabilities",
                            time_ranges=last(HISTORY_S)),
@@ -544,6 +546,11 @@ def _blueprint(rrb: Any, src: ViewSources, camera: bool) -> Any:
     right.append(rrb.TextLogView(origin="decisions", name="decisions and commands"))
     return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*right)),
                          collapse_panels=True)
+
+
+def has_mhi(recogniser: Any) -> bool:
+    """Whether ``recogniser`` keeps a motion-history image (``edge.mhi.MhiRecogniser``)."""
+    return hasattr(getattr(recogniser, "history", None), "image")
 
 
 def viewer_connections(port: int, proc: Path = Path("/proc/net")) -> int | None:
@@ -584,7 +591,8 @@ def start_view(web_port: int, *, labels: Sequence[str], window: int, rate_hz: fl
         gripper=node.gripper_status if node is not None and node.config.gripper else None,
         joint_names=UR3_JOINTS if arm else (),
     )
-    logger = RerunLogger(sources, web_port, camera=frames is not None)
+    logger = RerunLogger(sources, web_port, camera=frames is not None,
+                         mhi=has_mhi(recogniser))
 
     def on_viewers(n: int) -> None:
         print(f"edge-run: view: {n} viewer{'s' if n != 1 else ''} connected", file=sys.stderr)

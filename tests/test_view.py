@@ -244,6 +244,21 @@ def test_without_a_hand_recogniser_the_newest_camera_frame_is_shown() -> None:
     assert points is None
 
 
+
+class MhiRecogniser:
+    def __init__(self, image: np.ndarray) -> None:
+        self.history = type("History", (), {"image": image})()
+
+
+def test_an_mhi_recogniser_shows_its_motion_history_image() -> None:
+    mhi = np.zeros((48, 64), np.uint8)
+    mhi[10:20, 30:40] = 255
+    logger = RecordingLogger()
+    LiveView(logger, ViewSources(labels=LABELS, recogniser=MhiRecogniser(mhi)), T0).flush([])
+    (_, image), = logger.of("image", "mhi")
+    assert np.array_equal(image, mhi)  # small already: as it is, grey
+    assert not logger.of("image", "camera/image")
+
 def test_robots_are_read_on_demand_at_the_joint_rate() -> None:
     now = [T0]
     reads: list[int] = []
@@ -324,7 +339,7 @@ def test_rerun_logger_serves_the_bundled_viewer_and_takes_every_kind_of_data() -
         logger.window("emg_window", 0.02, np.zeros((WINDOW, 8), np.int16), RATE_HZ)
         logger.text("decisions", 0.02, "hand_close 0.99", "INFO")
         logger.image("camera/image", 0.02, np.zeros((24, 32, 3), np.uint8))
-        logger.image("camera/mhi", 0.02, np.zeros((48, 64), np.uint8))
+        logger.image("mhi", 0.02, np.zeros((48, 64), np.uint8))
         logger.hand("camera/hand", 0.02, np.zeros((21, 2)))
         logger.hand("camera/hand", 0.03, None)
     finally:
