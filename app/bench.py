@@ -4,9 +4,10 @@
                  [--stress N] [--quota CPUS] [--out DIR] [--data ROOT] [--settings V:T,...]
                  [--queries N]
 
-For every model variant of the manifest (fp32, int8, baseline) at 1 and 2 inference threads
-(``--settings`` picks some), it runs the real ``edge-run`` (``app.benchrun``): the simulated
-armband looping the profile's replay at its true rate, the pipeline, ROS 2 publishing to the
+For every model variant of the manifest (EMG: fp32, int8, baseline; a hand model: fp32 and the
+gated int8 landmark network) at 1 and 2 inference threads (``--settings`` picks some), it runs
+the real ``edge-run`` (``app.benchrun``): the sensor's replay looping at its true rate (the
+simulated armband, or the camera replay of real photos), the pipeline, ROS 2 publishing to the
 simulated robots in their own processes, which stamp each command on CLOCK_MONOTONIC. All of it
 is pinned to the given cores (``--cores``, default the first ``device.cores``); ``--stress N``
 adds N busy processes on the same cores; ``--quota`` puts the runtime in a cgroup v2 group with
@@ -15,22 +16,23 @@ adds N busy processes on the same cores; ``--quota`` puts the runtime in a cgrou
 end-to-end percentiles (``app.benchstats``), missed deadlines, queue drops, CPU per thread and
 per process, resident memory, start to first decision and command.
 
-Before the runs, in this process: each variant's load time, batch-1 ``predict`` at 1 and 2
-threads (MLPerf single-stream: warm-up untimed, at least 1024 queries) and ONNX Runtime's own
-per-node profile, summarised as the heaviest operators. The recommendation is ``choose``'s rule
-on the inference stage measured inside the real system: only variants that pass the manifest's
-accuracy gate, the most accurate, then the fastest. ``DIR`` (default
+Before the runs, in this process, on the same real inputs (``app.benchwork``: EMG windows, or
+one pass of the camera replay's frames in order): each variant's load time, batch-1 ``predict``
+at one thread of each variant the runs compare (MLPerf single-stream: warm-up untimed, at least
+1024 queries) and ONNX Runtime's own per-node profile, summarised as the heaviest operators.
+The recommendation is ``choose``'s rule on the inference stage measured inside the real system:
+only variants that pass the manifest's accuracy gate, within a latency budget (EMG: a fifth of
+the decision period; a camera: the whole-frame goal, 33 ms), the most accurate where the
+manifest has held-out figures for all, then the fastest. ``DIR`` (default
 ``profiles/reports/<device name>``) gets ``report.md``, ``report.json`` and PNG plots
-(``app.benchreport``). Blocks for about a minute per setting.
-
-Camera pipelines: ``settings.pipeline`` in the JSON names the acquisition (``emg-window``);
-a camera profile gets the same runs once ``edge-run`` wires the camera sensor (it refuses other
-sensor kinds today, and so does this tool, with that message).
+(``app.benchreport``); ``settings.pipeline`` in the JSON names the acquisition
+(``emg-window`` or ``camera-frame``). Blocks for about a minute per setting.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -38,6 +40,7 @@ import random
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,14 +48,19 @@ from typing import Any
 import numpy as np
 
 from app.affinity import CpuQuota, StressLoad, parse_cores, pin_to_cores
-from app.benchreport import goals, heaviest_ops, run_entry, write_report
+from app.benchreport import (
+    GOAL_CAMERA_FRAME_P99_US,
+    goals,
+    heaviest_ops,
+    run_entry,
+    write_report,
+)
 from app.benchrun import run_system
 from app.benchstats import PERCENTILE_SOURCE, stage_series
-from app.profile import Profile, check_model_fits_sensor, load_profile
-from drivers.myo.recordings import find_recordings, read_recording
-from edge.config import read_toml
+from app.benchwork import Workload, workload
+from app.profile import load_profile
 from edge.cputime import machine_load
-from edge.errors import ConfigError, DatasetError, DeviceError, GestureEdgeError, ModelError
+from edge.errors import ConfigError, DeviceError, GestureEdgeError, ModelError
 
 MIN_QUERIES = 1024  # MLPerf single-stream minimum
 # Two variants whose accuracies differ by less than this are "as accurate" (points of %):
@@ -102,7 +110,7 @@ class VariantResult:
     kind: str
     fit: bool
     accuracy: float | None
-    prepare: Latency
+    prepare: Latency | None  # window -> network input (unused by choose)
     predict: Latency
     accuracy_min: float | None = None
     cpu_us: float | None = None  # mean CPU time per predict, all threads
@@ -117,107 +125,55 @@ def pick_cores(n: int) -> list[int]:
     return allowed[:n]
 
 
-def real_windows(profile: Profile, data: Path | None, window: int, count: int) -> np.ndarray:
-    """``count`` raw (W, 8) windows cut from the shared recordings (every gesture)."""
-    root = (data / profile.sensor.data_subdir) if data is not None else None
-    if root is None and profile.replay_path is not None and profile.replay_path.is_file():
-        table = read_toml(profile.replay_path, "replay script")
-        root = (profile.replay_path.parent / str(table.get("root", "."))).resolve()
-    if root is None or not root.is_dir():
-        raise DatasetError(f"recordings not found at {root}; pass --data with the folder that"
-                           " holds myo-armband-dataset")
-    files = find_recordings(root)[:28]
-    if not files:
-        raise DatasetError(f"no classe_<i>.dat recordings under {root}")
-    out = []
-    rng = np.random.default_rng(0)
-    signals = [read_recording(f) for f in files]
-    for i in range(count):
-        sig = signals[i % len(signals)]
-        start = int(rng.integers(0, len(sig) - window))
-        out.append(sig[start:start + window])
-    return np.stack(out)
-
-
-def _time(fn: Any, windows: np.ndarray, warmup: int, queries: int) -> tuple[list[int], float]:
+def _time(fn: Any, inputs: Sequence[np.ndarray], warmup: int, queries: int
+          ) -> tuple[list[int], float]:
     """Wall time (ns) of each of ``queries`` calls after ``warmup``, and mean CPU time (us).
 
     The CPU time is the process's (all threads, so ORT's pool counts too) divided by the
     queries: unlike wall time it hardly changes when other processes share the cores.
     """
     for i in range(warmup):
-        fn(windows[i % len(windows)])
+        fn(inputs[i % len(inputs)])
     out = []
     clock = time.perf_counter_ns
     cpu0 = time.process_time_ns()
     for i in range(queries):
-        w = windows[i % len(windows)]
+        x = inputs[i % len(inputs)]
         t = clock()
-        fn(w)
+        fn(x)
         out.append(clock() - t)
     cpu_us = (time.process_time_ns() - cpu0) / queries / 1000
     return out, cpu_us
 
 
-def measure_variants(profile: Profile, windows: np.ndarray, cores: int, warmup: int,
-                     queries: int) -> tuple[list[VariantResult], list[str]]:
-    """Batch-1 latency of every variant the manifest has, at 1 and (if allowed) 2 threads."""
-    from edge.inference import Classifier
-    from edge.manifest import load_manifest
+def measure_variants(work: Workload, variants: Sequence[str], warmup: int, queries: int
+                     ) -> list[VariantResult]:
+    """Batch-1 ``predict`` of each of ``variants`` at one inference thread on the workload's
+    real inputs, in order (a hand recogniser tracks and detects as in the running system).
 
-    manifest = load_manifest(profile.manifest_path)
-    results: list[VariantResult] = []
-    notes: list[str] = []
-    for variant in ("fp32", "int8", "baseline"):
-        if variant not in manifest.models:
-            notes.append(f"{variant}: not in the manifest")
-            continue
-        entry = manifest.entry(variant)
-        for threads in sorted({1, min(2, cores)}):
-            # Unfit int8 is measured anyway (force) so the report can say what it would cost.
-            clf = Classifier.from_manifest(profile.manifest_path, variant=variant,
-                                           threads=threads, spinning=False, force=True)
-            prepare, _ = _time(clf.prepare, windows, warmup, queries)
-            predict, cpu_us = _time(clf.predict, windows, warmup, queries)
-            mean, low = _accuracy(entry.accuracy)
-            results.append(VariantResult(
-                variant, threads, entry.kind, entry.fit, mean,
-                Latency.from_ns(prepare), Latency.from_ns(predict), low, cpu_us))
-    return results, notes
-
-
-def _accuracy(acc: dict[str, Any]) -> tuple[float | None, float | None]:
-    """(mean, worst person) in % of the first protocol that reports a mean (cross-subject)."""
-    for value in acc.values():
-        if isinstance(value, dict) and isinstance(value.get("mean"), (int, float)):
-            scale = 100.0 if float(value["mean"]) <= 1.0 else 1.0
-            low = value.get("min")
-            return (float(value["mean"]) * scale,
-                    float(low) * scale if isinstance(low, (int, float)) else None)
-    return None, None
-
-
-def stream_format(profile: Profile) -> tuple[float, int, np.dtype]:
-    """Sample rate (the manifest's), channels and dtype (the sensor's) of the stream to feed.
-
-    ``ConfigError`` when the profile's sensor does not give what the model was trained on.
+    Blocks for ``warmup + queries`` predictions per variant: about a second for EMG, 10-50 s
+    for a camera frame (5-25 ms each).
     """
-    from edge.manifest import load_manifest
+    results = []
+    for variant in variants:
+        info = work.variants[variant]
+        rec = work.open(variant, 1)
+        predict, cpu_us = _time(rec.predict, work.inputs, warmup, queries)
+        results.append(VariantResult(
+            variant, 1, info["kind"], info["fit"], info["accuracy_pct"], None,
+            Latency.from_ns(predict), info["accuracy_worst_pct"], cpu_us))
+    return results
 
-    manifest = load_manifest(profile.manifest_path)
-    check_model_fits_sensor(profile, manifest)
-    return (float(manifest.preprocessing.sample_rate_hz), int(profile.sensor.channels),
-            np.dtype(profile.sensor.dtype))
 
-
-def choose(results: list[VariantResult], preferred: str = "int8", period_us: float = 25_000.0
-           ) -> tuple[VariantResult, list[str]]:
+def choose(results: list[VariantResult], preferred: str = "int8", period_us: float = 25_000.0,
+           budget_us: float | None = None) -> tuple[VariantResult, list[str]]:
     """The variant (and thread count) to run, and the reasons, in words with numbers.
 
     Rule: only variants the export marked fit; only those whose p99 stays within
-    ``LATENCY_BUDGET`` of the decision period; then the most accurate across subjects (mean,
-    then the worst person, each with a ``ACCURACY_TIE_POINTS`` tie band); then the fastest
-    p90 (with a noise band), the profile's own variant and fewer threads breaking ties.
+    ``budget_us`` (default ``LATENCY_BUDGET`` of the decision period); then the most accurate
+    across subjects (mean, then the worst person, each with a ``ACCURACY_TIE_POINTS`` tie band)
+    when every candidate has a held-out figure; then the fastest p90 (with a noise band), the
+    profile's own variant and fewer threads breaking ties.
     """
     reasons: list[str] = []
     usable = [r for r in results if r.fit] or results
@@ -225,14 +181,14 @@ def choose(results: list[VariantResult], preferred: str = "int8", period_us: flo
     if unfit:
         reasons.append(f"{', '.join(unfit)} is marked unfit by the export's accuracy gate and"
                        " is not considered (it needs `force = true`).")
-    budget = LATENCY_BUDGET * period_us
+    budget = LATENCY_BUDGET * period_us if budget_us is None else budget_us
     fast = [r for r in usable if r.predict.p99 <= budget] or usable
     slow = sorted({f"{r.variant}/{r.threads}t" for r in usable if r not in fast})
     if slow:
         reasons.append(f"{', '.join(slow)}: p99 above {budget / 1000:.1f} ms"
-                       f" ({LATENCY_BUDGET:.0%} of the {period_us / 1000:.0f} ms period).")
+                       f" ({budget / period_us:.0%} of the {period_us / 1000:.0f} ms period).")
     worst_p99 = max(r.predict.p99 for r in fast)
-    if worst_p99 <= budget:
+    if worst_p99 <= LATENCY_BUDGET * period_us:
         reasons.append(
             f"Latency does not decide much here: every candidate's p99 is at most"
             f" {worst_p99:.0f} us, {100 * worst_p99 / period_us:.1f} % of the"
@@ -253,6 +209,11 @@ def choose(results: list[VariantResult], preferred: str = "int8", period_us: flo
             + f"; within {ACCURACY_TIE_POINTS:g} point(s) of the best on both: "
             + ", ".join(sorted({r.variant for r in contenders})) + "."
         )
+    elif any(r.accuracy is not None for r in results):
+        missing = sorted({r.variant for r in fast if r.accuracy is None})
+        reasons.append(f"The manifest has no held-out accuracy for {', '.join(missing)}; the"
+                       " accuracy gate decides which variants may run, and among those the"
+                       " choice is by latency alone.")
     else:
         reasons.append("The manifest reports no accuracies; the choice is by latency alone.")
     fastest = min(contenders, key=lambda r: r.predict.p90)
@@ -304,42 +265,34 @@ def _ort_version() -> str:
 # ---- models: load time and ONNX Runtime's per-node profile ------------------------------
 
 
-def model_facts(profile: Profile, windows: np.ndarray, queries: int, tmp: Path
-                ) -> dict[str, dict[str, Any]]:
+def model_facts(work: Workload, queries: int, tmp: Path) -> dict[str, dict[str, Any]]:
     """Per variant: load time (us), fit, accuracy and the heaviest operators by kernel time.
 
-    Blocks for one load and ``queries`` profiled predictions per variant (about a second).
+    Blocks for one load and ``queries`` profiled predictions per variant (about a second for
+    EMG, a few seconds for a camera).
     """
-    import onnxruntime as ort
+    from edge.inference import session_options
 
-    from edge.inference import Classifier, session_options
-    from edge.manifest import load_manifest, verify_file
-
-    manifest = load_manifest(profile.manifest_path)
     out: dict[str, dict[str, Any]] = {}
-    for variant in ("fp32", "int8", "baseline"):
-        if variant not in manifest.models:
-            continue
-        entry = manifest.entry(variant)
+    for variant, info in work.variants.items():
         t0 = time.perf_counter_ns()
-        Classifier.from_manifest(profile.manifest_path, variant=variant, threads=1, force=True)
+        work.open(variant, 1)
         load_us = (time.perf_counter_ns() - t0) / 1000
-        sessions = []
-        for i, stage in enumerate(entry.stages):
+        count = itertools.count()
+
+        def options(variant: str = variant, count: Any = count) -> Any:
             so = session_options(1)
             so.enable_profiling = True
-            so.profile_file_prefix = str(tmp / f"ort-{variant}-{i}")
-            sessions.append(ort.InferenceSession(str(verify_file(stage, manifest)), so,
-                                                 providers=["CPUExecutionProvider"]))
-        clf = Classifier(manifest, variant, sessions)
+            so.profile_file_prefix = str(tmp / f"ort-{variant}-{next(count)}")
+            return so
+
+        rec, sessions = work.profiled(variant, options)
         for k in range(queries):
-            clf.predict(windows[k % len(windows)])
+            rec.predict(work.inputs[k % len(work.inputs)])
         events: list[dict[str, Any]] = []
         for sess in sessions:
             events += json.loads(Path(sess.end_profiling()).read_text())
-        mean, low = _accuracy(entry.accuracy)
-        out[variant] = {"kind": entry.kind, "fit": entry.fit, "accuracy_pct": mean,
-                        "accuracy_worst_pct": low, "load_time_us": round(load_us),
+        out[variant] = {**info, "load_time_us": round(load_us),
                         "heaviest_ops": heaviest_ops(events)}
     return out
 
@@ -360,7 +313,8 @@ def _latency(values_ns: list[int]) -> Latency:
 
 
 def recommend(runs: list[dict[str, Any]], stage_ns: dict[str, list[dict[str, int]]],
-              preferred: str, period_us: float) -> tuple[str, list[str]]:
+              preferred: str, period_us: float, budget_us: float | None = None
+              ) -> tuple[str, list[str]]:
     """The id of the run to recommend and why: ``choose``'s rule (only variants that pass the
     manifest's accuracy gate, accuracy first, then the fastest) on the inference stage measured
     inside the real system."""
@@ -371,7 +325,7 @@ def recommend(runs: list[dict[str, Any]], stage_ns: dict[str, list[dict[str, int
             run["model"], run["threads"], run["kind"], run["fit"], run["accuracy_pct"],
             _latency(series["window_ready"]), _latency(series["inference"]),
             run["accuracy_worst_pct"]))
-    best, reasons = choose(results, preferred, period_us)
+    best, reasons = choose(results, preferred, period_us, budget_us)
     return f"{best.variant}/{best.threads}t", reasons
 
 
@@ -426,11 +380,6 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--duration {args.duration} must be > 0 and --warmup"
                               f" {args.warmup} >= 0 seconds")
         profile = load_profile(args.profile)
-        if profile.sensor.kind != "myo":
-            raise ConfigError(f"{profile.path.name}: sensor.kind {profile.sensor.kind!r};"
-                              " edge-profile runs the system through edge-run, which wires"
-                              " the 'myo' sensor only so far (a camera profile comes with"
-                              " the camera path)")
         if profile.robots.targets and not profile.robots.simulate and not args.real_robots:
             # A profile run sends the replay's gestures as commands: never to real robots by
             # surprise.
@@ -444,28 +393,27 @@ def main(argv: list[str] | None = None) -> int:
             # machine must not answer this run's commands (215-232: ports clear of ephemeral).
             os.environ["ROS_DOMAIN_ID"] = str(random.randint(215, 232))
         out = args.out or Path("profiles/reports") / profile.device.name
-        from edge.manifest import load_manifest
-
-        manifest = load_manifest(profile.manifest_path)
-        rate_hz, channels, _ = stream_format(profile)
-        period_us = profile.pipeline.stride / rate_hz * 1e6
-        windows = real_windows(profile, args.data, manifest.preprocessing.window, 256)
+        work = workload(profile, args.data, args.replay, LATENCY_BUDGET,
+                        GOAL_CAMERA_FRAME_P99_US)
+        period_us = work.period_us
         load_before = machine_load()["loadavg"]
-        notes: list[str] = []
+        notes: list[str] = list(work.notes)
         with tempfile.TemporaryDirectory(prefix="edge-profile-") as tmpdir:
             tmp = Path(tmpdir)
-            facts = model_facts(profile, windows, args.queries // 4, tmp)
+            facts = model_facts(work, args.queries // 4, tmp)
             if not facts:
                 raise ModelError(f"{profile.manifest_path}: no model variant to measure")
-            micro, micro_notes = measure_variants(profile, windows, len(cores), 200,
-                                                  args.queries)
-            notes += micro_notes
-            for r in micro:
-                if r.threads == 1:
-                    facts[r.variant]["predict_1_thread_us"] = {
-                        "p50": r.predict.p50, "p99": r.predict.p99, "count": r.predict.count}
             settings = (_parse_settings(args.settings) if args.settings
                         else settings_to_run(facts, len(cores)))
+            for variant, threads in settings:
+                if variant not in facts:
+                    raise ConfigError(f"--settings {variant}:{threads}: the manifest has no"
+                                      f" {variant!r}; it has {sorted(facts)}")
+            # The variants the runs compare, at one thread (the models table's figure).
+            for r in measure_variants(work, sorted({v for v, _ in settings}), 200,
+                                      args.queries):
+                facts[r.variant]["predict_1_thread_us"] = {
+                    "p50": r.predict.p50, "p99": r.predict.p99, "count": r.predict.count}
             if args.quota is not None:
                 quota = CpuQuota.open(args.quota)
             if args.stress:
@@ -474,9 +422,6 @@ def main(argv: list[str] | None = None) -> int:
             runs: list[dict[str, Any]] = []
             stage_ns: dict[str, list[dict[str, int]]] = {}
             for variant, threads in settings:
-                if variant not in facts:
-                    raise ConfigError(f"--settings {variant}:{threads}: the manifest has no"
-                                      f" {variant!r}; it has {sorted(facts)}")
                 run_id = f"{variant}/{threads}t"
                 print(f"edge-profile: running {run_id} ({args.warmup:g} + {args.duration:g} s)",
                       file=sys.stderr)
@@ -489,8 +434,11 @@ def main(argv: list[str] | None = None) -> int:
                 stage_ns[run_id] = run.stage_ns
                 if stress is not None:
                     stress.check()
-        best, reasons = recommend(runs, stage_ns, profile.model.variant, period_us)
+        best, reasons = recommend(runs, stage_ns, profile.model.variant, period_us,
+                                  work.budget_us)
         command = "edge-profile " + " ".join(argv if argv is not None else sys.argv[1:])
+        replay = args.replay or profile.replay_path
+        replay_name = replay.name if replay is not None else "-"
         report = {
             "schema": 1, "profile": profile.device.name, "command": command,
             "generated_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -499,9 +447,8 @@ def main(argv: list[str] | None = None) -> int:
                         "numpy": np.__version__},
             "settings": {
                 "cores": cores, "duration_s": args.duration, "warmup_s": args.warmup,
-                "stress": args.stress, "pipeline": "emg-window", "rate_hz": rate_hz,
-                "stride": profile.pipeline.stride, "period_us": period_us,
-                "replay": str(profile.replay_path.name if profile.replay_path else "-"),
+                "stress": args.stress, "pipeline": work.pipeline, "rate_hz": work.rate_hz,
+                "stride": work.stride, "period_us": period_us, "replay": replay_name,
                 "percentiles": PERCENTILE_SOURCE,
                 "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0"),
                 "quota": {"requested_cpus": args.quota,
@@ -512,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
             "runs": runs, "models": facts, "recommended": best,
             "recommendation_reasons": reasons, "notes": notes,
         }
-        report["goals"] = goals(runs, best, args.stress)
+        report["goals"] = goals(runs, best, args.stress, work.pipeline)
         written = write_report(out, report, stage_ns)
     except GestureEdgeError as exc:
         print(f"edge-profile: {exc}", file=sys.stderr)

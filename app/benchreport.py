@@ -10,6 +10,7 @@ so and the JSON and Markdown are still written.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,9 @@ GOAL_WINDOW_TO_PUBLISH_P99_US = 2000.0
 GOAL_RUNTIME_CPU_PCT = 10.0
 GOAL_START_TO_FIRST_DECISION_S = 3.0
 GOAL_MISSED_PCT_UNDER_STRESS = 0.1   # no missed deadline in 99.9 % of windows
+# The camera issues' per-frame goal: a whole frame, from its capture stamp to the command handed
+# to ROS 2, within one frame period of a 30 fps camera (33 ms) at p99.
+GOAL_CAMERA_FRAME_P99_US = 33_000.0
 # A 1-minute load average above this fraction of the pinned cores means other work competed.
 LOAD_WARN = 0.5
 # Heaviest operators listed per model.
@@ -77,26 +81,93 @@ def _since(start: int, t: int | None) -> float | None:
     return None if t is None else round((t - start) / 1000.0, 0)
 
 
-def goals(runs: list[dict[str, Any]], recommended: str, stress: int) -> list[dict[str, Any]]:
-    """The issue's figures for the recommended run: value, goal and whether it is met."""
+@dataclass(frozen=True)
+class PipelineText:
+    """What the report says that depends on the acquisition (``settings.pipeline``)."""
+
+    unit: str          # one input decided on: "window" | "frame"
+    source: str        # the sensor of each run, ``{replay}`` and ``{rate}`` filled in
+    goal_note: str     # what the goal figures measure
+    spans_note: str    # how to read the per-stage table
+    start_note: str    # what comes before the first command
+    cpu_note: str      # what the runtime's CPU holds
+    accuracy_note: str  # what the models table's accuracy is
+
+
+PIPELINES: dict[str, PipelineText] = {
+    "emg-window": PipelineText(
+        unit="window",
+        source="the simulated armband (bumble, HCI over TCP) looping `{replay}` at {rate:g} Hz",
+        goal_note="`window ready -> published` is the runtime's own latency (the window was"
+        " cut, then recognised, decided and handed to ROS 2). The armband's batching (two"
+        " samples per notification) and the 260 ms window come before it; the users' tolerance"
+        " for the whole controller delay is about 100-125 ms (Farrell and Weir, 2007).",
+        spans_note="`window_ready` is sample arrival -> window cut: every other window ends on"
+        " the older sample of a notification pair, stamped when it was measured, 5 ms before it"
+        " arrived, so this span is bimodal by the armband's design.",
+        start_note="Python imports, model load, simulators, BLE connection, ROS discovery; the"
+        " first command also waits for the replay's first gesture (the script opens with rest)",
+        cpu_note="The simulated armband is a separate process; the runtime's BLE client is in"
+        " the runtime.",
+        accuracy_note="Accuracy is the manifest's cross-subject figure on held-out people:"
+        " the mean and the worst person.",
+    ),
+    "camera-frame": PipelineText(
+        unit="frame",
+        source="the camera replay (`drivers.camera` backend `replay`, real photos decoded with"
+        " OpenCV and resized to the profile's size) looping `{replay}` at {rate:g} frames/s on"
+        " the monotonic clock",
+        goal_note="`frame arrival -> published` (`sample_to_publish`) is the whole frame: from"
+        " the frame's capture stamp (the replay stamps each frame with its deadline, as a camera"
+        " stamps its exposure) through waiting in the newest-frame slot, hand detection or"
+        " tracking, classification and the decision, to the command handed to ROS 2; the"
+        " camera issues ask for 33 ms at p99.",
+        spans_note="`window_ready` is frame capture -> taken from the newest-frame slot by the"
+        " pipeline; `inference` is the hand recogniser: landmarks and the classifier on a"
+        " tracked frame, palm detection first on a frame with no tracked hand (the first frame"
+        " of each photo here), so this span is bimodal by design. The base's driver re-sends a"
+        " velocity in force at a fixed rate, and the simulated base stamps every twist it"
+        " receives: a re-sent twist matches no command (`receipts_unmatched`) unless it"
+        " arrives between a command's decision and that command's own twist, which makes that"
+        " command look faster by up to one publish.",
+        start_note="Python imports, model load, the simulated robots, ROS discovery, the first"
+        " photo decoded",
+        cpu_note="The camera replay's reader thread (decoding each photo once, resizing every"
+        " frame, as a real camera's reader converts its frames) runs inside the runtime and"
+        " counts in its CPU.",
+        accuracy_note="Accuracy is the manifest's held-out figure (for the finger counts: real"
+        " test photos, a missed hand counted wrong); the int8 landmark network has no held-out"
+        " figure of its own, its gate compares it with fp32 on the landmarks and the counts.",
+    ),
+}
+
+
+def _goal(figure: str, value: float | None, unit: str, goal: float) -> dict[str, Any]:
+    return {"figure": figure, "value": value, "unit": unit, "goal": goal,
+            "met": value is not None and value <= goal}
+
+
+def goals(runs: list[dict[str, Any]], recommended: str, stress: int,
+          pipeline: str = "emg-window") -> list[dict[str, Any]]:
+    """The issues' figures for the recommended run: value, goal and whether it is met."""
     r = next(x for x in runs if x["id"] == recommended)
-    p99 = r["latency_us"]["window_to_publish"]["p99"]
-    first = r["start_to_first_decision_us"]
-    out = [
-        {"figure": "window ready -> published p99", "value": p99, "unit": "us",
-         "goal": GOAL_WINDOW_TO_PUBLISH_P99_US, "met": p99 <= GOAL_WINDOW_TO_PUBLISH_P99_US},
-        {"figure": "runtime CPU (ROS publishing included)", "value": r["cpu_pct_of_one_core"],
-         "unit": "% of one core", "goal": GOAL_RUNTIME_CPU_PCT,
-         "met": r["cpu_pct_of_one_core"] <= GOAL_RUNTIME_CPU_PCT},
-        {"figure": "start to first decision", "value": None if first is None else first / 1e6,
-         "unit": "s", "goal": GOAL_START_TO_FIRST_DECISION_S,
-         "met": first is not None and first / 1e6 <= GOAL_START_TO_FIRST_DECISION_S},
-    ]
+    lat = r["latency_us"]
+    if pipeline == "camera-frame":
+        out = [_goal("frame arrival -> published p99 (the whole frame)",
+                     lat["sample_to_publish"]["p99"], "us", GOAL_CAMERA_FRAME_P99_US)]
+    else:
+        first = r["start_to_first_decision_us"]
+        out = [
+            _goal("window ready -> published p99", lat["window_to_publish"]["p99"], "us",
+                  GOAL_WINDOW_TO_PUBLISH_P99_US),
+            _goal("runtime CPU (ROS publishing included)", r["cpu_pct_of_one_core"],
+                  "% of one core", GOAL_RUNTIME_CPU_PCT),
+            _goal("start to first decision", None if first is None else first / 1e6, "s",
+                  GOAL_START_TO_FIRST_DECISION_S),
+        ]
     if stress > 0:
-        out.append({"figure": f"missed deadlines with --stress {stress}",
-                    "value": r["missed_deadlines_pct"], "unit": "% of windows",
-                    "goal": GOAL_MISSED_PCT_UNDER_STRESS,
-                    "met": r["missed_deadlines_pct"] <= GOAL_MISSED_PCT_UNDER_STRESS})
+        out.append(_goal(f"missed deadlines with --stress {stress}", r["missed_deadlines_pct"],
+                         f"% of {PIPELINES[pipeline].unit}s", GOAL_MISSED_PCT_UNDER_STRESS))
     return out
 
 
@@ -208,6 +279,9 @@ def markdown(r: dict[str, Any]) -> str:
     """The readable report: set-up, goals, per-setting tables, CPU, models, recommendation."""
     m, s = r["machine"], r["settings"]
     best = next(x for x in r["runs"] if x["id"] == r["recommended"])
+    text = PIPELINES[s.get("pipeline", "emg-window")]
+    unit = text.unit
+    stride = f" (stride {s['stride']})" if unit == "window" else ""
     lines = [
         f"# Latency profile: {r['profile']}", "",
         f"Generated by `{r['command']}` on {r['generated_utc']}.", "",
@@ -215,19 +289,18 @@ def markdown(r: dict[str, Any]) -> str:
         f"- CPU: {m['cpu']}; {m['cpus']} CPUs visible, the runtime and its simulators pinned to"
         f" cores {s['cores']} (`os.sched_setaffinity`, `edge-run --cores`).",
         f"- Python {m['python']}, onnxruntime {m['onnxruntime']}, numpy {m['numpy']}.",
-        f"- Each setting is a real `edge-run`: the simulated armband (bumble, HCI over TCP)"
-        f" looping `{s['replay']}` at {s['rate_hz']:g} Hz, the pipeline, ROS 2 (rclpy, Fast DDS)"
-        " to the simulated robots in their own processes, which stamp each command they"
-        " receive on CLOCK_MONOTONIC. Stamps of every decision come from `--events`. ROS"
-        f" domain {s.get('ros_domain_id', '0')}.",
-        "- The settings run one after the other on the same replay (the armband loops it), so"
+        "- Each setting is a real `edge-run`: "
+        + text.source.format(replay=s["replay"], rate=s["rate_hz"])
+        + ", the pipeline, ROS 2 (rclpy, Fast DDS) to the simulated robots in their own"
+        " processes, which stamp each command they receive on CLOCK_MONOTONIC. Stamps of every"
+        f" decision come from `--events`. ROS domain {s.get('ros_domain_id', '0')}.",
+        "- The settings run one after the other on the same replay (it loops), so"
         " load from other processes can differ between them; the CPU figures (time the kernel"
         " counted) move less with it than the latency tails do.",
         f"- Warm-up {s['warmup_s']:g} s after the first decision, then {s['duration_s']:g} s"
-        f" measured per setting; a window every {s['period_us'] / 1000:g} ms (stride"
-        f" {s['stride']}).",
+        f" measured per setting; a {unit} every {s['period_us'] / 1000:g} ms{stride}.",
         f"- Percentiles: {PERCENTILE_SOURCE}. p99.9 of n samples rests on n/1000 of them; with"
-        f" {best['windows_in_window']} windows per setting it is near the maximum, not a"
+        f" {best['windows_in_window']} {unit}s per setting it is near the maximum, not a"
         " stable tail.",
         f"- Stress: {s['stress']} busy process(es) on the same cores."
         f" Quota: {s['quota']['reason']}.",
@@ -242,10 +315,7 @@ def markdown(r: dict[str, Any]) -> str:
           f" {_ratio(g['value'], g['goal'])} | {'yes' if g['met'] else '**no**'} |"
           for g in r["goals"]],
         "",
-        "`window ready -> published` is the runtime's own latency (the window was cut, then"
-        " recognised, decided and handed to ROS 2). The armband's batching (two samples per"
-        " notification) and the 260 ms window come before it; the users' tolerance for the"
-        " whole controller delay is about 100-125 ms (Farrell and Weir, 2007).",
+        text.goal_note,
         "",
         "## Latency per setting (ms)", "",
         "| setting | span | p50 | p90 | p95 | p99 | p99.9 | max | n |",
@@ -258,14 +328,12 @@ def markdown(r: dict[str, Any]) -> str:
                          f" {_ms(v['max'])} | {v['count']} |")
     lines += [
         "",
-        "`window_ready` is sample arrival -> window cut: every other window ends on the older"
-        " sample of a notification pair, stamped when it was measured, 5 ms before it arrived,"
-        " so this span is bimodal by the armband's design. `window_to_receive` has one sample"
-        " per command the robots received (decisions without a command publish nothing to a"
-        " robot), so its tail rests on few values.",
+        text.spans_note + " `window_to_receive` has one sample per command the robots"
+        " received (decisions without a command publish nothing to a robot), so its tail rests"
+        " on few values.",
         "",
         "## Deadlines, drops, CPU and memory per setting", "",
-        "| setting | missed (of windows) | drops (whole run) | runtime CPU % of one core |"
+        f"| setting | missed (of {unit}s) | drops (whole run) | runtime CPU % of one core |"
         " simulators CPU % | RSS MB (peak) | simulators RSS MB | start -> first decision s"
         " | start -> first command received s |",
         "|---|---|---|---:|---:|---|---:|---:|---:|",
@@ -283,19 +351,19 @@ def markdown(r: dict[str, Any]) -> str:
             f" {_s(run['start_to_first_command_received_us'])} |")
     lines += [
         "",
-        "A deadline is missed when a window is published more than one period after its newest"
-        " sample arrived (the next window is due then), or lost: a gap of k periods between two"
-        " decided windows counts k - 1 (queue drops, skipped windows, lost samples). Start is"
-        " the moment `edge-profile` started `edge-run` (Python imports, model"
-        " load, simulators, BLE connection, ROS discovery); the first command also waits for"
-        " the replay's first gesture (the script opens with rest).",
+        f"A deadline is missed when a {unit} is published more than one period after its"
+        f" newest sample arrived (the next {unit} is due then), or lost: a gap of k periods"
+        f" between two decided {unit}s counts k - 1 (queue drops, skipped {unit}s, lost"
+        " samples or frames). Start is the moment `edge-profile` started `edge-run` ("
+        + text.start_note + ").",
         "",
         f"### CPU per thread of the runtime ({best['id']})", "",
         "| thread | % of one core |", "|---|---:|",
         *[f"| {k} | {v:.1f} |" for k, v in best["cpu_pct_of_one_core_by_thread"].items()
           if v >= 0.05],
         f"| **runtime process** | **{best['cpu_pct_of_one_core']:.1f}** |",
-        "", "Simulators (separate processes, not the runtime's cost on a device):", "",
+        "", text.cpu_note, "",
+        "Simulators (separate processes, not the runtime's cost on a device):", "",
         "| process | % of one core |", "|---|---:|",
         *[f"| {k} | {v:.1f} |" for k, v in best["simulators_cpu_pct_of_one_core"].items()],
         "",
@@ -310,14 +378,20 @@ def markdown(r: dict[str, Any]) -> str:
         worst = mod.get("accuracy_worst_pct")
         b = mod.get("predict_1_thread_us") or {}
         fit = "yes" if mod["fit"] else "no"
+        gate = mod.get("gate")
+        if gate:
+            fit += (f" (gate: landmarks {_fmt(gate.get('mean_px'))} px of at most"
+                    f" {_fmt(gate.get('max_mean_px'))}, loss {_fmt(gate.get('loss_points'))} of"
+                    f" at most {_fmt(gate.get('max_loss_points'))} points)")
         lines.append(f"| {name} | {mod['load_time_us'] / 1000:.0f} | {fit}"
                      f" | {_fmt(acc)} / {_fmt(worst)} | {_fmt(b.get('p50'))} /"
                      f" {_fmt(b.get('p99'))} | {ops or '-'} |")
     lines += [
         "",
-        "Load is `Classifier.from_manifest` (hash check, graph optimisation), the first load of"
-        " that file in `edge-profile`'s process; the batch-1 figures time `predict` alone there,"
-        " and the operators come from ONNX Runtime's own profiler over the same windows.",
+        "Load is the recogniser's load from its manifest (hash checks, graph optimisation), the"
+        " first load of those files in `edge-profile`'s process; the batch-1 figures time"
+        " `predict` alone there, and the operators come from ONNX Runtime's own profiler over"
+        f" the same {unit}s. " + text.accuracy_note,
         "",
         "## Recommendation", "",
         f"**Run `{r['recommended']}`** (`variant = \"{best['model']}\"`, `intra_threads ="
@@ -329,8 +403,6 @@ def markdown(r: dict[str, Any]) -> str:
         lines += ["## Plots", "", *[f"![{p}]({p})" for p in r["plots"]], ""]
     if r.get("notes"):
         lines += ["## Notes", "", *[f"- {n}" for n in r["notes"]], ""]
-    lines += ["Camera pipelines get their own profile and report once the camera path runs in"
-              " `edge-run` (`settings.pipeline` names the acquisition).", ""]
     return "\n".join(lines)
 
 

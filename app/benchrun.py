@@ -178,7 +178,7 @@ def run_system(edge_run_args: list[str], tmp: Path, warmup_s: float, seconds: fl
         p.unlink(missing_ok=True)
     argv = [sys.executable, "-m", "app.benchrun", str(names), *edge_run_args,
             "--events", str(events), "--sim-robot-stats", str(robots), "--quiet",
-            "--sim-myo-arg=--loop", "--duration", f"{warmup_s + seconds + 3.0:g}"]
+            "--loop", "--duration", f"{warmup_s + seconds + 3.0:g}"]
     started = time.monotonic_ns()
     with open(out_path, "w") as out, open(err_path, "w") as err:
         proc = subprocess.Popen(argv, stdout=out, stderr=err, text=True)

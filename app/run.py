@@ -1,7 +1,8 @@
 """``edge-run``: sensor -> recogniser -> decisions -> robots, as a device profile says.
 
-    edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--duration S]
-             [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet] [--cores 0,1]
+    edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--loop]
+             [--duration S] [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet]
+             [--cores 0,1]
 
 The sensor is any kind in the sensor registry (``[sensor] kind``): the Myo armband (``myo``,
 with ``--source``) or a camera (``camera``, ``drivers.camera``: picamera2, V4L2 or a replay of
@@ -249,6 +250,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--source", choices=("sim", "ble"), help="override sensor.source (myo)")
     ap.add_argument("--replay", type=Path,
                     help="override sensor.replay (armband simulator or camera replay script)")
+    ap.add_argument("--loop", action="store_true",
+                    help="replay the script again from its start when it ends (camera replay:"
+                         " sensor.loop; simulated armband: its --loop)")
     ap.add_argument("--duration", type=float, help="stop after S seconds of streaming")
     ap.add_argument("--events", type=Path, help="write one JSON object per decision here")
     ap.add_argument("--data", type=Path,
@@ -310,6 +314,11 @@ def _run(args: argparse.Namespace) -> int:
                 raise ConfigError(f"--replay: sensor kind {sensor_cfg.kind!r} does not replay")
             sensor_cfg = sensor_cfg.with_replay(args.replay.resolve())
             profile = dataclasses.replace(profile, sensor=sensor_cfg)
+        if args.loop:
+            if not hasattr(sensor_cfg, "loop"):
+                raise ConfigError(f"--loop: sensor kind {sensor_cfg.kind!r} does not replay")
+            sensor_cfg = dataclasses.replace(sensor_cfg, loop=True)
+            profile = dataclasses.replace(profile, sensor=sensor_cfg)
     source = args.source or getattr(sensor_cfg, "source", None)
     # What the run needs of this machine (ROS 2, control_msgs, BLE, ...) is checked here, in
     # this process, before any helper starts: a missing piece is one line, not a child's
@@ -364,8 +373,8 @@ def _run(args: argparse.Namespace) -> int:
                                       f" {profile.path.name} or pass --replay SCRIPT")
                 script = prepare_script(Path(replay).resolve(), args.data,
                                         sensor_cfg.data_subdir, Path(tmpdir))
-                sim = Subprocess("edge-sim-myo", sim_myo_argv(sensor_cfg, script,
-                                                              args.sim_myo_arg))
+                sim = Subprocess("edge-sim-myo", sim_myo_argv(
+                    sensor_cfg, script, [*args.sim_myo_arg, *(["--loop"] if args.loop else [])]))
                 helpers.append(sim)
                 if use_robots and profile.robots.simulate:
                     # Simulated robots stay on this machine unless the caller said otherwise

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from app.affinity import CpuQuota, StressLoad, parse_cores
-from app.benchreport import run_entry, write_report
+from app.benchreport import goals, run_entry, write_report
 from app.benchrun import SystemRun, _children, _measure, parse_summary
 from app.benchstats import (
     Percentiles,
@@ -216,7 +216,9 @@ def _fake_run() -> SystemRun:
         exit_status=0)
 
 
-def test_the_report_has_the_issue_schema(tmp_path: Path) -> None:
+@pytest.mark.parametrize("pipeline", ["emg-window", "camera-frame"])
+def test_the_report_has_the_issue_schema(tmp_path: Path, pipeline: str) -> None:
+    """One code path for every acquisition: the same keys, the acquisition's own words."""
     run = _fake_run()
     entry = run_entry("fp32/1t", "fp32", 1, run, PERIOD_NS,
                       {"kind": "crnn", "fit": True, "accuracy_pct": 75.0,
@@ -226,7 +228,7 @@ def test_the_report_has_the_issue_schema(tmp_path: Path) -> None:
         "generated_utc": "now",
         "machine": {"cpu": "x", "cpus": 2, "python": "3.11", "onnxruntime": "1", "numpy": "2"},
         "settings": {"cores": [0, 1], "duration_s": 1.0, "warmup_s": 0.0, "stress": 2,
-                     "pipeline": "emg-window", "rate_hz": RATE_HZ, "stride": STRIDE,
+                     "pipeline": pipeline, "rate_hz": RATE_HZ, "stride": STRIDE,
                      "period_us": PERIOD_NS / 1000, "replay": "demo.toml",
                      "quota": {"requested_cpus": None, "applied": False, "reason": "none"}},
         "load_before": [1.0, 1.0, 1.0], "load_after": [1.0, 1.0, 1.0], "runs": [entry],
@@ -235,8 +237,8 @@ def test_the_report_has_the_issue_schema(tmp_path: Path) -> None:
                             "heaviest_ops": [{"op": "Conv", "total_us": 9.0, "share_pct": 90.0,
                                               "calls": 3}]}},
         "recommended": "fp32/1t", "recommendation_reasons": ["only one"], "notes": [],
-        "goals": [],
     }
+    report["goals"] = goals([entry], "fp32/1t", 2, pipeline)
     written = write_report(tmp_path, report, {"fp32/1t": run.stage_ns})
     data = json.loads((tmp_path / "report.json").read_text())
     (only,) = data["runs"]
@@ -255,6 +257,19 @@ def test_the_report_has_the_issue_schema(tmp_path: Path) -> None:
     assert only["start_to_first_decision_us"] > 10**6
     text = (tmp_path / "report.md").read_text()
     assert "| fp32/1t | window_to_publish |" in text and "**Run `fp32/1t`**" in text
+    unit = "frame" if pipeline == "camera-frame" else "window"
+    assert f"a {unit} every {PERIOD_NS / 1e6:g} ms" in text
+    assert f"missed deadlines with --stress 2 | {only['missed_deadlines_pct']:.2f} % of {unit}s" \
+        in text
+    figures = {g["figure"]: g for g in data["goals"]}
+    if pipeline == "camera-frame":
+        # The camera issues' goal is the whole frame: from the frame's stamp to published.
+        (whole,) = [g for name, g in figures.items() if name.startswith("frame arrival")]
+        assert whole["value"] == only["latency_us"]["sample_to_publish"]["p99"]
+        assert whole["goal"] == 33_000
+    else:
+        assert figures["window ready -> published p99"]["value"] == \
+            only["latency_us"]["window_to_publish"]["p99"]
     pngs = [p for p in written if p.suffix == ".png"]
     pytest.importorskip("matplotlib")
     assert {p.name for p in pngs} == {"latency_cdf.png", "end_to_end_hist.png", "timeline.png"}

@@ -8,7 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from app.bench import Latency, VariantResult, choose, main
+from app.bench import LATENCY_BUDGET, Latency, VariantResult, choose, main
+from app.benchreport import GOAL_CAMERA_FRAME_P99_US
+from app.benchwork import workload
+from app.profile import load_profile
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -91,6 +94,69 @@ def test_a_short_system_profile_writes_json_markdown_and_plots(tmp_path: Path,
     text = (out / "report.md").read_text()
     for fragment in ("# Latency profile: dev-2core", "## Goals", "## Recommendation",
                      "| baseline/1t | inference |"):
+        assert fragment in text, fragment
+
+
+def test_the_camera_workload_is_one_pass_of_the_replay_with_its_variants(
+        shared_data: Path) -> None:
+    """The in-process figures of a camera profile run on the replay's own frames, in order."""
+    profile = load_profile(REPO / "profiles" / "dev-camera.toml")
+    work = workload(profile, shared_data, None, LATENCY_BUDGET, GOAL_CAMERA_FRAME_P99_US)
+    assert (work.pipeline, work.rate_hz, work.stride) == ("camera-frame", 15.0, 1)
+    assert work.period_us == pytest.approx(1e6 / 15)
+    # camera-demo-script.toml: eight photos of 2 s each at 15 fps; a photo is one array.
+    assert len(work.inputs) == 8 * 30
+    assert len({id(f) for f in work.inputs}) == 8
+    assert work.inputs[0].shape == (480, 640, 3) and work.inputs[0] is work.inputs[29]
+    assert work.inputs[29] is not work.inputs[30]
+    assert set(work.variants) == {"fp32", "int8"}
+    assert work.variants["fp32"]["accuracy_pct"] == pytest.approx(98.2)
+    # The int8 landmark network has a gate, not a held-out figure of its own.
+    assert work.variants["int8"]["accuracy_pct"] is None
+    assert work.variants["int8"]["gate"]["fit"] is True
+    assert work.budget_us == GOAL_CAMERA_FRAME_P99_US
+
+
+def test_a_variant_without_held_out_accuracy_is_chosen_by_the_gate_and_latency() -> None:
+    best, reasons = choose([result("fp32", 9000, accuracy=98.2, p99=20_000),
+                            result("int8", 6000, p99=15_000)],
+                           period_us=66_667, budget_us=33_000)
+    assert best.variant == "int8"
+    assert any("no held-out accuracy for int8" in r for r in reasons)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_short_camera_profile_writes_the_same_report(tmp_path: Path,
+                                                       shared_data: Path) -> None:
+    """One setting of the real camera system (edge-run, camera replay, simulated base), briefly."""
+    out = tmp_path / "report"
+    before = os.sched_getaffinity(0)
+    try:
+        assert main(["--profile", str(REPO / "profiles" / "dev-camera.toml"), "--data",
+                     str(shared_data), "--settings", "int8:1", "--duration", "3",
+                     "--warmup", "0.5", "--queries", "1024", "--out", str(out)]) == 0
+    finally:
+        os.sched_setaffinity(0, before)  # the profiler pins the process; undo for other tests
+    data = json.loads((out / "report.json").read_text())
+    assert data["settings"]["pipeline"] == "camera-frame"
+    assert data["settings"]["rate_hz"] == 15.0
+    (run,) = data["runs"]
+    assert data["recommended"] == run["id"] == "int8/1t"
+    lat = run["latency_us"]
+    assert lat["sample_to_publish"]["count"] > 0 and lat["inference"]["count"] > 0
+    # Fingers 5 and 0 open the replay: stops, which the base receives and stamps.
+    assert lat["window_to_receive"]["count"] > 0
+    assert run["cpu_pct_of_one_core"] > 0 and run["rss_mb"] > 0
+    assert "camera-reader" in run["cpu_pct_of_one_core_by_thread"]
+    assert "firmware_sim.robots:base" in run["simulators_cpu_pct_of_one_core"]
+    assert set(data["models"]) == {"fp32", "int8"}
+    assert all(m["heaviest_ops"] for m in data["models"].values())
+    assert data["models"]["int8"]["predict_1_thread_us"]["count"] == 1024
+    assert [g["goal"] for g in data["goals"]] == [GOAL_CAMERA_FRAME_P99_US]
+    text = (out / "report.md").read_text()
+    for fragment in ("# Latency profile: dev-camera", "camera replay", "15 frames/s",
+                     "| int8/1t | inference |", "## Recommendation"):
         assert fragment in text, fragment
 
 

@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from app.bench import real_windows
+from app.benchwork import real_windows
 from drivers.myo.recordings import find_recordings, read_recording, recording_index
 from edge.errors import DatasetError
 from export.data import load_dataset

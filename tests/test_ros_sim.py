@@ -338,6 +338,8 @@ def test_simulated_robots_recorded_no_violation(world: tuple[EdgeRosNode, Probe,
     assert len(receipts) == ur3["trajectories"] and receipts == sorted(receipts)
     assert 0 < receipts[0] and receipts[-1] < time.monotonic_ns()
     assert len(stats["robotiq"]["receipts_ns"]) >= len(stats["robotiq"]["history"])
+    base = stats["base"]
+    assert len(base["receipts_ns"]) == base["commands"] + base["stale_ignored"] > 0
     for lim, speed in zip(UR3_LIMITS, ur3["max_speed"], strict=True):
         assert speed <= lim.max_velocity * node.config.arm_limits.speed_fraction * 1.5 + 1e-6
     assert ur3["joint_state_rate_hz"] > 60  # 125 Hz asked; the figure itself is reported

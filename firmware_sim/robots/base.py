@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,6 +70,10 @@ class BaseSim:
         self._last_cmd = -math.inf
         self._t_last = time.monotonic()
         self.counts = {"commands": 0, "stale_ignored": 0, "brakes": 0, "odometry": 0}
+        # Receipt stamps on CLOCK_MONOTONIC, as the UR3's and the gripper's (edge-profile's
+        # window -> received); bounded like theirs. The node re-sends a velocity in force at a
+        # fixed rate, so there are more receipts than commands.
+        self.receipts_ns: deque[int] = deque(maxlen=10_000)
         self.max_v = 0.0
         self.max_w = 0.0
         self.distance = 0.0
@@ -86,6 +91,7 @@ class BaseSim:
         self.node.create_timer(1.0 / cfg.rate_hz, self._tick)
 
     def _on_stamped(self, msg: TwistStamped) -> None:
+        self.receipts_ns.append(time.monotonic_ns())  # first: the stamp is the arrival
         stamp = Time.from_msg(msg.header.stamp, clock_type=self.node.get_clock().clock_type)
         if stamp.nanoseconds != 0:
             age = (self.node.get_clock().now() - stamp).nanoseconds / 1e9
@@ -95,6 +101,7 @@ class BaseSim:
         self._command(msg.twist)
 
     def _on_twist(self, msg: Twist) -> None:
+        self.receipts_ns.append(time.monotonic_ns())
         self._command(msg)
 
     def _command(self, twist: Twist) -> None:
@@ -160,4 +167,5 @@ class BaseSim:
             "max_w": round(self.max_w, 4),
             "distance": round(self.distance, 4),
             "violations": self.violations.items,
+            "receipts_ns": list(self.receipts_ns),
         }
