@@ -9,7 +9,7 @@ PROFILE ?= profiles/dev-2core.toml
 STAMP   := $(VENV)/.installed
 EXTRAS  := edge,ros,ros-build,ble,export,dev
 
-.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-hands profile lint clean-venv
+.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-hands profile profile-camera lint clean-venv
 
 venv: $(STAMP)
 
@@ -70,6 +70,12 @@ export-hands: $(HANDS_VENV)/.installed $(STAMP)
 # Writes profiles/reports/<device name>/{report.md,report.json,*.png} (a minute per setting).
 profile: $(STAMP)
 	$(BIN)/edge-profile --profile $(PROFILE) --data $(DATA)
+
+# The camera pipeline's report, profiles/reports/dev-camera/ (the same as
+# `make profile PROFILE=profiles/dev-camera.toml`): the camera replay at 15 fps, fp32 and int8
+# landmark networks at 1 and 2 threads, a minute per setting.
+profile-camera: $(STAMP)
+	$(BIN)/edge-profile --profile profiles/dev-camera.toml --data $(DATA)
 
 lint: $(STAMP)
 	$(BIN)/ruff check app edge export firmware_sim drivers tests

@@ -182,9 +182,14 @@ def choose(results: list[VariantResult], preferred: str = "int8", period_us: flo
         reasons.append(f"{', '.join(unfit)} is marked unfit by the export's accuracy gate and"
                        " is not considered (it needs `force = true`).")
     budget = LATENCY_BUDGET * period_us if budget_us is None else budget_us
-    fast = [r for r in usable if r.predict.p99 <= budget] or usable
+    fast = [r for r in usable if r.predict.p99 <= budget]
     slow = sorted({f"{r.variant}/{r.threads}t" for r in usable if r not in fast})
-    if slow:
+    if not fast:
+        reasons.append(f"No candidate's p99 is within {budget / 1000:.1f} ms"
+                       f" ({budget / period_us:.0%} of the {period_us / 1000:.0f} ms period):"
+                       " all are considered, and none meets that budget here.")
+        fast = usable
+    elif slow:
         reasons.append(f"{', '.join(slow)}: p99 above {budget / 1000:.1f} ms"
                        f" ({budget / period_us:.0%} of the {period_us / 1000:.0f} ms period).")
     worst_p99 = max(r.predict.p99 for r in fast)

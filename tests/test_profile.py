@@ -51,6 +51,14 @@ def test_too_slow_for_the_period_is_not_a_candidate() -> None:
     assert any("p99 above 5.0 ms" in r for r in reasons)
 
 
+def test_when_no_candidate_is_within_the_budget_the_report_says_so() -> None:
+    best, reasons = choose([result("fp32", 30_000, accuracy=98.0, p99=60_000),
+                            result("int8", 12_000, accuracy=98.0, p99=50_000)],
+                           period_us=66_667, budget_us=33_000)
+    assert best.variant == "int8"
+    assert any("none meets that budget" in r for r in reasons)
+
+
 def test_unfit_int8_is_never_chosen() -> None:
     best, reasons = choose([result("fp32", 400), result("int8", 100, fit=False)])
     assert best.variant == "fp32"
