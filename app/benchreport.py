@@ -86,6 +86,7 @@ class PipelineText:
     """What the report says that depends on the acquisition (``settings.pipeline``)."""
 
     unit: str          # one input decided on: "window" | "frame"
+    end_to_end: tuple[str, str]  # the span the goal and the histogram show, and its words
     source: str        # the sensor of each run, ``{replay}`` and ``{rate}`` filled in
     goal_note: str     # what the goal figures measure
     spans_note: str    # how to read the per-stage table
@@ -97,6 +98,7 @@ class PipelineText:
 PIPELINES: dict[str, PipelineText] = {
     "emg-window": PipelineText(
         unit="window",
+        end_to_end=("window_to_publish", "window ready -> published"),
         source="the simulated armband (bumble, HCI over TCP) looping `{replay}` at {rate:g} Hz",
         goal_note="`window ready -> published` is the runtime's own latency (the window was"
         " cut, then recognised, decided and handed to ROS 2). The armband's batching (two"
@@ -114,6 +116,7 @@ PIPELINES: dict[str, PipelineText] = {
     ),
     "camera-frame": PipelineText(
         unit="frame",
+        end_to_end=("sample_to_publish", "frame arrival -> published"),
         source="the camera replay (`drivers.camera` backend `replay`, real photos decoded with"
         " OpenCV and resized to the profile's size) looping `{replay}` at {rate:g} frames/s on"
         " the monotonic clock",
@@ -151,15 +154,14 @@ def goals(runs: list[dict[str, Any]], recommended: str, stress: int,
           pipeline: str = "emg-window") -> list[dict[str, Any]]:
     """The issues' figures for the recommended run: value, goal and whether it is met."""
     r = next(x for x in runs if x["id"] == recommended)
-    lat = r["latency_us"]
+    span, words = PIPELINES[pipeline].end_to_end
+    p99 = r["latency_us"][span]["p99"]
     if pipeline == "camera-frame":
-        out = [_goal("frame arrival -> published p99 (the whole frame)",
-                     lat["sample_to_publish"]["p99"], "us", GOAL_CAMERA_FRAME_P99_US)]
+        out = [_goal(f"{words} p99 (the whole frame)", p99, "us", GOAL_CAMERA_FRAME_P99_US)]
     else:
         first = r["start_to_first_decision_us"]
         out = [
-            _goal("window ready -> published p99", lat["window_to_publish"]["p99"], "us",
-                  GOAL_WINDOW_TO_PUBLISH_P99_US),
+            _goal(f"{words} p99", p99, "us", GOAL_WINDOW_TO_PUBLISH_P99_US),
             _goal("runtime CPU (ROS publishing included)", r["cpu_pct_of_one_core"],
                   "% of one core", GOAL_RUNTIME_CPU_PCT),
             _goal("start to first decision", None if first is None else first / 1e6, "s",
@@ -219,6 +221,8 @@ def write_plots(out: Path, report: dict[str, Any], stage_ns: dict[str, list[dict
     import numpy as np
 
     paths = []
+    text = PIPELINES[report["settings"].get("pipeline", "emg-window")]
+    span, words = text.end_to_end
     best = report["recommended"]
     series = stage_series(stage_ns.get(best, []))
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -228,7 +232,7 @@ def write_plots(out: Path, report: dict[str, Any], stage_ns: dict[str, list[dict
             ax.plot(v, np.arange(1, len(v) + 1) / len(v), label=name)
     ax.set_xscale("log")
     ax.set_xlabel("latency (us, log)")
-    ax.set_ylabel("fraction of windows")
+    ax.set_ylabel(f"fraction of {text.unit}s")
     ax.set_title(f"Latency CDF per stage: {best}")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
@@ -236,11 +240,11 @@ def write_plots(out: Path, report: dict[str, Any], stage_ns: dict[str, list[dict
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for run in report["runs"]:
-        values = stage_series(stage_ns.get(run["id"], []))["window_to_publish"]
+        values = stage_series(stage_ns.get(run["id"], []))[span]
         if values:
             ax.hist(np.asarray(values) / 1000.0, bins=60, histtype="step", label=run["id"])
-    ax.set_xlabel("window ready -> published (us)")
-    ax.set_ylabel("windows")
+    ax.set_xlabel(f"{words} (us)")
+    ax.set_ylabel(f"{text.unit}s")
     ax.set_yscale("log")
     ax.set_title("End-to-end histogram, every setting")
     ax.legend(fontsize=8)
