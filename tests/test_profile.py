@@ -168,6 +168,26 @@ def test_a_short_camera_profile_writes_the_same_report(tmp_path: Path,
         assert fragment in text, fragment
 
 
+def test_edge_run_loop_replays_a_camera_script_until_the_duration(
+        tmp_path: Path, shared_data: Path) -> None:
+    """The profile runs loop the replay (`edge-run --loop`); without it a pass ends the run."""
+    from app.run import main as edge_run
+
+    script = tmp_path / "one-photo.toml"
+    root = shared_data / "hand-photos"
+    script.write_text(f'root = "{root}"\nfps = 15\n[[segment]]\n'
+                      'file = "images/2_pic00510.jpg"\nseconds = 0.2\nlabel = "1"\n')
+    counts = {}
+    for loop in (False, True):
+        events = tmp_path / f"events-{loop}.jsonl"
+        args = ["--profile", str(REPO / "profiles" / "dev-camera.toml"), "--replay", str(script),
+                "--no-robots", "--quiet", "--duration", "2", "--events", str(events)]
+        assert edge_run([*args, "--loop"] if loop else args) == 0
+        counts[loop] = len(events.read_text().splitlines())
+    assert counts[False] <= 3  # one pass: 0.2 s at 15 fps
+    assert counts[True] > 3
+
+
 def test_too_few_queries_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--profile", str(tmp_path / "x.toml"), "--queries", "100"]) == 2
     assert "1024" in capsys.readouterr().err
