@@ -418,7 +418,8 @@ def main(argv: list[str] | None = None) -> int:
             for r in measure_variants(work, sorted({v for v, _ in settings}), 200,
                                       args.queries):
                 facts[r.variant]["predict_1_thread_us"] = {
-                    "p50": r.predict.p50, "p99": r.predict.p99, "count": r.predict.count}
+                    "p50": r.predict.p50, "p99": r.predict.p99, "count": r.predict.count,
+                    "cpu_mean": None if r.cpu_us is None else round(r.cpu_us, 1)}
             if args.quota is not None:
                 quota = CpuQuota.open(args.quota)
             if args.stress:

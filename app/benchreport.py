@@ -373,8 +373,8 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         "## Models", "",
         "| variant | load ms | fit | accuracy % mean / worst | batch-1 predict p50 / p99 us"
-        " (1 thread) | heaviest operators (share of kernel time) |",
-        "|---|---:|---|---|---|---|",
+        " (1 thread) | mean CPU us per predict | heaviest operators (share of kernel time) |",
+        "|---|---:|---|---|---|---:|---|",
     ]
     for name, mod in r["models"].items():
         ops = ", ".join(f"{o['op']} {o['share_pct']:g} %" for o in mod["heaviest_ops"])
@@ -389,12 +389,14 @@ def markdown(r: dict[str, Any]) -> str:
                     f" at most {_fmt(gate.get('max_loss_points'))} points)")
         lines.append(f"| {name} | {mod['load_time_us'] / 1000:.0f} | {fit}"
                      f" | {_fmt(acc)} / {_fmt(worst)} | {_fmt(b.get('p50'))} /"
-                     f" {_fmt(b.get('p99'))} | {ops or '-'} |")
+                     f" {_fmt(b.get('p99'))} | {_fmt(b.get('cpu_mean'))} | {ops or '-'} |")
     lines += [
         "",
         "Load is the recogniser's load from its manifest (hash checks, graph optimisation), the"
         " first load of those files in `edge-profile`'s process; the batch-1 figures time"
-        " `predict` alone there, and the operators come from ONNX Runtime's own profiler over"
+        " `predict` alone there (wall-clock percentiles, which other processes on the cores"
+        " stretch, and the process's CPU time per predict, which they hardly change), and the"
+        " operators come from ONNX Runtime's own profiler over"
         f" the same {unit}s. " + text.accuracy_note,
         "",
         "## Recommendation", "",
