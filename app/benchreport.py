@@ -366,7 +366,9 @@ def markdown(r: dict[str, Any]) -> str:
         *[f"| {k} | {v:.1f} |" for k, v in best["cpu_pct_of_one_core_by_thread"].items()
           if v >= 0.05],
         f"| **runtime process** | **{best['cpu_pct_of_one_core']:.1f}** |",
-        "", text.cpu_note, "",
+        "", text.cpu_note + " A thread without a Python name carries the process's name"
+        " (`python3`): native threads such as ONNX Runtime's intra-op pool (with 2 inference"
+        " threads) and the DDS middleware's.", "",
         "Simulators (separate processes, not the runtime's cost on a device):", "",
         "| process | % of one core |", "|---|---:|",
         *[f"| {k} | {v:.1f} |" for k, v in best["simulators_cpu_pct_of_one_core"].items()],
