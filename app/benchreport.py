@@ -108,7 +108,8 @@ PIPELINES: dict[str, PipelineText] = {
         " the older sample of a notification pair, stamped when it was measured, 5 ms before it"
         " arrived, so this span is bimodal by the armband's design.",
         start_note="Python imports, model load, simulators, BLE connection, ROS discovery; the"
-        " first command also waits for the replay's first gesture (the script opens with rest)",
+        " first command also waits for the replay's first gesture, as the script opens with"
+        " rest",
         cpu_note="The simulated armband is a separate process; the runtime's BLE client is in"
         " the runtime.",
         accuracy_note="Accuracy is the manifest's cross-subject figure on held-out people:"
