@@ -32,6 +32,7 @@ manifest has held-out figures for all, then the fastest. ``DIR`` (default
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import os
@@ -40,8 +41,8 @@ import random
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +57,7 @@ from app.benchreport import (
     write_report,
 )
 from app.benchrun import run_system
-from app.benchstats import PERCENTILE_SOURCE, stage_series
+from app.benchstats import PERCENTILE_SOURCE, Percentiles, stage_series
 from app.benchwork import Workload, workload
 from app.profile import load_profile
 from edge.cputime import machine_load
@@ -114,6 +115,9 @@ class VariantResult:
     predict: Latency
     accuracy_min: float | None = None
     cpu_us: float | None = None  # mean CPU time per predict, all threads
+    # The calling thread's CPU time per predict by kind of frame (a hand tracker's tracking
+    # and detection frames); empty for a workload with one kind of input.
+    cpu_by_kind: dict[str, Percentiles] = field(default_factory=dict)
 
 
 def pick_cores(n: int) -> list[int]:
@@ -125,25 +129,34 @@ def pick_cores(n: int) -> list[int]:
     return allowed[:n]
 
 
-def _time(fn: Any, inputs: Sequence[np.ndarray], warmup: int, queries: int
-          ) -> tuple[list[int], float]:
-    """Wall time (ns) of each of ``queries`` calls after ``warmup``, and mean CPU time (us).
+def _time(fn: Any, inputs: Sequence[np.ndarray], warmup: int, queries: int,
+          expensive: Callable[[], int] | None = None
+          ) -> tuple[list[int], float, dict[str, list[int]]]:
+    """Wall time (ns) of each of ``queries`` calls after ``warmup``, mean CPU time (us) and,
+    with ``expensive`` (a counter of the recogniser's expensive calls), the calling thread's
+    CPU time (ns) of each call split into ``detection`` (the counter moved) and ``tracking``.
 
-    The CPU time is the process's (all threads, so ORT's pool counts too) divided by the
-    queries: unlike wall time it hardly changes when other processes share the cores.
+    The mean CPU time is the process's (all threads, so ORT's pool counts too) divided by the
+    queries: unlike wall time it hardly changes when other processes share the cores. The
+    split is the calling thread's alone: at one inference thread ONNX Runtime runs there.
     """
     for i in range(warmup):
         fn(inputs[i % len(inputs)])
     out = []
-    clock = time.perf_counter_ns
+    kinds: dict[str, list[int]] = {"tracking": [], "detection": []} if expensive else {}
+    clock, thread_clock = time.perf_counter_ns, time.thread_time_ns
     cpu0 = time.process_time_ns()
     for i in range(queries):
         x = inputs[i % len(inputs)]
+        before = expensive() if expensive else 0
+        c = thread_clock()
         t = clock()
         fn(x)
         out.append(clock() - t)
+        if expensive:
+            kinds["detection" if expensive() != before else "tracking"].append(thread_clock() - c)
     cpu_us = (time.process_time_ns() - cpu0) / queries / 1000
-    return out, cpu_us
+    return out, cpu_us, kinds
 
 
 def measure_variants(work: Workload, variants: Sequence[str], warmup: int, queries: int
@@ -158,10 +171,12 @@ def measure_variants(work: Workload, variants: Sequence[str], warmup: int, queri
     for variant in variants:
         info = work.variants[variant]
         rec = work.open(variant, 1)
-        predict, cpu_us = _time(rec.predict, work.inputs, warmup, queries)
+        count = None if work.detections is None else functools.partial(work.detections, rec)
+        predict, cpu_us, kinds = _time(rec.predict, work.inputs, warmup, queries, count)
         results.append(VariantResult(
             variant, 1, info["kind"], info["fit"], info["accuracy_pct"], None,
-            Latency.from_ns(predict), info["accuracy_worst_pct"], cpu_us))
+            Latency.from_ns(predict), info["accuracy_worst_pct"], cpu_us,
+            {k: Percentiles.from_ns(v) for k, v in kinds.items()}))
     return results
 
 
@@ -420,6 +435,9 @@ def main(argv: list[str] | None = None) -> int:
                 facts[r.variant]["predict_1_thread_us"] = {
                     "p50": r.predict.p50, "p99": r.predict.p99, "count": r.predict.count,
                     "cpu_mean": None if r.cpu_us is None else round(r.cpu_us, 1)}
+                if r.cpu_by_kind:
+                    facts[r.variant]["cpu_per_frame_us"] = {
+                        k: v.as_dict() for k, v in r.cpu_by_kind.items()}
             if args.quota is not None:
                 quota = CpuQuota.open(args.quota)
             if args.stress:
@@ -465,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
             "runs": runs, "models": facts, "recommended": best,
             "recommendation_reasons": reasons, "notes": notes,
         }
-        report["goals"] = goals(runs, best, args.stress, work.pipeline)
+        report["goals"] = goals(runs, best, args.stress, work.pipeline, facts)
         written = write_report(out, report, stage_ns)
     except GestureEdgeError as exc:
         print(f"edge-profile: {exc}", file=sys.stderr)

@@ -31,6 +31,10 @@ GOAL_MISSED_PCT_UNDER_STRESS = 0.1   # no missed deadline in 99.9 % of windows
 # The camera issues' per-frame goal: a whole frame, from its capture stamp to the command handed
 # to ROS 2, within one frame period of a 30 fps camera (33 ms) at p99.
 GOAL_CAMERA_FRAME_P99_US = 33_000.0
+# The hand issue's per-frame CPU goals (issue 9), 2 pinned cores at 640x480: a tracking frame
+# (landmarks + classifier) within 10 ms p99, a frame that runs the palm detector within 30 ms.
+GOAL_TRACKING_FRAME_P99_US = 10_000.0
+GOAL_DETECTION_FRAME_P99_US = 30_000.0
 # A 1-minute load average above this fraction of the pinned cores means other work competed.
 LOAD_WARN = 0.5
 # Heaviest operators listed per model.
@@ -152,13 +156,23 @@ def _goal(figure: str, value: float | None, unit: str, goal: float) -> dict[str,
 
 
 def goals(runs: list[dict[str, Any]], recommended: str, stress: int,
-          pipeline: str = "emg-window") -> list[dict[str, Any]]:
-    """The issues' figures for the recommended run: value, goal and whether it is met."""
+          pipeline: str = "emg-window", models: dict[str, Any] | None = None
+          ) -> list[dict[str, Any]]:
+    """The issues' figures for the recommended run: value, goal and whether it is met (with
+    ``models``, also the per-frame CPU figures of its variant, where it has them)."""
     r = next(x for x in runs if x["id"] == recommended)
     span, words = PIPELINES[pipeline].end_to_end
     p99 = r["latency_us"][span]["p99"]
     if pipeline == "camera-frame":
         out = [_goal(f"{words} p99 (the whole frame)", p99, "us", GOAL_CAMERA_FRAME_P99_US)]
+        per_frame = ((models or {}).get(r["model"]) or {}).get("cpu_per_frame_us") or {}
+        for kind, what, goal in (
+                ("tracking", "landmarks + classifier", GOAL_TRACKING_FRAME_P99_US),
+                ("detection", "palm detection + landmarks + classifier",
+                 GOAL_DETECTION_FRAME_P99_US)):
+            if per_frame.get(kind, {}).get("count"):
+                out.append(_goal(f"{kind} frame CPU p99 ({what}; {r['model']}, 1 thread,"
+                                 " in-process)", per_frame[kind]["p99"], "us", goal))
     else:
         first = r["start_to_first_decision_us"]
         out = [
@@ -393,6 +407,16 @@ def markdown(r: dict[str, Any]) -> str:
         lines.append(f"| {name} | {mod['load_time_us'] / 1000:.0f} | {fit}"
                      f" | {_fmt(acc)} / {_fmt(worst)} | {_fmt(b.get('p50'))} /"
                      f" {_fmt(b.get('p99'))} | {_fmt(b.get('cpu_mean'))} | {ops or '-'} |")
+    by_kind = [(name, kind, v) for name, mod in r["models"].items()
+               for kind, v in (mod.get("cpu_per_frame_us") or {}).items()]
+    if by_kind:
+        lines += [
+            "", "CPU time of the calling thread per frame, by kind of frame (one inference"
+            " thread, so ONNX Runtime runs in that thread; the same batch-1 runs; ms):", "",
+            "| variant | frame | p50 | p90 | p99 | max | n |", "|---|---|---:|---:|---:|---:|---:|",
+            *[f"| {name} | {kind} | {_ms(v['p50'])} | {_ms(v['p90'])} | {_ms(v['p99'])} |"
+              f" {_ms(v['max'])} | {v['count']} |" for name, kind, v in by_kind],
+        ]
     lines += [
         "",
         "Load is the recogniser's load from its manifest (hash checks, graph optimisation), the"

@@ -60,6 +60,9 @@ class Workload:
     profiled: Profiled
     budget_us: float
     notes: list[str] = field(default_factory=list)
+    # For a recogniser with two kinds of frame (a hand tracker runs the palm detector only on a
+    # frame with no tracked hand): how many of the expensive kind it has run so far.
+    detections: Callable[[Any], int] | None = None
 
     @property
     def period_us(self) -> float:
@@ -295,4 +298,8 @@ def _frame_workload(profile: Profile, manifest: Any, data: Path | None, replay: 
             sessions.append(part.session)
         return rec, sessions
 
-    return Workload("camera-frame", fps, 1, frames, variants, open_, profiled, budget_us, notes)
+    def detections(rec: Any) -> int:
+        return int(rec.tracker.stats.detections_run)
+
+    return Workload("camera-frame", fps, 1, frames, variants, open_, profiled, budget_us, notes,
+                    detections if hand else None)

@@ -238,7 +238,14 @@ def test_the_report_has_the_issue_schema(tmp_path: Path, pipeline: str) -> None:
                                               "calls": 3}]}},
         "recommended": "fp32/1t", "recommendation_reasons": ["only one"], "notes": [],
     }
-    report["goals"] = goals([entry], "fp32/1t", 2, pipeline)
+    if pipeline == "camera-frame":
+        frame = {"p50": 8000.0, "p90": 9000.0, "p95": 9500.0, "p99": 12_000.0, "p999": 13_000.0,
+                 "max": 13_000.0, "count": 900}
+        report["models"]["fp32"]["cpu_per_frame_us"] = {
+            "tracking": frame,
+            "detection": {**frame, "p99": 25_000.0, "p999": 26_000.0, "max": 26_000.0,
+                          "count": 40}}
+    report["goals"] = goals([entry], "fp32/1t", 2, pipeline, report["models"])
     written = write_report(tmp_path, report, {"fp32/1t": run.stage_ns})
     data = json.loads((tmp_path / "report.json").read_text())
     (only,) = data["runs"]
@@ -267,6 +274,12 @@ def test_the_report_has_the_issue_schema(tmp_path: Path, pipeline: str) -> None:
         (whole,) = [g for name, g in figures.items() if name.startswith("frame arrival")]
         assert whole["value"] == only["latency_us"]["sample_to_publish"]["p99"]
         assert whole["goal"] == 33_000
+        # The hand issue's per-frame CPU goals, from the recommended variant's in-process runs.
+        (tracking,) = [g for name, g in figures.items() if name.startswith("tracking frame")]
+        (detection,) = [g for name, g in figures.items() if name.startswith("detection frame")]
+        assert (tracking["value"], tracking["goal"], tracking["met"]) == (12_000, 10_000, False)
+        assert (detection["value"], detection["goal"], detection["met"]) == (25_000, 30_000, True)
+        assert "| fp32 | detection | 8.00 | 9.00 | 25.00 | 26.00 | 40 |" in text
     else:
         assert figures["window ready -> published p99"]["value"] == \
             only["latency_us"]["window_to_publish"]["p99"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from app.bench import LATENCY_BUDGET, Latency, VariantResult, choose, main
+from app.bench import LATENCY_BUDGET, Latency, VariantResult, _time, choose, main
 from app.benchreport import GOAL_CAMERA_FRAME_P99_US
 from app.benchwork import workload
 from app.profile import load_profile
@@ -161,7 +161,11 @@ def test_a_short_camera_profile_writes_the_same_report(tmp_path: Path,
     assert set(data["models"]) == {"fp32", "int8"}
     assert all(m["heaviest_ops"] for m in data["models"].values())
     assert data["models"]["int8"]["predict_1_thread_us"]["count"] == 1024
-    assert [g["goal"] for g in data["goals"]] == [GOAL_CAMERA_FRAME_P99_US]
+    # The whole frame, then the hand issue's tracking and detection frames (CPU, in-process).
+    assert [g["goal"] for g in data["goals"]] == [GOAL_CAMERA_FRAME_P99_US, 10_000, 30_000]
+    per_frame = data["models"]["int8"]["cpu_per_frame_us"]
+    assert per_frame["tracking"]["count"] + per_frame["detection"]["count"] == 1024
+    assert per_frame["detection"]["count"] > 0 and per_frame["tracking"]["count"] > 0
     text = (out / "report.md").read_text()
     for fragment in ("# Latency profile: dev-camera", "camera replay", "15 frames/s",
                      "| int8/1t | inference |", "## Recommendation"):
@@ -186,6 +190,29 @@ def test_edge_run_loop_replays_a_camera_script_until_the_duration(
         counts[loop] = len(events.read_text().splitlines())
     assert counts[False] <= 3  # one pass: 0.2 s at 15 fps
     assert counts[True] > 3
+
+
+class TwoKindRecogniser:
+    """Every fourth call is the expensive kind (as a hand tracker's detection frames)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.detections = 0
+
+    def predict(self, frame: object) -> None:
+        self.calls += 1
+        if self.calls % 4 == 0:
+            self.detections += 1
+
+
+def test_per_call_cpu_is_split_by_the_recognisers_own_counter() -> None:
+    rec = TwoKindRecogniser()
+    wall, cpu_us, kinds = _time(rec.predict, [None], 3, 400, lambda: rec.detections)
+    assert len(wall) == 400 and cpu_us >= 0
+    # Calls 4, 8, ... of 3 + 400: the ones after the warm-up that moved the counter.
+    assert len(kinds["detection"]) == sum(1 for c in range(4, 404) if c % 4 == 0) == 100
+    assert len(kinds["tracking"]) == 300
+    assert _time(rec.predict, [None], 0, 10)[2] == {}
 
 
 def test_too_few_queries_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
