@@ -129,7 +129,10 @@ PIPELINES: dict[str, PipelineText] = {
         " the frame's capture stamp (the replay stamps each frame with its deadline, as a camera"
         " stamps its exposure) through waiting in the newest-frame slot, hand detection or"
         " tracking, classification and the decision, to the command handed to ROS 2; the"
-        " camera issues ask for 33 ms at p99.",
+        " camera issues ask for 33 ms at p99. The tracking and detection figures are the"
+        " calling thread's CPU time per frame in `edge-profile`'s own batch-1 runs over the"
+        " replay (see Models); a detection runs on the first frame of each photo only, so its"
+        " p99 rests on few frames and is near its maximum.",
         spans_note="`window_ready` is frame capture -> taken from the newest-frame slot by the"
         " pipeline; `inference` is the hand recogniser: landmarks and the classifier on a"
         " tracked frame, palm detection first on a frame with no tracked hand (the first frame"
