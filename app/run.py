@@ -228,6 +228,9 @@ def load_model(profile: Profile) -> ModelInfo:
     except Exception as exc:  # onnxruntime raises its own types for a bad graph or shape
         raise ModelError(f"{path} ({m.variant}): the model cannot take a {shape} input:"
                          f" {exc}") from None
+    reset = getattr(clf, "reset", None)
+    if callable(reset):
+        reset()  # a stateful recogniser (the MHI) must not remember the probe
     if p.shape != (len(labels),):
         raise ModelError(
             f"{path} ({m.variant}): the model outputs shape {p.shape} but the manifest names"

@@ -11,7 +11,13 @@ Profiles write actions as small TOML tables (see ``parse_action``)::
     ulnar_deviation = { kind = "cartesian", axis = "z", metres = -0.05 }
     radial_deviation = { kind = "drive", v = 0.15, w = 0.0 }
     fist = { kind = "stop" }
+    start = { kind = "pose", joints_deg = [0.0, -90.0, 90.0, -90.0, -90.0, 0.0] }
     neutral = { kind = "none" }
+
+A ``pose`` is an absolute ``JointTarget`` (UR3 joint order, degrees): the node plans it with
+its own limits like any arm command (each joint's step clamped to ``arm.max_step_rad``, the
+target kept inside the joint range less the margin), so a far pose is reached in several
+firings, never in one swing.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from edge.commands import (
     Command,
     GripperCommand,
     JointJog,
+    JointTarget,
     Stop,
 )
 from edge.decision import NS_PER_S, DecisionConfig, DecisionSettings
@@ -55,6 +62,9 @@ STEP_M = 0.05
 MAX_JOG_DEG = 15.0
 MAX_STEP_M = 0.10
 JOG = math.radians(JOG_DEG)
+# A pose's joint angles: the UR3's joints turn +-360 degrees; anything outside is a typo (a
+# radian value in a degrees field reads as a small angle, so this catches only the worst).
+MAX_POSE_DEG = 360.0
 
 # UR3 convention: positive shoulder_pan is counter-clockwise seen from above (z up); negative
 # shoulder_lift raises the upper arm.
@@ -135,6 +145,7 @@ _ACTION_FIELDS: dict[str, tuple[str, ...]] = {
     "joint": ("joint", "delta_deg"),
     "cartesian": ("axis", "metres"),
     "drive": ("v", "w"),
+    "pose": ("joints_deg",),
 }
 
 
@@ -199,9 +210,26 @@ def parse_action(where: str, table: Mapping[str, Any]) -> Command | None:
                 f"{where}.metres = {metres}; allowed: non-zero, at most {MAX_STEP_M} m per step"
             )
         return CartesianStep(axis, metres)
+    if kind == "pose":
+        return JointTarget(_pose(where, table.get("joints_deg")))
     v = _number(where, table, "v", 0.0)
     w = _number(where, table, "w", 0.0)
     return BaseVelocity(v, w)
+
+
+def _pose(where: str, joints: Any) -> tuple[float, float, float, float, float, float]:
+    n = len(UR3_JOINTS)
+    if not isinstance(joints, list) or len(joints) != n:
+        raise ConfigError(f"{where}.joints_deg = {joints!r}; allowed: a list of {n} angles in"
+                          f" degrees, in the order {list(UR3_JOINTS)}")
+    rad = []
+    for name, value in zip(UR3_JOINTS, joints, strict=True):
+        if (isinstance(value, bool) or not isinstance(value, (int, float))
+                or not math.isfinite(value) or abs(value) > MAX_POSE_DEG):
+            raise ConfigError(f"{where}.joints_deg: {name} = {value!r}; allowed: a finite angle"
+                              f" in degrees within +-{MAX_POSE_DEG:g}")
+        rad.append(math.radians(value))
+    return (rad[0], rad[1], rad[2], rad[3], rad[4], rad[5])
 
 
 def stop_gestures(actions: Mapping[str, Command | None]) -> tuple[str, ...]:

@@ -366,6 +366,8 @@ class MhiRecogniser:
         self.segmenter = MotionSegmenter(self.settings)
         self.frames = 0
         self._last_fired: dict[str, int] = {}
+        #: The CNN's probabilities of the newest classification (None before the first one).
+        self.last_probabilities: np.ndarray | None = None
         # The newest decisions, for diagnostics; bounded so a long run does not grow memory.
         self.decisions: deque[Recognition] = deque(maxlen=256)
 
@@ -421,7 +423,7 @@ class MhiRecogniser:
         mhi = self.history.update(gray_for_mhi(image, self.settings.size, self.color))
         if not self.segmenter.step(self.history.moving):
             return None
-        probs = self.classify(mhi)
+        probs = self.last_probabilities = self.classify(mhi)
         i = int(np.argmax(probs))
         best, conf = self.classes[i], float(probs[i])
         if best == NONE_LABEL:
@@ -436,3 +438,91 @@ class MhiRecogniser:
         rec = Recognition(best if reason == "fired" else None, best, conf, index, t_ns, reason)
         self.decisions.append(rec)
         return rec
+
+
+# --------------------------------------------------------------------------------------------
+# Model kind "mhi" for the runtime (edge.modelkinds): edge-run's pipeline calls
+# ``predict(frame)`` once per camera frame and hands the probabilities to the decision layer.
+
+#: The frame rate the MHI constants are counted in: tau = 35 frames is the paper's 1.17 s at
+#: 30 fps, and the renders the CNN learnt from play at 30 fps (export.render_gestures.FPS). At
+#: another rate the same gesture leaves a different trail and tau another memory.
+MHI_FPS = 30.0
+
+
+class MhiFrameRecogniser:
+    """``MhiRecogniser`` as the pipeline's recogniser (``edge.pipeline.Recogniser``).
+
+    ``predict(frame)`` pushes one camera frame and returns probabilities over ``classes``: the
+    CNN's own on the frame a label fires (its best class is that label, at least the
+    manifest's threshold), and certainty of ``none`` on every other frame (no gesture ended,
+    or the recogniser rejected it: below threshold, the none class, the same label within
+    ``tau`` frames; ``recogniser.decisions`` keeps those). So the decision layer needs no vote
+    or counter: the recogniser has already thresholded and rate-limited per label, and a
+    profile's ``decision.threshold`` must not exceed the manifest's (see ``check_decision``).
+
+    Blocks as ``MhiRecogniser.push``: one MHI update per frame, one CNN run at a gesture's end.
+    Frame-stateful: the pipeline's single recognition thread is the only caller.
+    """
+
+    window = 1
+    channels = 3
+
+    def __init__(self, recogniser: MhiRecogniser, manifest: Any) -> None:
+        self.recogniser = recogniser
+        self.manifest = manifest  # the edge.manifest.Manifest (kind, preprocessing)
+        self.variant = recogniser.variant
+        self.classes: tuple[str, ...] = recogniser.classes
+        self._none = np.zeros(len(self.classes), np.float32)
+        self._none[self.classes.index(NONE_LABEL)] = 1.0
+
+    def predict(self, frame: np.ndarray) -> np.ndarray:
+        rec = self.recogniser.push(np.asarray(frame))
+        if rec is None or rec.label is None or self.recogniser.last_probabilities is None:
+            return self._none.copy()
+        return self.recogniser.last_probabilities.copy()
+
+    def reset(self) -> None:
+        """Forget the motion history (edge-run calls it after its start-up probe frame)."""
+        self.recogniser.reset()
+
+
+def _mhi_input_shape(settings: MhiSettings, model: str) -> tuple[int, ...]:
+    w, h = settings.size
+    return (1, h, w)
+
+
+def _mhi_not_prepared(frame: np.ndarray, settings: MhiSettings, model: str) -> np.ndarray:
+    raise ModelError("MHI models run through MhiFrameRecogniser (edge.inference."
+                     "load_recogniser): one frame is not an input on its own")
+
+
+def _mhi_check_camera(settings: MhiSettings, sensor: Any) -> None:
+    color = str(getattr(sensor, "color", "rgb"))
+    if color != "rgb":
+        # The recogniser converts RGB to luma; BGR frames would weigh red and blue the wrong
+        # way round and change which pixels pass xi.
+        raise ConfigError(f"sensor.color = {color!r} does not fit an MHI model (its recogniser "
+                          "takes RGB frames); set sensor.color = \"rgb\"")
+    fps = getattr(sensor, "fps", None)
+    if fps is None or float(fps) != MHI_FPS:
+        raise ConfigError(f"sensor.fps = {fps!r} does not fit an MHI model: tau = "
+                          f"{settings.tau} frames is counted at {MHI_FPS:g} fps; set sensor.fps"
+                          f" = {MHI_FPS:g}")
+
+
+def _mhi_recogniser(manifest: Any, variant: str, threads: int) -> MhiFrameRecogniser:
+    rec = MhiRecogniser.from_manifest(manifest.path, variant, threads=threads, color="rgb")
+    return MhiFrameRecogniser(rec, manifest)
+
+
+def _register() -> None:
+    from edge.modelkinds import ModelKind, register_model_kind
+
+    register_model_kind(ModelKind(
+        name=MANIFEST_KIND, parse=MhiSettings.from_dict, input_shape=_mhi_input_shape,
+        prepare=_mhi_not_prepared, sensor_kinds=("camera",), check_sensor=_mhi_check_camera,
+        acquisition="frame", recogniser=_mhi_recogniser))
+
+
+_register()
