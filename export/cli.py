@@ -31,6 +31,8 @@ from export.report import write_report
 from export.train import TrainConfig, train_baseline, train_crnn
 
 DEFAULT_OUT = Path("models/emg-raw")
+#: What ``--pipeline`` exports; every one but emg hands the rest of the arguments to its module.
+PIPELINES = ("emg", "hands", "crops", "mhi")
 MYO_SUBDIR = Path("myo-armband-dataset/PreTrainingDataset")
 #: Training takes every 10th sample's window: neighbouring windows at stride 5 overlap by 90 %
 #: and add time, not information. Evaluation always uses the manifest's stride.
@@ -208,7 +210,7 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
 
 def main(argv: Sequence[str] | None = None) -> int:
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    pre.add_argument("--pipeline", choices=["emg", "hands", "crops"], default="emg")
+    pre.add_argument("--pipeline", choices=PIPELINES, default="emg")
     known, rest = pre.parse_known_args(argv)
     if known.pipeline == "hands":
         from export.hands_train import main as hands_main
@@ -218,11 +220,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         from export.crops_train import main as crops_main
 
         return crops_main(rest)
+    if known.pipeline == "mhi":
+        from export.mhi_train import main as mhi_main
+
+        return mhi_main(rest, prog="edge-export --pipeline mhi")
     ap = argparse.ArgumentParser(prog="edge-export", description=__doc__.split("\n")[0])
-    ap.add_argument("--pipeline", choices=["emg", "hands", "crops"], default="emg",
+    ap.add_argument("--pipeline", choices=PIPELINES, default="emg",
                     help="emg (default): the Myo models; hands: the hand-shape and trajectory "
                          "classifiers (export.hands_train); crops: the hand-crop CNN, contour "
-                         "matcher and fusion (export.crops_train)")
+                         "matcher and fusion (export.crops_train); mhi: the motion-history "
+                         "gesture CNN from rendered clips (export.mhi_train; see "
+                         "`edge-export --pipeline mhi --help`)")
     ap.add_argument("--data", required=True, type=Path,
                     help="shared data folder (holding myo-armband-dataset/) or a root laid out "
                          "as <person>/<session>/classe_<i>.dat")

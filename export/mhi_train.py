@@ -1,6 +1,7 @@
 """Train, export and gate the MHI gesture CNN: ``python -m export.mhi_train``.
 
-    python -m export.mhi_train --train DIR_SEED1 --test DIR_SEED2 --out models/mhi
+    edge-export --pipeline mhi --train DIR_SEED1 --test DIR_SEED2 --out models/mhi
+    (the same as python -m export.mhi_train --train ... )
 
 ``--train`` and ``--test`` are folders written by ``edge-render-gestures`` with different
 seeds, so no test figure was seen or tuned on: the CNN's width is chosen by 3-fold
@@ -14,13 +15,9 @@ held-out *renders*, not on video of people.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
-import logging
 import sys
 import tempfile
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -31,7 +28,7 @@ from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, 
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
 
-from edge.errors import GestureEdgeError, ModelError
+from edge.errors import GestureEdgeError
 from edge.mhi import (
     MANIFEST_KIND,
     MANIFEST_SCHEMA,
@@ -44,7 +41,7 @@ from edge.mhi import (
     triggered_mhis,
 )
 from export.mhi_model import MhiCNN
-from export.onnx_export import WindowReader, initializer_bytes, onnx_input_shape, strip_debug_info
+from export.onnx_export import WindowReader, dynamo_export, initializer_bytes, strip_debug_info
 from export.package import INT8_MAX_LOSS_POINTS, file_record, library_versions
 from export.render_gestures import LABELS, NONE_LABEL, read_clip, read_labels
 
@@ -155,24 +152,9 @@ def cross_validate(x: np.ndarray, y: np.ndarray, ids: np.ndarray, settings: MhiS
 
 
 def export_onnx(model: MhiCNN, path: Path) -> Path:
-    """The CNN as one ONNX file with a dynamic batch (same exporter settings as the CRNN's)."""
+    """The CNN as one ONNX file with a dynamic batch (the CRNN's exporter and settings)."""
     w, h = model.size
-    example = torch.zeros(2, 1, h, w)  # batch 2: a batch-1 example can freeze the dimension
-    batch = torch.export.Dim("batch", min=1, max=65536)
-    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
-    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the exporter's own progress and internals
-        program = torch.onnx.export(model, (example,), dynamo=True, input_names=[MHI_INPUT],
-                                    output_names=[MHI_OUTPUT], dynamic_shapes={"x": {0: batch}},
-                                    external_data=False, optimize=True)
-    if program is None:
-        raise ModelError("torch.onnx.export returned no program")
-    program.save(str(path), external_data=False)
-    strip_debug_info(path)
-    shape = onnx_input_shape(path)
-    if shape[1:] != [1, h, w] or isinstance(shape[0], int):
-        raise ModelError(f"{path}: exported input shape {shape}, expected [batch, 1, {h}, {w}]")
-    return path
+    return dynamo_export(model, torch.zeros(2, 1, h, w), path, MHI_INPUT, (MHI_OUTPUT,))
 
 
 def quantize(fp32: Path, int8: Path, calibration: np.ndarray) -> Path:
@@ -192,8 +174,10 @@ def quantize(fp32: Path, int8: Path, calibration: np.ndarray) -> Path:
 
 
 def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print,
-          widths: Sequence[int] = WIDTHS, epochs: int = 40) -> dict[str, Any]:
-    """The whole export; returns the manifest written to ``out/manifest.json``.
+          widths: Sequence[int] = WIDTHS, epochs: int = 40,
+          command: str | None = None) -> dict[str, Any]:
+    """The whole export; returns the manifest written to ``out/manifest.json``. ``command`` is
+    the command line recorded as ``created_from`` (default: this process's).
 
     Blocks for minutes: 3 x len(widths) + 1 trainings, two exports, two evaluations."""
     from export.mhi_eval import evaluate_mhi
@@ -221,7 +205,7 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print,
     manifest: dict[str, Any] = {
         "schema_version": MANIFEST_SCHEMA, "kind": MANIFEST_KIND,
         "created_by": "export.mhi_train",
-        "created_from": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "created_from": command or " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "classes": list(LABELS), "preprocessing": settings.to_dict(),
         "models": {"fp32": {**file_record(fp32), **entry},
                    "int8": {**file_record(int8), **entry, "fit": True,
@@ -264,9 +248,9 @@ def _write(out: Path, manifest: dict[str, Any]) -> None:
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m export.mhi_train",
-                                 description=__doc__.split("\n")[0])
+def main(argv: Sequence[str] | None = None, prog: str = "python -m export.mhi_train") -> int:
+    """The export's command line (also ``edge-export --pipeline mhi``); the exit status."""
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     ap.add_argument("--train", type=Path, required=True, help="renders to train on (one seed)")
     ap.add_argument("--test", type=Path, required=True, help="held-out renders (another seed)")
     ap.add_argument("--out", type=Path, default=Path("models/mhi"))
@@ -275,11 +259,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--widths", default=",".join(map(str, WIDTHS)),
                     help="CNN widths cross-validation chooses from")
     args = ap.parse_args(argv)
+    command = " ".join([prog, *(sys.argv[1:] if argv is None else argv)])
     try:
         build(args.train, args.test, args.out, args.seed, widths=[
-            int(w) for w in args.widths.split(",")], epochs=args.epochs)
+            int(w) for w in args.widths.split(",")], epochs=args.epochs, command=command)
     except GestureEdgeError as exc:
-        print(f"mhi_train: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     return 0
 

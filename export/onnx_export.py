@@ -16,7 +16,7 @@ import io
 import logging
 import tempfile
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +87,40 @@ def onnx_input_shape(path: Path) -> list[int | str]:
     return [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?") for d in dims]
 
 
+def dynamo_export(model: torch.nn.Module, example: torch.Tensor, path: Path, input_name: str,
+                  output_names: Sequence[str]) -> Path:
+    """Export ``model`` (its ``forward(x)`` takes one tensor) to ``path`` with torch's dynamo
+    exporter: one file, no external data, a dynamic batch, debug information stripped.
+
+    ``example`` must have a batch of at least 2 (a batch-1 example can freeze the dimension).
+    Raises ``ModelError`` if the exported input's first dimension is not symbolic or the rest
+    is not ``example``'s. Blocks for seconds (tracing and the exporter's optimiser).
+    """
+    if example.shape[0] < 2:
+        raise ValueError(f"example batch is {example.shape[0]}; give at least 2")
+    batch = torch.export.Dim("batch", min=1, max=65536)
+    # The exporter prints progress to stdout and warns about its own internals; neither
+    # is actionable here and both would drown the training log.
+    # torch logs that optional torchvision ops are skipped: irrelevant to these models.
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(
+            model, (example,), dynamo=True, input_names=[input_name],
+            output_names=list(output_names), dynamic_shapes={"x": {0: batch}},
+            external_data=False, optimize=True)
+    if program is None:
+        raise ModelError("torch.onnx.export returned no program")
+    program.save(str(path), external_data=False)
+    strip_debug_info(path)
+    shape = onnx_input_shape(path)
+    want = list(example.shape[1:])
+    if shape[1:] != want or isinstance(shape[0], int):
+        raise ModelError(f"{path}: exported input shape is {shape}, expected "
+                         f"[batch, {', '.join(map(str, want))}] with a dynamic batch")
+    return path
+
+
 def export_crnn(model: CRNN | CRNNEnsemble, path: Path) -> Path:
     """Export ``model`` to ``path`` (one file, no external data) with a dynamic batch.
 
@@ -94,26 +128,7 @@ def export_crnn(model: CRNN | CRNNEnsemble, path: Path) -> Path:
     """
     model.eval()
     example = torch.zeros(2, model.window, model.channels)
-    batch = torch.export.Dim("batch", min=1, max=65536)
-    # The exporter prints progress to stdout and warns about its own internals; neither
-    # is actionable here and both would drown the training log.
-    # torch logs that optional torchvision ops are skipped: irrelevant to this model.
-    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
-    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        program = torch.onnx.export(
-            model, (example,), dynamo=True, input_names=[CRNN_INPUT],
-            output_names=list(CRNN_OUTPUTS), dynamic_shapes={"x": {0: batch}},
-            external_data=False, optimize=True)
-    if program is None:
-        raise ModelError("torch.onnx.export returned no program")
-    program.save(str(path), external_data=False)
-    strip_debug_info(path)
-    shape = onnx_input_shape(path)
-    if shape[1:] != [model.window, model.channels] or isinstance(shape[0], int):
-        raise ModelError(f"{path}: exported input shape is {shape}, expected "
-                         f"[batch, {model.window}, {model.channels}] with a dynamic batch")
-    return path
+    return dynamo_export(model, example, path, CRNN_INPUT, CRNN_OUTPUTS)
 
 
 #: The dense layers at the end of the CRNN, by their ONNX initializer names (the dynamo

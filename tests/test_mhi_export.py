@@ -11,16 +11,20 @@ import pytest
 
 from edge.inference import sha256_file
 from edge.mhi import MhiRecogniser, load_mhi_manifest
-from export.mhi_train import build
+from export.cli import main as edge_export
 from export.render_gestures import write_dataset
 
 
 @pytest.mark.slow
-def test_build_writes_a_gated_model_folder_the_runtime_loads(tmp_path: Path):
+def test_edge_export_writes_a_gated_model_folder_the_runtime_loads(tmp_path: Path):
     train, test, out = tmp_path / "train", tmp_path / "test", tmp_path / "model"
     write_dataset(train, seed=21, clips=33, size=(96, 72))
     write_dataset(test, seed=22, clips=11, size=(96, 72))
-    manifest = build(train, test, out, widths=[4], epochs=2, log=lambda s: None)
+    argv = ["--pipeline", "mhi", "--train", str(train), "--test", str(test), "--out", str(out),
+            "--widths", "4", "--epochs", "2"]
+    assert edge_export(argv) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["created_from"] == "edge-export --pipeline mhi " + " ".join(argv[2:])
     loaded = load_mhi_manifest(out)
     assert loaded.classes[-1] == "none" and loaded.settings.tau == 35
     for v in ("fp32", "int8"):
@@ -29,7 +33,7 @@ def test_build_writes_a_gated_model_folder_the_runtime_loads(tmp_path: Path):
         assert entry["accuracy"]["held-out-renders"]["clips"] == 11
     gate = manifest["models"]["int8"]["gate"]
     assert manifest["models"]["int8"]["fit"] == (gate["loss_points"] <= gate["max_loss_points"])
-    assert json.loads((out / "manifest.json").read_text())["kind"] == "mhi"
+    assert manifest["kind"] == "mhi"
     report = (out / "report.md").read_text()
     assert "All figures here are on rendered clips" in report and "Held-out renders" in report
     assert len(json.loads((out / "evaluation.json").read_text())["clips"]) == 11
