@@ -324,6 +324,9 @@ def _run(args: argparse.Namespace) -> int:
     distro = ros_distro.detect().name if needs.robots else None
     model = load_model(profile)
     decision_cfg = profile.decision_config(model.labels)
+    check_decision = getattr(model.classifier, "check_decision", None)
+    if callable(check_decision):
+        check_decision(decision_cfg)  # a recogniser that decides itself (the MHI's) refuses
     # While spelling, a sign's own command never leaves the pipeline (a stop does).
     mapper = profile.mapper(stops_only=profile.signs_only)
     # Built before anything starts, so a bad codebook or confusion file fails first.

@@ -486,6 +486,32 @@ class MhiFrameRecogniser:
         """Forget the motion history (edge-run calls it after its start-up probe frame)."""
         self.recogniser.reset()
 
+    def check_decision(self, config: Any) -> None:
+        """``ConfigError`` naming the field when a decision table (``edge.decision.
+        DecisionConfig``) would drop or delay the recogniser's one-frame firings."""
+        limit = self.recogniser.settings.threshold
+        problems = {
+            "threshold": (config.threshold > limit,
+                          f"at most the model's threshold {limit:g} (it would reject labels the"
+                          " recogniser fired)"),
+            "stop_threshold": (config.stop_threshold > limit,
+                               f"at most the model's threshold {limit:g} (a fired stop would "
+                               "not stop)"),
+            # A firing is one frame between "none" frames: it never has a strict majority of a
+            # longer vote, never a run of gamma results, never lasts a hold.
+            "vote_window": (config.vote_window != 1, "1 (a firing is one frame)"),
+            "ci_counter": (config.ci_counter, "false (a firing is one frame)"),
+            "min_hold_s": (config.min_hold_s > 0, "0 (a firing is one frame)"),
+            # The paper's rate limit is per label, which the recogniser applies (tau frames);
+            # a global one would drop a different gesture made right after.
+            "refractory_s": (config.refractory_s > 0,
+                             "0 (the recogniser limits each label to one per tau frames)"),
+        }
+        for name, (bad, allowed) in problems.items():
+            if bad:
+                raise ConfigError(f"decision.{name} = {getattr(config, name)!r} does not fit an "
+                                  f"MHI model; allowed: {allowed}")
+
 
 def _mhi_input_shape(settings: MhiSettings, model: str) -> tuple[int, ...]:
     w, h = settings.size

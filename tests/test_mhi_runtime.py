@@ -4,6 +4,7 @@ passes its firings on, and a profile's home pose is a ``pose`` action."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -70,6 +71,21 @@ def test_the_profile_passes_each_firing_to_one_command(tmp_path: Path) -> None:
         math.radians(d) for d in (15.0, -105.0, 115.0, -65.0, -90.0, 0.0)))
 
 
+def test_a_decision_table_that_would_drop_firings_is_refused(tmp_path: Path) -> None:
+    rec = load_recogniser(model_folder(tmp_path, {"up": 0.9}), variant="fp32")
+    profile = load_profile(PROFILE)
+    good = profile.decision_config(MHI10_LABELS)
+    rec.check_decision(good)
+    for change, words in (({"threshold": 0.8}, "decision.threshold = 0.8"),
+                          ({"stop_threshold": 0.9}, "decision.stop_threshold = 0.9"),
+                          ({"vote_window": 3}, "decision.vote_window = 3"),
+                          ({"ci_counter": True}, "decision.ci_counter = True"),
+                          ({"min_hold_s": 0.2}, "decision.min_hold_s = 0.2"),
+                          ({"refractory_s": 0.175}, "decision.refractory_s = 0.175")):
+        with pytest.raises(ConfigError, match=words):
+            rec.check_decision(dataclasses.replace(good, **change))
+
+
 def test_the_profile_check_refuses_a_camera_the_model_was_not_trained_for(
         tmp_path: Path) -> None:
     rec = load_recogniser(model_folder(tmp_path, {"up": 0.9}), variant="fp32")
@@ -96,3 +112,14 @@ def test_a_pose_action_is_a_joint_target_in_degrees() -> None:
     for table, words in bad:
         with pytest.raises(ConfigError, match=words):
             parse_action("map.gestures.start", table)
+
+
+def test_edge_run_refuses_such_a_profile_before_anything_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from app.run import EXIT_USER, main
+
+    text = PROFILE.read_text().replace('manifest = "../models/', f'manifest = "{REPO}/models/')
+    profile = tmp_path / "voting.toml"
+    profile.write_text(text.replace("vote_window = 1", "vote_window = 5"))
+    assert main(["--profile", str(profile), "--no-robots"]) == EXIT_USER
+    assert "decision.vote_window = 5 does not fit an MHI model" in capsys.readouterr().err
