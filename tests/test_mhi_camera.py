@@ -1,6 +1,6 @@
 """Camera to command, in process: the real camera sensor replays rendered clips at 30 fps and
 640x480, the MHI recogniser (a real onnxruntime session) fires, the mhi10 map turns labels into
-robot commands. (The ROS side across processes needs the runtime seams: docs/mhi.md.)"""
+robot commands. (The ROS side across processes: tests/test_e2e_camera_arm.py.)"""
 
 from __future__ import annotations
 
