@@ -7,6 +7,9 @@ from typing import Any
 
 from export.report import confusion_png
 
+#: The issue's per-frame budget for MHI update + CNN (the camera gives 33 ms per frame).
+MHI_FRAME_GOAL_MS = 5.0
+
 
 def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any],
                  timing: dict[str, Any] | None = None) -> Path:
@@ -61,12 +64,14 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any],
                             out / f"confusion_{v}.png")
         lines += [f"![confusion {v}]({png.name})", ""]
     if timing:
-        load = next(iter(timing["results"].values()))["load_average_1min"]
-        lines += ["## Time per 640x480 frame", "", f"`{timing['command']}` (grey + resize to "
-                  "64x48 + MHI update, and a CNN run on every frame: the worst case; the "
-                  f"runtime runs the CNN only at a gesture's end). Measured on this shared "
-                  f"2-core x86 machine at a load average of {load} (other jobs running): wall "
-                  "times include waiting for a core; the thread's CPU time does not.", "",
+        first = next(iter(timing["results"].values()))
+        load, cores = first["load_average_1min"], first["affinity"]
+        lines += ["## Time per 640x480 frame", "", f"`{timing['command']}`, run on CPU cores "
+                  f"{cores} (grey + resize to 64x48 + MHI update, and a CNN run on every frame: "
+                  "the worst case; the runtime runs the CNN only at a gesture's end). Measured "
+                  f"on this shared 2-core x86 machine at a load average of {load} (other jobs "
+                  "running): wall times include waiting for a core; the thread's CPU time "
+                  "does not.", "",
                   "| variant | MHI update p50 / p99 | CNN p50 / p99 | MHI + CNN p50 / p99 | "
                   "MHI + CNN thread CPU p50 / p99 |", "|---|---:|---:|---:|---:|"]
         for v, t in timing["results"].items():
@@ -75,7 +80,16 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any],
                          f"| {t['cnn_ms']['p50']} / {t['cnn_ms']['p99']} ms | "
                          f"{t['mhi_plus_cnn_ms']['p50']} / {t['mhi_plus_cnn_ms']['p99']} ms | "
                          f"{cpu['p50']} / {cpu['p99']} ms |")
-        lines.append("")
+        goal = MHI_FRAME_GOAL_MS
+        worst_cpu = max(t["mhi_plus_cnn_thread_cpu_ms"]["p99"] for t in timing["results"].values())
+        worst_wall = max(t["mhi_plus_cnn_ms"]["p99"] for t in timing["results"].values())
+        lines += ["", f"The issue's goal, MHI update + CNN p99 <= {goal:g} ms per frame: "
+                  f"{'met' if worst_cpu <= goal else 'NOT met'} in the thread's CPU time "
+                  f"(worst variant p99 {worst_cpu} ms); in wall time "
+                  f"{'met' if worst_wall <= goal else 'NOT met'} here (p99 {worst_wall} ms), "
+                  "the difference to the CPU time being time the thread did not run (the "
+                  "session has one thread; other jobs held the cores); an unloaded 2-core "
+                  "device was not measured.", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
