@@ -48,6 +48,12 @@ run: $(STAMP)
 run-camera: $(STAMP)
 	$(BIN)/edge-run --profile profiles/dev-camera.toml --data $(DATA)
 
+# The MHI arm gestures (issue 13): render 22 clips (seed 3) and replay them to the UR3 + Robotiq.
+.PHONY: run-camera-arm
+run-camera-arm: $(STAMP)
+	$(BIN)/edge-render-gestures --seed 3 --clips 22 --out /tmp/mhi-demo
+	$(BIN)/edge-run --profile profiles/dev-camera-arm.toml --replay /tmp/mhi-demo/replay.toml
+
 test: $(STAMP)
 	$(PY) -m pytest -q
 
