@@ -94,24 +94,31 @@ class MotionHistory:
         self._prev = None
         self.moving = 0
 
-    def update(self, gray: np.ndarray) -> np.ndarray:
+    def update(self, gray: np.ndarray, elapsed: int = 1) -> np.ndarray:
         """Add one grey uint8 frame of ``size``; return the new MHI (a fresh uint8 array).
 
-        The first frame after construction or ``reset`` has nothing to differ from: it sets
-        no motion. Raises ``ValueError`` for a frame of another shape or dtype.
+        ``elapsed`` is the number of frame periods since the previous frame: 1, or 1 + the
+        frames the camera lost in between. Still pixels decay by that many steps (the history
+        is time since the last motion), and the pixels that differ from the previous frame
+        are the motion of the whole gap. The first frame after construction or ``reset`` has
+        nothing to differ from: it sets no motion. Raises ``ValueError`` for a frame of another
+        shape or dtype, or an ``elapsed`` below 1.
         """
         w, h = self.size
         if gray.dtype != np.uint8 or gray.shape != (h, w):
             raise ValueError(f"MHI frame is {gray.dtype} {gray.shape}; expected uint8 ({h}, {w})"
                              " (grey, already resized to the MHI size)")
+        if isinstance(elapsed, bool) or not isinstance(elapsed, int) or elapsed < 1:
+            raise ValueError(f"elapsed = {elapsed!r} frame periods; allowed: an integer >= 1")
         if self._prev is None:
             self._prev = gray.copy()
             self.moving = 0
             return self._image.copy()
         diff = cv2.absdiff(gray, self._prev)
         np.copyto(self._prev, gray)
-        # Saturating uint8 subtract: a still pixel loses one step, never goes below 0.
-        cv2.subtract(self._steps, 1, dst=self._steps)
+        # Saturating uint8 subtract: a still pixel loses one step a frame period, never goes
+        # below 0 (more than tau periods empty the history whatever it held).
+        cv2.subtract(self._steps, min(elapsed, 255), dst=self._steps)
         motion = diff >= self.xi
         self._steps[motion] = self.tau
         self.moving = int(np.count_nonzero(motion))
@@ -366,6 +373,7 @@ class MhiRecogniser:
         self.segmenter = MotionSegmenter(self.settings)
         self.frames = 0
         self._last_fired: dict[str, int] = {}
+        self._last_index: int | None = None  # the camera's number of the last frame pushed
         #: The CNN's probabilities of the newest classification (None before the first one).
         self.last_probabilities: np.ndarray | None = None
         # The newest decisions, for diagnostics; bounded so a long run does not grow memory.
@@ -410,18 +418,37 @@ class MhiRecogniser:
         self.history.reset()
         self.segmenter.reset()
         self._last_fired.clear()
+        self._last_index = None
 
     def classify(self, mhi: np.ndarray) -> np.ndarray:
         """Class probabilities ``(n_classes,)`` of one MHI."""
         (probs,) = self.session.run([MHI_OUTPUT], {MHI_INPUT: network_input(mhi)})
         return np.asarray(probs[0], np.float32)
 
-    def push(self, image: np.ndarray, t_ns: int = 0) -> Recognition | None:
-        """One camera frame; a ``Recognition`` on the frames a gesture ended, else None."""
+    def push(self, image: np.ndarray, t_ns: int = 0,
+             index: int | None = None) -> Recognition | None:
+        """One camera frame; a ``Recognition`` on the frames a gesture ended, else None.
+
+        ``index`` is the camera's frame number (``Frame.index``): when frames were lost
+        before this one, the MHI decays for them too and the segmenter counts them with the
+        motion of the last frame seen (at most tau of them), so a lost frame shortens no
+        trail and no movement. Without it every frame is taken to follow the previous one.
+        """
+        lost = 0
+        if index is not None:
+            if self._last_index is not None and index > self._last_index + 1:
+                lost = index - self._last_index - 1
+            self._last_index = index
+        self.frames += lost
         index = self.frames
         self.frames += 1
-        mhi = self.history.update(gray_for_mhi(image, self.settings.size, self.color))
-        if not self.segmenter.step(self.history.moving):
+        due = False
+        for _ in range(min(lost, self.settings.tau)):
+            due = self.segmenter.step(self.history.moving) or due
+        mhi = self.history.update(gray_for_mhi(image, self.settings.size, self.color),
+                                  elapsed=1 + lost)
+        due = self.segmenter.step(self.history.moving) or due
+        if not due:
             return None
         probs = self.last_probabilities = self.classify(mhi)
         i = int(np.argmax(probs))
@@ -476,11 +503,17 @@ class MhiFrameRecogniser:
         self._none = np.zeros(len(self.classes), np.float32)
         self._none[self.classes.index(NONE_LABEL)] = 1.0
 
-    def predict(self, frame: np.ndarray) -> np.ndarray:
-        rec = self.recogniser.push(np.asarray(frame))
+    def predict(self, frame: np.ndarray, index: int | None = None) -> np.ndarray:
+        """Probabilities for one frame; ``index`` is the camera's frame number, so frames lost
+        before it still count (``MhiRecogniser.push``)."""
+        rec = self.recogniser.push(np.asarray(frame), index=index)
         if rec is None or rec.label is None or self.recogniser.last_probabilities is None:
             return self._none.copy()
         return self.recogniser.last_probabilities.copy()
+
+    def predict_indexed(self, frame: np.ndarray, index: int) -> np.ndarray:
+        """``predict`` with the frame's number (``edge.pipeline`` calls it when it exists)."""
+        return self.predict(frame, index)
 
     def reset(self) -> None:
         """Forget the motion history (edge-run calls it after its start-up probe frame)."""

@@ -38,7 +38,11 @@ class Recogniser(Protocol):
 
     def predict(self, window: np.ndarray) -> np.ndarray:
         """Probabilities (n_classes,) for one input as acquired (a (W, C) window of raw samples
-        for EMG); blocks for one inference (about a millisecond on the target CPUs)."""
+        for EMG); blocks for one inference (about a millisecond on the target CPUs).
+
+        A recogniser may also define ``predict_indexed(input, index)``, which the pipeline then
+        calls instead, with the input's sensor index (a camera frame's number): one that keeps
+        state across inputs learns from it how many were lost in between."""
         ...
 
 
@@ -170,6 +174,10 @@ class Pipeline:
             "decision": DropOldestQueue(queue_depth),
             "transmission": DropOldestQueue(queue_depth),
         }
+        # A recogniser that counts inputs (the MHI's: a lost camera frame is time it must
+        # decay for) takes each one's sensor index too.
+        self._predict_indexed: Callable[[np.ndarray, int], np.ndarray] | None = getattr(
+            recogniser, "predict_indexed", None)
         self.stats = PipelineStats()
         self.failure: BaseException | None = None
         self._acq_stop = threading.Event()
@@ -262,7 +270,11 @@ class Pipeline:
             if isinstance(item, _End):
                 out.put(item)
                 return
-            item.probabilities = np.asarray(self.recogniser.predict(item.window))
+            if self._predict_indexed is not None:
+                probs = self._predict_indexed(item.window, item.first_index)
+            else:
+                probs = self.recogniser.predict(item.window)
+            item.probabilities = np.asarray(probs)
             item.stage_ns["recognised"] = self.clock()
             self.stats.recognised += 1
             out.put(item)

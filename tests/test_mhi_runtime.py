@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from pathlib import Path
 
 import cv2
@@ -13,14 +14,17 @@ import numpy as np
 import pytest
 
 from app.profile import check_model_fits_sensor, load_profile, profile_from_dict
+from edge.acquisition import LatestFrames
 from edge.commands import JointTarget
 from edge.decision import DecisionLayer
 from edge.errors import ConfigError
+from edge.frames import Frame, LatestFrame
 from edge.inference import load_recogniser
 from edge.mapping import parse_action
-from edge.mhi import MhiFrameRecogniser
+from edge.mhi import MhiFrameRecogniser, MhiRecogniser, MotionHistory, mhi_levels
 from edge.mhi_map import MHI10_LABELS
-from tests.mhi_fakes import model_folder
+from edge.pipeline import Pipeline, RecordingSink
+from tests.mhi_fakes import H, W, model_folder
 from tests.test_mhi_recogniser import moving_bar
 
 REPO = Path(__file__).resolve().parents[1]
@@ -123,3 +127,76 @@ def test_edge_run_refuses_such_a_profile_before_anything_starts(
     profile.write_text(text.replace("vote_window = 1", "vote_window = 5"))
     assert main(["--profile", str(profile), "--no-robots"]) == EXIT_USER
     assert "decision.vote_window = 5 does not fit an MHI model" in capsys.readouterr().err
+
+
+def test_frames_lost_in_between_decay_the_history_for_their_time() -> None:
+    tau = 35
+    h = MotionHistory(tau, 10, (W, H))
+    still = np.full((H, W), 40, np.uint8)
+    moved = still.copy()
+    moved[10:20, 10:20] = 200
+    h.update(still)
+    h.update(moved)
+    assert h.image[15, 15] == 255
+    # Three frames lost, then a still one: four periods of decay, exactly as four still frames.
+    assert h.update(moved, elapsed=4)[15, 15] == mhi_levels(tau)[tau - 4]
+    assert h.update(moved, elapsed=tau)[15, 15] == 0
+    with pytest.raises(ValueError, match="elapsed = 0"):
+        h.update(moved, elapsed=0)
+
+
+def test_the_recogniser_counts_lost_frames_by_their_numbers(tmp_path: Path) -> None:
+    """Still frames lost after a movement: with the camera's numbers the recogniser fires on
+    the same frame with the same MHI as with every frame; without them, later and brighter."""
+    folder = model_folder(tmp_path, {"up": 0.9, "down": 0.1})
+    frames = moving_bar(5, 20, 20)  # motion on frames 6..25; with every frame it fires at 30
+    full = MhiRecogniser.from_manifest(folder, "fp32")
+    fired = [(k, r.frame) for k, f in enumerate(frames)
+             if (r := full.push(f, k, index=k)) is not None]
+    assert fired == [(30, 30)]
+    kept = [k for k in range(len(frames)) if k not in (27, 28)]
+    lossy = MhiRecogniser.from_manifest(folder, "fp32")
+    fired = [(k, r.frame) for k in kept if (r := lossy.push(frames[k], k, index=k)) is not None]
+    assert fired == [(30, 30)]
+    full.reset(), lossy.reset()
+    for k in range(31):
+        full.push(frames[k], k, index=k)
+    for k in (k for k in kept if k <= 30):
+        lossy.push(frames[k], k, index=k)
+    assert np.array_equal(lossy.history.image, full.history.image)
+    blind = MhiRecogniser.from_manifest(folder, "fp32")
+    fired = [(k, r.frame) for k in kept if (r := blind.push(frames[k], k)) is not None]
+    assert fired == [(32, 30)]  # the 5th still frame it was given is camera frame 32
+
+
+def test_the_pipeline_hands_the_frame_numbers_to_a_recogniser_that_counts_them() -> None:
+    class Counting:
+        def __init__(self) -> None:
+            self.indices: list[int] = []
+
+        def predict(self, frame: np.ndarray) -> np.ndarray:
+            raise AssertionError("predict_indexed is there: the pipeline must call it")
+
+        def predict_indexed(self, frame: np.ndarray, index: int) -> np.ndarray:
+            self.indices.append(index)
+            return np.eye(len(MHI10_LABELS))[MHI10_LABELS.index("none")]
+
+    slot = LatestFrame()
+    recogniser = Counting()
+    profile = load_profile(PROFILE)
+    sink = RecordingSink()
+    pipeline = Pipeline(LatestFrames(slot, max_age_ms=10_000, reset_after_ns=10**9), recogniser,
+                        DecisionLayer(profile.decision_config(MHI10_LABELS)), profile.mapper(),
+                        sink)
+    pipeline.start()
+    try:
+        for index in (0, 1, 4, 5):
+            now = time.monotonic_ns()
+            slot.put(Frame(np.zeros((4, 4, 3), np.uint8), index, now, now))
+            deadline = time.monotonic() + 10.0  # a bound for a loaded machine, not a speed
+            while index not in recogniser.indices:
+                assert time.monotonic() < deadline, f"frame {index} never reached recognition"
+                time.sleep(0.001)
+    finally:
+        pipeline.stop()
+    assert recogniser.indices == [0, 1, 4, 5]
