@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import random
 import sys
 import time
 from collections.abc import Sequence
@@ -32,20 +33,35 @@ from export.render_gestures import read_clip, read_labels, render_clip
 VARIANTS = ("fp32", "int8")
 
 
-def run_clip(rec: MhiRecogniser, frames: Sequence[np.ndarray]) -> list[str]:
-    """The labels a clip fires, from a fresh recogniser state."""
+def run_clip(rec: MhiRecogniser, frames: Sequence[np.ndarray], lost: Sequence[int] = (),
+             numbered: bool = True) -> list[str]:
+    """The labels a clip fires, from a fresh recogniser state. Frames numbered in ``lost``
+    never reach the recogniser (a camera that lost them); with ``numbered`` it is told each
+    frame's number, as the runtime's pipeline tells it, else it is not."""
     rec.reset()
     fired = []
+    gone = set(lost)
     for k, frame in enumerate(frames):
-        r = rec.push(frame, k)
+        if k in gone:
+            continue
+        r = rec.push(frame, k, index=k if numbered else None)
         if r is not None and r.label is not None:
             fired.append(r.label)
     return fired
 
 
+def lost_frames(clip: str, frames: int, drop: float, seed: int = 0) -> list[int]:
+    """The frames of ``clip`` a camera losing ``drop`` of them at random loses: decided by
+    (seed, clip, frame number) alone, so every variant and every run loses the same ones."""
+    return [k for k in range(frames) if random.Random(f"{seed}:{clip}:{k}").random() < drop]
+
+
 def evaluate_mhi(model: str | Path, dataset: Path, variants: Sequence[str] = VARIANTS,
-                 threads: int = 2, log: Any = print) -> dict[str, Any]:
+                 threads: int = 2, log: Any = print, drop: float = 0.0,
+                 numbered: bool = True) -> dict[str, Any]:
     """Per-clip outcomes and scores of each variant on a rendered dataset (see module doc).
+    ``drop``: the fraction of frames lost at random (``lost_frames``); ``numbered``: whether
+    the recogniser is told the frame numbers (``run_clip``).
 
     Blocks for about a millisecond per frame and variant on this machine (reading PNGs
     included)."""
@@ -56,8 +72,9 @@ def evaluate_mhi(model: str | Path, dataset: Path, variants: Sequence[str] = VAR
     fired: dict[str, list[list[str]]] = {v: [] for v in variants}
     for info in infos:
         frames = read_clip(dataset, info)
+        lost = lost_frames(info.clip, len(frames), drop) if drop else []
         for v in variants:
-            fired[v].append(run_clip(recs[v], frames))
+            fired[v].append(run_clip(recs[v], frames, lost, numbered))
     truth = np.array([classes.index(i.label) for i in infos])
     arms = [i.arm for i in infos]
     out: dict[str, Any] = {}
@@ -88,6 +105,7 @@ def evaluate_mhi(model: str | Path, dataset: Path, variants: Sequence[str] = VAR
                     for n, i in enumerate(infos)]
     out["classes"] = list(classes)
     out["pipeline"] = "mhi"
+    out["lost_frames"] = {"fraction": drop, "numbered": numbered}
     return out
 
 
@@ -154,6 +172,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--bench", type=int, metavar="FRAMES",
                     help="instead: time MHI + CNN per 640x480 frame over FRAMES frames")
+    ap.add_argument("--drop", type=float, default=0.0, metavar="FRACTION",
+                    help="lose this fraction of frames at random (seeded by clip and frame), as"
+                         " a camera a slow reader falls behind does; the recogniser is told "
+                         "the frame numbers, as in the runtime")
+    ap.add_argument("--drop-unnumbered", action="store_true",
+                    help="with --drop: do not tell the recogniser the frame numbers (to see"
+                         " what counting lost frames is worth)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--write-report", action="store_true",
                     help="with --bench: add the timing to the model folder's report.md")
@@ -167,8 +192,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.dataset is None:
             ap.error("--dataset is required (or --bench)")
         else:
+            if not 0.0 <= args.drop < 1.0:
+                ap.error(f"--drop {args.drop}: allowed 0 <= FRACTION < 1")
             result = evaluate_mhi(args.model, args.dataset, args.variants.split(","),
-                                  args.threads, log)
+                                  args.threads, log, drop=args.drop,
+                                  numbered=not args.drop_unnumbered)
             result.update(dataset=str(args.dataset), model=str(args.model),
                           protocol="held-out renders")
     except GestureEdgeError as exc:

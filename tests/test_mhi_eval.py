@@ -64,3 +64,16 @@ def test_edge_eval_dispatches_the_mhi_pipeline(renders: Path, tmp_path: Path,
     assert edge_eval(["--pipeline", "mhi", "--model", str(folder), "--dataset", str(renders),
                       "--variants", "fp32", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["fp32"]["clips"] == 22
+
+
+def test_lost_frames_are_seeded_by_clip_and_frame_and_recorded(renders: Path, tmp_path: Path):
+    from export.mhi_eval import lost_frames
+
+    assert lost_frames("a", 50, 0.2) == lost_frames("a", 50, 0.2) != lost_frames("b", 50, 0.2)
+    assert lost_frames("a", 50, 0.0) == []
+    assert 450 <= len(lost_frames("a", 10_000, 0.05)) <= 550
+    result = evaluate_mhi(model_folder(tmp_path, {"up": 0.95}), renders, ["fp32"],
+                          log=lambda s: None, drop=0.1)
+    assert result["lost_frames"] == {"fraction": 0.1, "numbered": True}
+    # a model that always says "up" still fires once on a moving up clip with frames lost
+    assert any(c["fired"]["fp32"] == ["up"] for c in result["clips"] if c["label"] == "up")
