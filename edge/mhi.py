@@ -431,8 +431,9 @@ class MhiRecogniser:
 
         ``index`` is the camera's frame number (``Frame.index``): when frames were lost
         before this one, the MHI decays for them too and the segmenter counts them with the
-        motion of the last frame seen (at most tau of them), so a lost frame shortens no
-        trail and no movement. Without it every frame is taken to follow the previous one.
+        motion of the last frame seen, so a lost frame shortens no trail and no movement; a
+        gap of tau frames or more starts afresh (the history holds nothing older). Without it
+        every frame is taken to follow the previous one.
         """
         lost = 0
         if index is not None:
@@ -443,7 +444,14 @@ class MhiRecogniser:
         index = self.frames
         self.frames += 1
         due = False
-        for _ in range(min(lost, self.settings.tau)):
+        if lost >= self.settings.tau:
+            # Longer than the MHI's memory: nothing of before is left to decay or to end, and
+            # this frame has no previous one to differ from. Start afresh (labels fired before
+            # are more than tau frames old, so the per-label limit has nothing to hold back).
+            self.history.reset()
+            self.segmenter.reset()
+            lost = 0
+        for _ in range(lost):
             due = self.segmenter.step(self.history.moving) or due
         mhi = self.history.update(gray_for_mhi(image, self.settings.size, self.color),
                                   elapsed=1 + lost)

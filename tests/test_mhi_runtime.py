@@ -200,3 +200,15 @@ def test_the_pipeline_hands_the_frame_numbers_to_a_recogniser_that_counts_them()
     finally:
         pipeline.stop()
     assert recogniser.indices == [0, 1, 4, 5]
+
+
+def test_a_gap_as_long_as_tau_starts_afresh(tmp_path: Path) -> None:
+    """Mid-movement the camera loses more than tau frames: the next frame is a first frame (no
+    motion, an empty history), not the end of a movement to classify."""
+    rec = MhiRecogniser.from_manifest(model_folder(tmp_path, {"up": 0.9, "down": 0.1}), "fp32")
+    frames = moving_bar(5, 20, 20)
+    got = [rec.push(frames[k], k, index=k) for k in range(15)]  # moving since frame 6
+    assert got == [None] * 15 and rec.history.image.max() == 255
+    tau = rec.settings.tau
+    assert rec.push(frames[15], 15 + tau, index=15 + tau) is None
+    assert rec.history.image.max() == 0 and rec.segmenter.active == 0
