@@ -133,7 +133,7 @@ def test_rendered_gestures_drive_the_ur3_and_the_gripper(tmp_path: Path) -> None
         proc, records, robots = edge_run(tmp_path, profile, "--replay", str(script))
     assert "mhi/int8" in proc.stdout
     # The run ended by itself with the replay. A frame the reader was late for is skipped, as
-    # a real camera's would be (printed: a few change an MHI little, and are no fault here).
+    # a real camera's would be (printed; the recogniser counts lost frames by their numbers).
     assert "ended True" in proc.stdout, proc.stdout[-1500:]
     lost = re.search(r"frames (\d+), lost (\d+)", proc.stdout)
     assert lost, proc.stdout[-1500:]
@@ -154,9 +154,10 @@ def test_rendered_gestures_drive_the_ur3_and_the_gripper(tmp_path: Path) -> None
     # On the wire (the probe matches edge-run's publisher some time after both start, so only
     # what comes late in the run is checked here): nothing for the refused step, then the hold
     # at the positions the step up reached.
-    refused_at, sent_stop = by["outward"]["stage_ns"]["decided"], by["stop"]["stage_ns"]["sent"]
-    assert [q for t, q, _ in trajectories if refused_at <= t < sent_stop] == []
-    holds = [(q, n) for t, q, n in trajectories if t >= sent_stop]
+    # (Stamps before the publish: "decided" precedes the sink's send, "sent" follows it.)
+    refused_at, stop_at = by["outward"]["stage_ns"]["decided"], by["stop"]["stage_ns"]["decided"]
+    assert [q for t, q, _ in trajectories if refused_at <= t < stop_at] == []
+    holds = [(q, n) for t, q, n in trajectories if t >= stop_at]
     assert holds and holds[0][1] == 1, "a stop holds with one point at the current positions"
     assert holds[0][0] == pytest.approx(list(q_up), abs=JOINT_TOL_RAD)
 
