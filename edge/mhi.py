@@ -571,6 +571,14 @@ def _mhi_check_camera(settings: MhiSettings, sensor: Any) -> None:
         # way round and change which pixels pass xi.
         raise ConfigError(f"sensor.color = {color!r} does not fit an MHI model (its recogniser "
                           "takes RGB frames); set sensor.color = \"rgb\"")
+    w, h = settings.size
+    width, height = getattr(sensor, "width", None), getattr(sensor, "height", None)
+    if not (isinstance(width, int) and isinstance(height, int)) or width * h != height * w:
+        # The frame is shrunk to the MHI size without a crop: another aspect ratio would
+        # squash the person, and the trails the CNN learnt would change shape.
+        raise ConfigError(f"sensor.width x height = {width} x {height} does not fit an MHI "
+                          f"model of {w} x {h} (aspect {w}:{h}); use a camera size of that "
+                          f"aspect, e.g. {10 * w} x {10 * h}")
     fps = getattr(sensor, "fps", None)
     if fps is None or float(fps) != MHI_FPS:
         raise ConfigError(f"sensor.fps = {fps!r} does not fit an MHI model: tau = "

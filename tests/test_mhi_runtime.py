@@ -99,6 +99,8 @@ def test_the_profile_check_refuses_a_camera_the_model_was_not_trained_for(
     check_model_fits_sensor(ok, rec.manifest)
     for sensor, words in (({"kind": "camera", "fps": 15}, "sensor.fps = 15.0"),
                           ({"kind": "camera", "color": "bgr"}, "sensor.color = 'bgr'"),
+                          ({"kind": "camera", "width": 640, "height": 360},
+                           "sensor.width x height = 640 x 360"),
                           ({"kind": "myo"}, "sensor.kind = 'myo'")):
         with pytest.raises(ConfigError, match=words):
             check_model_fits_sensor(profile_from_dict({**base, "sensor": sensor}), rec.manifest)
