@@ -234,6 +234,9 @@ def load_model(profile: Profile) -> ModelInfo:
     except Exception as exc:  # onnxruntime raises its own types for a bad graph or shape
         raise ModelError(f"{path} ({m.variant}): the model cannot take a {shape} input:"
                          f" {exc}") from None
+    reset = getattr(clf, "reset", None)
+    if callable(reset):
+        reset()  # a stateful recogniser (the MHI) must not remember the probe
     if p.shape != (len(labels),):
         raise ModelError(
             f"{path} ({m.variant}): the model outputs shape {p.shape} but the manifest names"
@@ -338,6 +341,9 @@ def _run(args: argparse.Namespace) -> int:
     distro = ros_distro.detect().name if needs.robots else None
     model = load_model(profile)
     decision_cfg = profile.decision_config(model.labels)
+    check_decision = getattr(model.classifier, "check_decision", None)
+    if callable(check_decision):
+        check_decision(decision_cfg)  # a recogniser that decides itself (the MHI's) refuses
     # While spelling, a sign's own command never leaves the pipeline (a stop does).
     mapper = profile.mapper(stops_only=profile.signs_only)
     # Built before anything starts, so a bad codebook or confusion file fails first.

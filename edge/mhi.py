@@ -94,24 +94,31 @@ class MotionHistory:
         self._prev = None
         self.moving = 0
 
-    def update(self, gray: np.ndarray) -> np.ndarray:
+    def update(self, gray: np.ndarray, elapsed: int = 1) -> np.ndarray:
         """Add one grey uint8 frame of ``size``; return the new MHI (a fresh uint8 array).
 
-        The first frame after construction or ``reset`` has nothing to differ from: it sets
-        no motion. Raises ``ValueError`` for a frame of another shape or dtype.
+        ``elapsed`` is the number of frame periods since the previous frame: 1, or 1 + the
+        frames the camera lost in between. Still pixels decay by that many steps (the history
+        is time since the last motion), and the pixels that differ from the previous frame
+        are the motion of the whole gap. The first frame after construction or ``reset`` has
+        nothing to differ from: it sets no motion. Raises ``ValueError`` for a frame of another
+        shape or dtype, or an ``elapsed`` below 1.
         """
         w, h = self.size
         if gray.dtype != np.uint8 or gray.shape != (h, w):
             raise ValueError(f"MHI frame is {gray.dtype} {gray.shape}; expected uint8 ({h}, {w})"
                              " (grey, already resized to the MHI size)")
+        if isinstance(elapsed, bool) or not isinstance(elapsed, int) or elapsed < 1:
+            raise ValueError(f"elapsed = {elapsed!r} frame periods; allowed: an integer >= 1")
         if self._prev is None:
             self._prev = gray.copy()
             self.moving = 0
             return self._image.copy()
         diff = cv2.absdiff(gray, self._prev)
         np.copyto(self._prev, gray)
-        # Saturating uint8 subtract: a still pixel loses one step, never goes below 0.
-        cv2.subtract(self._steps, 1, dst=self._steps)
+        # Saturating uint8 subtract: a still pixel loses one step a frame period, never goes
+        # below 0 (more than tau periods empty the history whatever it held).
+        cv2.subtract(self._steps, min(elapsed, 255), dst=self._steps)
         motion = diff >= self.xi
         self._steps[motion] = self.tau
         self.moving = int(np.count_nonzero(motion))
@@ -366,6 +373,9 @@ class MhiRecogniser:
         self.segmenter = MotionSegmenter(self.settings)
         self.frames = 0
         self._last_fired: dict[str, int] = {}
+        self._last_index: int | None = None  # the camera's number of the last frame pushed
+        #: The CNN's probabilities of the newest classification (None before the first one).
+        self.last_probabilities: np.ndarray | None = None
         # The newest decisions, for diagnostics; bounded so a long run does not grow memory.
         self.decisions: deque[Recognition] = deque(maxlen=256)
 
@@ -408,20 +418,47 @@ class MhiRecogniser:
         self.history.reset()
         self.segmenter.reset()
         self._last_fired.clear()
+        self._last_index = None
 
     def classify(self, mhi: np.ndarray) -> np.ndarray:
         """Class probabilities ``(n_classes,)`` of one MHI."""
         (probs,) = self.session.run([MHI_OUTPUT], {MHI_INPUT: network_input(mhi)})
         return np.asarray(probs[0], np.float32)
 
-    def push(self, image: np.ndarray, t_ns: int = 0) -> Recognition | None:
-        """One camera frame; a ``Recognition`` on the frames a gesture ended, else None."""
+    def push(self, image: np.ndarray, t_ns: int = 0,
+             index: int | None = None) -> Recognition | None:
+        """One camera frame; a ``Recognition`` on the frames a gesture ended, else None.
+
+        ``index`` is the camera's frame number (``Frame.index``): when frames were lost
+        before this one, the MHI decays for them too and the segmenter counts them with the
+        motion of the last frame seen, so a lost frame shortens no trail and no movement; a
+        gap of tau frames or more starts afresh (the history holds nothing older). Without it
+        every frame is taken to follow the previous one.
+        """
+        lost = 0
+        if index is not None:
+            if self._last_index is not None and index > self._last_index + 1:
+                lost = index - self._last_index - 1
+            self._last_index = index
+        self.frames += lost
         index = self.frames
         self.frames += 1
-        mhi = self.history.update(gray_for_mhi(image, self.settings.size, self.color))
-        if not self.segmenter.step(self.history.moving):
+        due = False
+        if lost >= self.settings.tau:
+            # Longer than the MHI's memory: nothing of before is left to decay or to end, and
+            # this frame has no previous one to differ from. Start afresh (labels fired before
+            # are more than tau frames old, so the per-label limit has nothing to hold back).
+            self.history.reset()
+            self.segmenter.reset()
+            lost = 0
+        for _ in range(lost):
+            due = self.segmenter.step(self.history.moving) or due
+        mhi = self.history.update(gray_for_mhi(image, self.settings.size, self.color),
+                                  elapsed=1 + lost)
+        due = self.segmenter.step(self.history.moving) or due
+        if not due:
             return None
-        probs = self.classify(mhi)
+        probs = self.last_probabilities = self.classify(mhi)
         i = int(np.argmax(probs))
         best, conf = self.classes[i], float(probs[i])
         if best == NONE_LABEL:
@@ -436,3 +473,131 @@ class MhiRecogniser:
         rec = Recognition(best if reason == "fired" else None, best, conf, index, t_ns, reason)
         self.decisions.append(rec)
         return rec
+
+
+# --------------------------------------------------------------------------------------------
+# Model kind "mhi" for the runtime (edge.modelkinds): edge-run's pipeline calls
+# ``predict(frame)`` once per camera frame and hands the probabilities to the decision layer.
+
+#: The frame rate the MHI constants are counted in: tau = 35 frames is the paper's 1.17 s at
+#: 30 fps, and the renders the CNN learnt from play at 30 fps (export.render_gestures.FPS). At
+#: another rate the same gesture leaves a different trail and tau another memory.
+MHI_FPS = 30.0
+
+
+class MhiFrameRecogniser:
+    """``MhiRecogniser`` as the pipeline's recogniser (``edge.pipeline.Recogniser``).
+
+    ``predict(frame)`` pushes one camera frame and returns probabilities over ``classes``: the
+    CNN's own on the frame a label fires (its best class is that label, at least the
+    manifest's threshold), and certainty of ``none`` on every other frame (no gesture ended,
+    or the recogniser rejected it: below threshold, the none class, the same label within
+    ``tau`` frames; ``recogniser.decisions`` keeps those). So the decision layer needs no vote
+    or counter: the recogniser has already thresholded and rate-limited per label, and a
+    profile's ``decision.threshold`` must not exceed the manifest's (see ``check_decision``).
+
+    Blocks as ``MhiRecogniser.push``: one MHI update per frame, one CNN run at a gesture's end.
+    Frame-stateful: the pipeline's single recognition thread is the only caller.
+    """
+
+    window = 1
+    channels = 3
+
+    def __init__(self, recogniser: MhiRecogniser, manifest: Any) -> None:
+        self.recogniser = recogniser
+        self.manifest = manifest  # the edge.manifest.Manifest (kind, preprocessing)
+        self.variant = recogniser.variant
+        self.classes: tuple[str, ...] = recogniser.classes
+        self._none = np.zeros(len(self.classes), np.float32)
+        self._none[self.classes.index(NONE_LABEL)] = 1.0
+
+    def predict(self, frame: np.ndarray, index: int | None = None) -> np.ndarray:
+        """Probabilities for one frame; ``index`` is the camera's frame number, so frames lost
+        before it still count (``MhiRecogniser.push``)."""
+        rec = self.recogniser.push(np.asarray(frame), index=index)
+        if rec is None or rec.label is None or self.recogniser.last_probabilities is None:
+            return self._none.copy()
+        return self.recogniser.last_probabilities.copy()
+
+    def predict_indexed(self, frame: np.ndarray, index: int) -> np.ndarray:
+        """``predict`` with the frame's number (``edge.pipeline`` calls it when it exists)."""
+        return self.predict(frame, index)
+
+    def reset(self) -> None:
+        """Forget the motion history (edge-run calls it after its start-up probe frame)."""
+        self.recogniser.reset()
+
+    def check_decision(self, config: Any) -> None:
+        """``ConfigError`` naming the field when a decision table (``edge.decision.
+        DecisionConfig``) would drop or delay the recogniser's one-frame firings."""
+        limit = self.recogniser.settings.threshold
+        problems = {
+            "threshold": (config.threshold > limit,
+                          f"at most the model's threshold {limit:g} (it would reject labels the"
+                          " recogniser fired)"),
+            "stop_threshold": (config.stop_threshold > limit,
+                               f"at most the model's threshold {limit:g} (a fired stop would "
+                               "not stop)"),
+            # A firing is one frame between "none" frames: it never has a strict majority of a
+            # longer vote, never a run of gamma results, never lasts a hold.
+            "vote_window": (config.vote_window != 1, "1 (a firing is one frame)"),
+            "ci_counter": (config.ci_counter, "false (a firing is one frame)"),
+            "min_hold_s": (config.min_hold_s > 0, "0 (a firing is one frame)"),
+            # The paper's rate limit is per label, which the recogniser applies (tau frames);
+            # a global one would drop a different gesture made right after.
+            "refractory_s": (config.refractory_s > 0,
+                             "0 (the recogniser limits each label to one per tau frames)"),
+        }
+        for name, (bad, allowed) in problems.items():
+            if bad:
+                raise ConfigError(f"decision.{name} = {getattr(config, name)!r} does not fit an "
+                                  f"MHI model; allowed: {allowed}")
+
+
+def _mhi_input_shape(settings: MhiSettings, model: str) -> tuple[int, ...]:
+    w, h = settings.size
+    return (1, h, w)
+
+
+def _mhi_not_prepared(frame: np.ndarray, settings: MhiSettings, model: str) -> np.ndarray:
+    raise ModelError("MHI models run through MhiFrameRecogniser (edge.inference."
+                     "load_recogniser): one frame is not an input on its own")
+
+
+def _mhi_check_camera(settings: MhiSettings, sensor: Any) -> None:
+    color = str(getattr(sensor, "color", "rgb"))
+    if color != "rgb":
+        # The recogniser converts RGB to luma; BGR frames would weigh red and blue the wrong
+        # way round and change which pixels pass xi.
+        raise ConfigError(f"sensor.color = {color!r} does not fit an MHI model (its recogniser "
+                          "takes RGB frames); set sensor.color = \"rgb\"")
+    w, h = settings.size
+    width, height = getattr(sensor, "width", None), getattr(sensor, "height", None)
+    if not (isinstance(width, int) and isinstance(height, int)) or width * h != height * w:
+        # The frame is shrunk to the MHI size without a crop: another aspect ratio would
+        # squash the person, and the trails the CNN learnt would change shape.
+        raise ConfigError(f"sensor.width x height = {width} x {height} does not fit an MHI "
+                          f"model of {w} x {h} (aspect {w}:{h}); use a camera size of that "
+                          f"aspect, e.g. {10 * w} x {10 * h}")
+    fps = getattr(sensor, "fps", None)
+    if fps is None or float(fps) != MHI_FPS:
+        raise ConfigError(f"sensor.fps = {fps!r} does not fit an MHI model: tau = "
+                          f"{settings.tau} frames is counted at {MHI_FPS:g} fps; set sensor.fps"
+                          f" = {MHI_FPS:g}")
+
+
+def _mhi_recogniser(manifest: Any, variant: str, threads: int) -> MhiFrameRecogniser:
+    rec = MhiRecogniser.from_manifest(manifest.path, variant, threads=threads, color="rgb")
+    return MhiFrameRecogniser(rec, manifest)
+
+
+def _register() -> None:
+    from edge.modelkinds import ModelKind, register_model_kind
+
+    register_model_kind(ModelKind(
+        name=MANIFEST_KIND, parse=MhiSettings.from_dict, input_shape=_mhi_input_shape,
+        prepare=_mhi_not_prepared, sensor_kinds=("camera",), check_sensor=_mhi_check_camera,
+        acquisition="frame", recogniser=_mhi_recogniser))
+
+
+_register()
