@@ -466,6 +466,9 @@ def _run(args: argparse.Namespace) -> int:
                 raise failure
             raise ModelError(f"the pipeline failed: {type(failure).__name__}: {failure}")
         extra: dict[str, Any] = {"model": model.description}
+        run_summary = getattr(model.classifier, "run_summary", None)
+        if callable(run_summary):  # a recogniser that says what ran (the fusion's members)
+            extra["recogniser"] = run_summary()
         if driver is not None and armband:
             s = driver.stats()
             extra["sensor"] = (f"{s.get('samples', 0)} samples, lost notifications "

@@ -28,6 +28,7 @@ folder; its ``kind`` picks the builder, ``RECOGNISER_KINDS``).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -39,11 +40,13 @@ import onnxruntime as ort
 
 from edge.contour import ContourMatcher
 from edge.crops import CROP_SIZE, crop_hand, crop_tensor
-from edge.errors import ModelError
-from edge.hand_models import LandmarkClassifier, tracker_from_manifest
-from edge.hands import HandResult, HandTracker
+from edge.errors import ConfigError, ModelError
+from edge.hand_models import NO_HAND, LandmarkClassifier, tracker_from_manifest
+from edge.hand_models import _check_camera as check_camera
+from edge.hands import PALM_INPUT_SIZE, HandResult, HandTracker
 from edge.inference import session_options, sha256_file
 from edge.manifest import read_manifest_json
+from edge.modelkinds import ModelKind, register_model_kind
 
 SCHEMA_VERSION = 2
 VARIANTS = ("fp32", "int8")
@@ -235,17 +238,23 @@ class FusedRecogniser:
         """(kind, weight) of each member, in the manifest's order."""
         return [(r.kind, w) for r, w in self.members]
 
-    def predict_view(self, view: HandView) -> np.ndarray | None:
+    def predict_members(self, view: HandView) -> tuple[np.ndarray | None,
+                                                       list[np.ndarray | None]]:
+        """The fused probabilities and each member's own (None: the member gave none, or its
+        weight is 0 and it was not run), in the manifest's order."""
         acc = np.zeros(len(self.classes))
         total = 0.0
+        outputs: list[np.ndarray | None] = []
         for r, w in self.members:
-            if w == 0:
-                continue
-            p = r.predict_view(view)
+            p = None if w == 0 else r.predict_view(view)
+            outputs.append(p)
             if p is not None:
                 acc += w * np.asarray(p, dtype=np.float64)
                 total += w
-        return None if total == 0 else acc / total
+        return (None if total == 0 else acc / total), outputs
+
+    def predict_view(self, view: HandView) -> np.ndarray | None:
+        return self.predict_members(view)[0]
 
 
 def _landmarks(folder: Path, variant: str, threads: int) -> HandShapeRecogniser:
@@ -291,3 +300,149 @@ def tracker_for(folder: str | Path, landmark_variant: str = "fp32", **kwargs: An
                          "whose palm / landmark networks give the ROI (e.g. '../hand-fingers')")
     return tracker_from_manifest((path.parent / m["tracker"]).resolve(), landmark_variant,
                                  **kwargs)
+
+
+# ---- model kinds "image" and "fusion" for the runtime: camera frame -> hand -> recogniser ---
+#
+# ``edge-run`` loads every model through ``edge.inference.load_recogniser``, which reads the
+# manifest with ``edge.manifest`` (``preprocessing`` and ``models`` checked) and then asks the
+# kind for its recogniser. An image manifest's ``models`` are its CNN graphs (entry kind
+# ``cnn``); a fusion manifest's are, per CNN variant, the chain of every graph the fusion runs
+# (palm detection, landmarks, the landmark SVM, the CNN; entry kind ``fusion``), so that the
+# runtime verifies each file against the sha256 the fusion was chosen and scored with.
+
+#: The chain roles of a fusion manifest's model entries, in the order they run.
+FUSION_CHAIN_ROLES = ("palm_detection", "hand_landmark", "classifier", "cnn")
+
+
+@dataclass(frozen=True)
+class ImagePreprocessing:
+    """An image or fusion manifest's ``preprocessing``: the crop side; the rest a record."""
+
+    size: int
+    table: dict[str, Any]
+
+
+def _parse_image_preprocessing(table: Mapping[str, Any]) -> ImagePreprocessing:
+    crop, size = table.get("crop"), table.get("size")
+    if crop != "edge.crops.crop_hand":
+        raise ConfigError(f"preprocessing.crop = {crop!r}; the image recognisers are trained "
+                          "and run on 'edge.crops.crop_hand' crops only")
+    if not isinstance(size, int) or isinstance(size, bool) or size <= 0:
+        raise ConfigError(f"preprocessing.size = {size!r}; expected the crop side in pixels, "
+                          f"e.g. {CROP_SIZE}")
+    return ImagePreprocessing(size, dict(table))
+
+
+def _image_input_shape(cfg: ImagePreprocessing, model: str) -> tuple[int, ...]:
+    if model == "cnn":
+        return (3, cfg.size, cfg.size)
+    if model == "fusion":  # the chain starts with the palm detector
+        return (PALM_INPUT_SIZE, PALM_INPUT_SIZE, 3)
+    raise ConfigError(f"model entry kind {model!r}; image manifests hold 'cnn' graphs and "
+                      "fusion manifests 'fusion' chains")
+
+
+def _not_prepared(frame: np.ndarray, cfg: ImagePreprocessing, model: str) -> np.ndarray:
+    raise ModelError("image and fusion models run through FrameRecogniser "
+                     "(edge.inference.load_recogniser), not as a plain chain of sessions")
+
+
+class FrameRecogniser:
+    """The runtime recogniser of an image or fusion model: RGB frame -> the ``tracker``'s
+    hand (``HandTracker``, tracking mode) -> ``HandView`` -> the model's recogniser.
+
+    ``classes`` are the manifest's plus ``none``; ``predict(frame)`` returns probabilities over
+    them, one-hot ``none`` when no hand is in view or no member sees one. The profile's
+    ``variant`` picks the CNN graph (int8 or fp32); the landmark network is the fp32 one the
+    held-out figures were measured with. Blocks for one landmark run (plus a palm detection
+    when no hand is tracked) and the members: about 8 ms CPU per tracking frame on one x86
+    core here (``models/hand-crops/latency.md``). One stream only (tracking state): the
+    pipeline's single recognition thread calls it. ``run_summary()`` says, per member, on how
+    many hands it gave an output and how often its own answer was the fused one.
+    """
+
+    window = 1
+    channels = 3
+
+    def __init__(self, manifest: Any, variant: str = "int8", threads: int = 1) -> None:
+        from edge.manifest import verify_file
+
+        entry = manifest.entry(variant)
+        if variant == "int8" and not entry.fit:
+            raise ModelError(f"{manifest.path}: the int8 model is marked unfit "
+                             f"({entry.extra.get('gate')}); use variant = \"fp32\"")
+        if manifest.kind == "fusion":
+            roles = tuple(st.role for st in entry.stages)
+            if roles != FUSION_CHAIN_ROLES:
+                raise ModelError(f"manifest {manifest.path}: models.{variant}.chain roles are "
+                                 f"{list(roles)}, expected {list(FUSION_CHAIN_ROLES)}")
+        for stage in entry.stages:  # the fusion's chain: every graph as it was scored
+            verify_file(stage, manifest)
+        self.manifest = manifest  # the edge.manifest.Manifest (kind, preprocessing)
+        self.variant = variant
+        self.recogniser = load_recogniser(manifest.folder, variant, threads)
+        self.tracker = tracker_for(manifest.folder, "fp32", threads=threads)
+        self.classes: tuple[str, ...] = (*self.recogniser.classes, NO_HAND)
+        self._none = np.zeros(len(self.classes), np.float32)
+        self._none[-1] = 1.0
+        members = (self.recogniser.members if isinstance(self.recogniser, FusedRecogniser)
+                   else [(self.recogniser, 1.0)])
+        self._names = [f"{r.kind} {getattr(r, 'folder', Path('?')).name}" for r, _ in members]
+        self._weights = [w for _, w in members]
+        self._frames = self._hands = 0
+        self._outputs = [0] * len(members)
+        self._agree = [0] * len(members)
+        self._lock = threading.Lock()
+
+    @property
+    def kind(self) -> str:
+        return self.manifest.kind
+
+    def predict(self, frame: np.ndarray) -> np.ndarray:
+        rgb = np.asarray(frame)
+        hand = self.tracker.process_one(rgb)
+        view = None if hand is None else HandView(rgb, hand, self.manifest.preprocessing.size)
+        if view is None:
+            fused, outputs = None, []
+        elif isinstance(self.recogniser, FusedRecogniser):
+            fused, outputs = self.recogniser.predict_members(view)
+        else:
+            fused = self.recogniser.predict_view(view)
+            outputs = [fused]
+        with self._lock:
+            self._frames += 1
+            self._hands += view is not None
+            top = None if fused is None else int(np.argmax(fused))
+            for k, p in enumerate(outputs):
+                if p is not None:
+                    self._outputs[k] += 1
+                    self._agree[k] += int(np.argmax(p)) == top
+        if fused is None:
+            return self._none.copy()
+        return np.append(np.asarray(fused, np.float32), np.float32(0.0))
+
+    def run_summary(self) -> str:
+        """Frames, hands, and per member: weight, outputs, agreement with the fused class."""
+        with self._lock:
+            parts = [f"{self.kind} {self.manifest.folder.name}/{self.variant}: "
+                     f"{self._frames} frames, {self._hands} with a hand"]
+            for name, w, n, a in zip(self._names, self._weights, self._outputs, self._agree,
+                                     strict=True):
+                parts.append(f"{name} (weight {w:g}): {n} outputs, {a} agree with the fusion")
+        return "; ".join(parts)
+
+
+def _frame_recogniser(manifest: Any, variant: str, threads: int) -> FrameRecogniser:
+    if variant not in VARIANTS:
+        raise ModelError(f"{manifest.path}: an image or fusion model has variants "
+                         f"{list(VARIANTS)} (the CNN graph), not {variant!r}")
+    return FrameRecogniser(manifest, variant, threads)
+
+
+for _name in ("image", "fusion"):
+    register_model_kind(ModelKind(
+        name=_name, parse=_parse_image_preprocessing, input_shape=_image_input_shape,
+        prepare=_not_prepared, sensor_kinds=("camera",),
+        # The same RGB check as the landmark models: the tracker's networks take RGB.
+        check_sensor=check_camera, acquisition="frame", recogniser=_frame_recogniser))

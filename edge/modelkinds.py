@@ -61,7 +61,8 @@ _KINDS: dict[str, ModelKind] = {}
 ALIASES = {"emg-gesture": "emg"}
 # Kinds whose module registers them when first asked for (the edge runtime imports only what
 # a manifest needs: an EMG-only device never loads the hand pipeline).
-LAZY_KINDS = {"landmarks": "edge.hand_models", "trajectory": "edge.hand_models"}
+LAZY_KINDS = {"landmarks": "edge.hand_models", "trajectory": "edge.hand_models",
+              "image": "edge.image_models", "fusion": "edge.image_models"}
 
 
 def register_model_kind(kind: ModelKind) -> None:

@@ -187,9 +187,33 @@ def quantise_cnn(fp32: Path, int8: Path, crops: np.ndarray, input_name: str) -> 
 
 
 def _entry(path: Path, folder: Path, input_name: str) -> dict[str, Any]:
-    return {"file": path.name, "sha256": sha256_file(path), "size_bytes": path.stat().st_size,
-            "input": {"name": input_name, "shape": ["batch", 3, CROP_SIZE, CROP_SIZE],
+    return {"file": path.name, "kind": "cnn", "sha256": sha256_file(path),
+            "size_bytes": path.stat().st_size, "input": {"name": input_name, "shape": ["batch", 3, CROP_SIZE, CROP_SIZE],
                       "dtype": "float32"}, "outputs": ["probs"]}
+
+
+def fusion_models(models: Path, image_models: dict[str, Any]) -> dict[str, Any]:
+    """The fusion manifest's ``models``: per CNN variant, the chain of every graph the fusion
+    runs (``edge.image_models.FUSION_CHAIN_ROLES``: the landmark model's palm detector,
+    landmark network and SVM, then the CNN), files relative to the fusion's folder, so that
+    ``edge-run`` verifies each against the sha256 it was scored with."""
+    from edge.image_models import FUSION_CHAIN_ROLES
+
+    lm = json.loads((models / "hand-fingers" / "manifest.json").read_text())
+
+    def beside_fusion(file: str, member: str) -> str:
+        # Member files are relative to their own folder; the fusion's sibling of it.
+        return file if file.startswith("../") else f"../{member}/{file}"
+
+    chain = [{**st, "file": beside_fusion(st["file"], "hand-fingers")} for st in lm["chain"]]
+    out = {}
+    for variant, entry in image_models.items():
+        cnn = {k: entry[k] for k in ("sha256", "size_bytes", "input", "outputs")}
+        stages = [*chain, {**cnn, "role": "cnn", "file": beside_fusion(entry["file"],
+                                                                         "hand-crops")}]
+        assert tuple(st["role"] for st in stages) == FUSION_CHAIN_ROLES
+        out[variant] = {"kind": "fusion", "chain": stages, "fit": bool(entry.get("fit", True))}
+    return out
 
 
 def _versions() -> dict[str, str]:
@@ -459,6 +483,9 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
         "created_by": "edge-export --pipeline crops", "tracker": "../hand-fingers",
         "members": [{"kind": m, "model": folders[m], "weight": round(weights[m], 4)}
                     for m in MEMBERS],
+        "preprocessing": {"crop": "edge.crops.crop_hand", "size": CROP_SIZE,
+                          "run_time_region": "HandResult.roi (landmark network's ROI)"},
+        "models": fusion_models(models, manifest_image["models"]),
         "rule": "weighted mean of member probabilities; a member without output is left out "
                 "and the others' weights renormalised",
         "training": {"data": "hand-photos/labels.csv", "data_sha256": ps.labels_sha256,
