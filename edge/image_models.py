@@ -191,17 +191,58 @@ class ContourRecogniser:
         return self.matcher.predict(view.crop)
 
 
+#: How a fusion combines its members' probabilities (the manifest's ``rule.name``), each over
+#: the members that gave an output, their weights renormalised:
+#:   mean   sum_m w_m p_m / sum_m w_m (a linear opinion pool);
+#:   log    softmax(sum_m w_m log p_m / sum_m w_m) (a log-linear pool: a member sure that a
+#:          class is wrong vetoes it);
+#:   gated  the first member's probabilities when its top one is >= ``gate``, else ``mean``
+#:          (the strong member decides alone unless it is unsure).
+FUSION_RULES = ("mean", "log", "gated")
+#: A probability is floored here before its log (rule log): a member's exact 0 (an SVM's
+#: Platt output can underflow) would otherwise veto a class outright, whatever the others say.
+LOG_FLOOR = 1e-6
+
+
+def fuse(probs: np.ndarray, weights: np.ndarray, rule: str = "mean", gate: float = 1.0
+         ) -> np.ndarray:
+    """The fused probabilities ``(n, C)`` of members' ``(M, n, C)`` probabilities (a row of
+    NaN: that member gave no output for that hand); a row of NaN where no member with a weight
+    gave one. The one combination code of training (``export.crops_train``) and run time."""
+    if rule not in FUSION_RULES:
+        raise ValueError(f"fusion rule {rule!r}; expected one of {list(FUSION_RULES)}")
+    probs = np.asarray(probs, dtype=np.float64)
+    have = ~np.isnan(probs[..., 0])
+    w = np.asarray(weights, dtype=np.float64)[:, None] * have  # (M, n)
+    total = w.sum(0)
+    p = np.nan_to_num(probs)
+    denom = np.where(total > 0, total, 1.0)[:, None]
+    if rule == "log":
+        z = np.einsum("mn,mnc->nc", w, np.log(np.clip(p, LOG_FLOOR, 1.0))) / denom
+        z = np.exp(z - z.max(1, keepdims=True))
+        out = z / z.sum(1, keepdims=True)
+    else:
+        out = np.einsum("mn,mnc->nc", w, p) / denom
+    if rule == "gated":
+        sure = have[0] & (p[0].max(1) >= gate)
+        out[sure] = p[0][sure]
+        total = np.where(sure, 1.0, total)
+    out[total == 0] = np.nan
+    return out
+
+
 class FusedRecogniser:
-    """A weighted average of its members' probabilities (``kind`` fusion).
+    """Its members' probabilities combined by ``rule`` (``FUSION_RULES``, ``kind`` fusion).
 
     A member that sees no hand (returns None) is left out and the others' weights are
-    renormalised; None only when every member returns None. Blocks for the sum of its members.
+    renormalised; None only when no member with a weight gives an output. Blocks for the sum
+    of its members (a member of weight 0 is not run, except the first under rule gated).
     """
 
     kind = "fusion"
 
     def __init__(self, members: list[tuple[HandShapeRecogniser, float]],
-                 classes: tuple[str, ...]) -> None:
+                 classes: tuple[str, ...], rule: str = "mean", gate: float = 1.0) -> None:
         if not members:
             raise ValueError("a fusion needs at least one member")
         for r, w in members:
@@ -210,8 +251,15 @@ class FusedRecogniser:
                                  f"fusion {list(classes)}")
             if w < 0:
                 raise ValueError(f"fusion weight of {r.kind} is {w}; weights must be >= 0")
+        if rule not in FUSION_RULES:
+            raise ValueError(f"fusion rule {rule!r}; expected one of {list(FUSION_RULES)}")
+        if not 0.0 < gate <= 1.0:
+            raise ValueError(f"fusion gate {gate}; expected a probability in (0, 1]")
         self.members = members
         self.classes = classes
+        self.rule = rule
+        self.gate = gate
+        self._weights = np.array([w for _, w in members], dtype=np.float64)
 
     @classmethod
     def from_manifest(cls, folder: Path, variant: str = "int8", threads: int = 1
@@ -223,6 +271,14 @@ class FusedRecogniser:
         total = sum(float(e.get("weight", -1)) for e in entries)
         if abs(total - 1.0) > WEIGHT_SUM_TOLERANCE:
             raise ModelError(f"manifest {path}: member weights sum to {total}, expected 1")
+        # Version-2 manifests written before the rules were compared name the mean in prose.
+        rule = m.get("rule", {})
+        rule = rule if isinstance(rule, Mapping) else {"name": "mean"}
+        name, gate = rule.get("name", "mean"), rule.get("gate", 1.0)
+        if name not in FUSION_RULES or not isinstance(gate, (int, float)) \
+                or not 0.0 < float(gate) <= 1.0:
+            raise ModelError(f"manifest {path}: field 'rule' is {rule!r}; expected name one of "
+                             f"{list(FUSION_RULES)} and, for gated, a gate in (0, 1]")
         members = []
         for e in entries:
             sub = (path.parent / str(e.get("model"))).resolve()
@@ -231,7 +287,7 @@ class FusedRecogniser:
                 raise ModelError(f"manifest {path}: member {e.get('model')} is kind {r.kind}, "
                                  f"the fusion says {e.get('kind')!r}")
             members.append((r, float(e["weight"])))
-        return cls(members, tuple(m["classes"]))
+        return cls(members, tuple(m["classes"]), str(name), float(gate))
 
     @property
     def weights(self) -> list[tuple[str, float]]:
@@ -242,16 +298,16 @@ class FusedRecogniser:
                                                        list[np.ndarray | None]]:
         """The fused probabilities and each member's own (None: the member gave none, or its
         weight is 0 and it was not run), in the manifest's order."""
-        acc = np.zeros(len(self.classes))
-        total = 0.0
         outputs: list[np.ndarray | None] = []
-        for r, w in self.members:
-            p = None if w == 0 else r.predict_view(view)
+        stack = np.full((len(self.members), 1, len(self.classes)), np.nan)
+        for k, (r, w) in enumerate(self.members):
+            run = w > 0 or (k == 0 and self.rule == "gated")
+            p = r.predict_view(view) if run else None
             outputs.append(p)
             if p is not None:
-                acc += w * np.asarray(p, dtype=np.float64)
-                total += w
-        return (None if total == 0 else acc / total), outputs
+                stack[k, 0] = p
+        fused = fuse(stack, self._weights, self.rule, self.gate)[0]
+        return (None if np.isnan(fused[0]) else fused), outputs
 
     def predict_view(self, view: HandView) -> np.ndarray | None:
         return self.predict_members(view)[0]

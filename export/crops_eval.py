@@ -8,8 +8,10 @@ A photo with no hand found, or a hand the recogniser sees nothing in, counts as 
 The JSON is the landmark evaluation's shape (``export.hands_eval``): keyed by the variant run
 (``int8`` or ``fp32``; the contour matcher has only ``fp32``), with ``mean``, ``per_class``,
 ``confusion``, ``windows``, ``missed``, ``detection_rate``, plus ``per_session`` (accuracy per
-photo session: the file names tell sessions, not lighting). When the dataset is the models'
-own (the labels' sha256), only the held-out photos of ``models/hand-fingers``' split are scored.
+photo session: the file names tell sessions, not lighting) and ``per_brightness`` (per third
+of the scored photos by the luma inside the hand's box, ``BRIGHTNESS``). When the dataset is
+the models' own (the labels' sha256), only the held-out photos of ``models/hand-fingers``'
+split are scored.
 """
 
 from __future__ import annotations
@@ -49,6 +51,29 @@ def session_of(filename: str) -> str:
     return photo_group(filename).split("#")[0]
 
 
+#: Brightness thirds of the scored photos, by the mean luma (Y of YCrCb, 0-255) inside the
+#: hand's labelled box: the photos carry no indoor / outdoor label, and the light on the hand
+#: is what a recogniser of pixels depends on.
+BRIGHTNESS = ("darkest third", "middle third", "brightest third")
+
+
+def box_luma(bgr: np.ndarray, box: Sequence[float]) -> float:
+    """Mean luma of the labelled box (clipped to the image)."""
+    h, w = bgr.shape[:2]
+    x0, y0, x1, y1 = (int(round(v)) for v in box)
+    roi = bgr[max(0, y0):min(h, y1), max(0, x0):min(w, x1)]
+    if roi.size == 0:
+        return float("nan")
+    return float(cv2.cvtColor(roi, cv2.COLOR_BGR2YCrCb)[..., 0].mean())
+
+
+def brightness_range(third: str, edges: np.ndarray) -> str:
+    k = BRIGHTNESS.index(third)
+    lo = "0" if k == 0 else f"{edges[k - 1]:.0f}"
+    hi = "255" if k == 2 else f"{edges[k]:.0f}"
+    return f"{lo}-{hi}"
+
+
 def evaluate_recognisers(models: Sequence[str | Path], dataset: Path,
                          include_training: bool = False, log: Log = print, threads: int = 1,
                          variant: str = "int8", landmark_variant: str = "fp32"
@@ -78,11 +103,13 @@ def evaluate_recognisers(models: Sequence[str | Path], dataset: Path,
     tracker = tracker_for(models[0], landmark_variant, static=True, threads=threads)
     pred = np.full((len(recs), len(rows)), -1)
     found = np.zeros(len(rows), bool)
+    luma = np.zeros(len(rows))
     for k, i in enumerate(rows):
         path = dataset / "images" / photos[i].filename
         bgr = cv2.imread(str(path))
         if bgr is None:
             raise ConfigError(f"{path} is not a readable image")
+        luma[k] = box_luma(bgr, photos[i].box)
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         hand = next((h for h in tracker.process(rgb) if in_box(h, photos[i].box)), None)
         if hand is None:
@@ -96,6 +123,8 @@ def evaluate_recognisers(models: Sequence[str | Path], dataset: Path,
         if (k + 1) % 100 == 0:
             log(f"  {k + 1}/{len(rows)} photos")
     sessions = [session_of(photos[i].filename) for i in rows]
+    edges = np.percentile(luma, [100 / 3, 200 / 3]) if len(rows) else np.zeros(2)
+    light = [BRIGHTNESS[int(np.searchsorted(edges, v, side="right"))] for v in luma]
     out: dict[str, dict[str, Any]] = {}
     for j, (m, r) in enumerate(zip(models, recs, strict=True)):
         scores = classification_scores(y[rows], pred[j], classes)
@@ -105,6 +134,12 @@ def evaluate_recognisers(models: Sequence[str | Path], dataset: Path,
             per[s].append(bool(ok))
         scores["per_session"] = {s: {"accuracy": round(float(np.mean(v)), 4), "photos": len(v)}
                                  for s, v in sorted(per.items())}
+        by_light: dict[str, list[bool]] = {b: [] for b in BRIGHTNESS}
+        for b, ok in zip(light, pred[j] == y[rows], strict=True):
+            by_light[b].append(bool(ok))
+        scores["per_brightness"] = {
+            b: {"accuracy": round(float(np.mean(v)), 4) if v else None, "photos": len(v),
+                "box_luma": brightness_range(b, edges)} for b, v in by_light.items()}
         run_variant = variant if r.kind in ("image", "fusion") else "fp32"
         out[str(m)] = {run_variant: scores, "kind": r.kind}
     return out

@@ -22,6 +22,48 @@ from export.crops_eval import evaluate_recognisers
 
 NAMES = {"hand-fingers": "landmarks (SVM)", "hand-crops": "2D-CNN", "hand-contour": "contour",
          "hand-fusion": "fusion"}
+#: Where each held-out session was taken, by eye from its first photo (the data's README says
+#: "indoors and outdoors" but labels neither): 996 in daylight before a brick wall, the single
+#: Hand_* photos on a plain white background, the others in rooms under ceiling lights or
+#: window light. Sessions not named here are "not labelled".
+SESSION_SETTING = {"996": "outdoors", "1528664299.56": "indoors", "2": "indoors",
+                   "25": "indoors", "3": "indoors", "3_1528505750.77": "indoors",
+                   "5": "indoors"}
+WHITE_BACKGROUND_PREFIX = "Hand_"
+
+
+def setting_of(session: str) -> str:
+    if session.startswith(WHITE_BACKGROUND_PREFIX):
+        return "white background"
+    return SESSION_SETTING.get(session, "not labelled")
+
+
+def _per_setting(rows: Sequence[tuple[str, str, dict[str, Any]]]) -> list[str]:
+    """Accuracy per setting (``SESSION_SETTING``), summed over its sessions."""
+    settings: dict[str, list[str]] = {}
+    for k in rows[0][2]["per_session"]:
+        settings.setdefault(setting_of(k), []).append(k)
+    out = ["| setting (by eye, per session) | photos | " + " | ".join(
+        f"{name} {var}" for name, var, _ in rows) + " |", "|---|---:|" + "---:|" * len(rows)]
+    for setting, keys in settings.items():
+        n = sum(rows[0][2]["per_session"][k]["photos"] for k in keys)
+        cells = []
+        for _, _, sc in rows:
+            ok = sum(sc["per_session"][k]["accuracy"] * sc["per_session"][k]["photos"]
+                     for k in keys)
+            cells.append(f"{ok / n * 100:.1f} % ({round(ok)}/{n})")
+        out.append(f"| {setting} | {n} | " + " | ".join(cells) + " |")
+    return out
+
+
+def _per_brightness(rows: Sequence[tuple[str, str, dict[str, Any]]]) -> list[str]:
+    out = ["| hand-box luma | photos | " + " | ".join(f"{name} {var}" for name, var, _ in rows)
+           + " |", "|---|---:|" + "---:|" * len(rows)]
+    for b, v in rows[0][2]["per_brightness"].items():
+        cells = [f"{sc['per_brightness'][b]['accuracy'] * 100:.1f} %"
+                 if sc["per_brightness"][b]["accuracy"] is not None else "-" for _, _, sc in rows]
+        out.append(f"| {b} ({v['box_luma']}) | {v['photos']} | " + " | ".join(cells) + " |")
+    return out
 
 
 def _scores(r: dict[str, Any]) -> dict[str, Any]:
@@ -98,9 +140,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--pipeline photos --model models/hand-fusion --dataset ../shared/data/hand-photos "
         "--json` (int8 CNN).", "",
         "## Held-out accuracy", "", *table, "",
-        "Lighting: the photo file names tell sessions (a time stamp or a number before "
-        "`_pic`), not indoor / outdoor, so per-lighting figures cannot be given; per session:",
-        "", *sess, ""]
+        "## Per lighting", "",
+        "The photos carry no lighting label (the data's README says indoors and outdoors). "
+        "Two views of it: the setting of each held-out session, judged by eye from its first "
+        "photo (`export.crops_report.SESSION_SETTING`; one outdoor session only, so that row "
+        "is 11 photos), and thirds of the held-out photos by the mean luma inside the hand's "
+        "labelled box (`export.crops_eval.box_luma`), which needs no judgement.", "",
+        *_per_setting(rows), "", *_per_brightness(rows), "",
+        "Per session (the file names' prefix before `_pic`):", "", *sess, ""]
     cv_rows = ["| candidate | cv accuracy | std |", "|---|---:|---:|"]
     for c in train["training"]["cv"]:
         cv_rows.append(f"| lr {c['lr']}, dropout {c['dropout']}, {c['epochs']} epochs, batch "
@@ -157,17 +204,34 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "labelled boxes and time per crop: `python -m export.contour_seg --photos "
                 "../shared/data/hand-photos`.", ""]
         if name == "hand-fusion":
+            rule = fusion["rule"]
             lines += [
-                "## Weights", "",
-                "Weighted mean of the members' probabilities; weights by "
-                f"{f_tr['cv_folds']}-fold cross-validation inside the training photos (every "
-                "member refitted per fold, out-of-fold probabilities, grid step "
-                f"{f_tr['weight_step']}, best accuracy then lowest log loss):", "",
+                "## Rule and weights", "",
+                f"Chosen by {f_tr['cv_folds']}-fold cross-validation inside the training "
+                "photos, on the members' out-of-fold probabilities (every member refitted per "
+                "fold). Each rule's weights (grid step "
+                f"{f_tr['weight_step']}; gated: step {f_tr.get('gated_weight_step')} and gates "
+                f"{f_tr.get('gates')}) are chosen on two folds' photos and scored on the third "
+                "(nested: the accuracy of choosing, not of the choice); the rule with the best "
+                "nested accuracy wins, ties to the simpler (mean, log, gated), and its weights "
+                "are then chosen on all training photos (best accuracy, then lowest log loss). "
+                "Rules (`edge.image_models.fuse`): mean, the weighted mean of the "
+                "probabilities; log, the weighted mean of their logs (a member sure a class is "
+                "wrong vetoes it); gated, the landmark SVM alone when its top probability "
+                "reaches the gate, else the mean.", "",
+                "| rule | nested cv accuracy | weights on all training photos | gate | "
+                "their cv accuracy (optimistic) |", "|---|---:|---|---:|---:|",
+                *[f"| {r['rule']} | {r['nested_cv_accuracy'] * 100:.2f} % | "
+                  + ", ".join(f"{k} {v:g}" for k, v in r["weights"].items())
+                  + f" | {r['gate']:g} | {r['cv_accuracy_of_chosen_setting'] * 100:.2f} % |"
+                  for r in f_tr.get("rules", [])], "",
+                f"Chosen: rule {rule['name']}" + (f", gate {rule['gate']:g}"
+                                                  if rule["name"] == "gated" else "") + ".", "",
                 "| member | weight | cv accuracy alone |", "|---|---:|---:|",
                 *[f"| {e['kind']} (`{e['model']}`) | {e['weight']} | "
                   f"{f_tr['member_cv_accuracy'][e['kind']] * 100:.2f} % |"
                   for e in fusion["members"]],
-                f"| fusion | | {f_tr['cv_accuracy'] * 100:.2f} % |", ""]
+                f"| fusion (nested) | | {f_tr['cv_accuracy'] * 100:.2f} % |", ""]
         lines += [f"## Per class ({NAMES[name]}, held out)", "", *_per_class(s8), "",
                   "## Confusion matrix (held out; rows true, columns predicted)", "",
                   *_confusion(s8, classes), ""]

@@ -39,7 +39,7 @@ import numpy as np
 from edge.contour import HISTOGRAM_BINS, ContourMatcher, contour_shape, distances_to_probs
 from edge.crops import BOX_SCALE, CROP_SIZE, box_rect
 from edge.hands import keypoint_features
-from edge.image_models import CnnRecogniser, read_manifest
+from edge.image_models import FUSION_RULES, CnnRecogniser, fuse, read_manifest
 from edge.inference import sha256_file
 from export.crops_cnn import (
     AUGMENT_COPIES,
@@ -71,6 +71,10 @@ TEMPERATURES = (0.003, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1)
 #: training histograms, for classes shown in several ways, e.g. which two fingers are up).
 TEMPLATES_PER_CLASS = (1, 4, 8)
 WEIGHT_STEP = 0.05
+#: Rule gated: the landmark SVM decides alone when its top probability reaches the gate; its
+#: out-of-fold top probability is >= 0.8 on 95 % of the photos it gets right.
+GATES = (0.5, 0.6, 0.7, 0.8, 0.9)
+GATED_WEIGHT_STEP = 0.1  # a coarser simplex: 5 gates x 66 points
 MEMBERS = ("landmarks", "image", "contour")
 #: int8 may lose at most this many accuracy points against fp32 on the training photos'
 #: run-time crops (as the EMG and landmark int8 gates), or it is marked unfit.
@@ -141,22 +145,67 @@ def fusion_grid(step: float) -> list[tuple[float, float, float]]:
     return [(a / n, b / n, (n - a - b) / n) for a in range(n + 1) for b in range(n + 1 - a)]
 
 
-def choose_weights(probs: dict[str, np.ndarray], y: np.ndarray
-                   ) -> tuple[dict[str, float], list[dict[str, Any]]]:
-    """Fusion weights with the best accuracy of the weighted average (ties: log loss)."""
-    stack = np.stack([probs[m] for m in MEMBERS])
-    best: tuple[float, float, tuple[float, float, float]] | None = None
-    table = []
-    for w in fusion_grid(WEIGHT_STEP):
-        p = np.tensordot(np.asarray(w), stack, 1)
-        acc = float((p.argmax(1) == y).mean())
-        ll = log_loss(p, y)
-        table.append({"weights": dict(zip(MEMBERS, w, strict=True)), "accuracy": round(acc, 4),
-                      "log_loss": round(ll, 4)})
-        if best is None or (acc, -ll) > (best[0], -best[1]):
-            best = (acc, ll, w)
+def _scored(stack: np.ndarray, y: np.ndarray, weights: Sequence[float], rule: str,
+            gate: float) -> tuple[int, float]:
+    """Correct count and log loss of one fusion setting (no output: wrong, uniform)."""
+    p = fuse(stack, np.asarray(weights), rule, gate)
+    none = np.isnan(p[:, 0])
+    p[none] = 1.0 / p.shape[1]
+    pred = np.where(none, -1, p.argmax(1))
+    return int((pred == y).sum()), log_loss(p, y)
+
+
+def rule_settings(rule: str) -> list[tuple[tuple[float, ...], float]]:
+    """The (weights, gate) grid of a rule: the simplex at ``WEIGHT_STEP`` (gated: at
+    ``GATED_WEIGHT_STEP`` for each of ``GATES``)."""
+    if rule == "gated":
+        return [(w, g) for g in GATES for w in fusion_grid(GATED_WEIGHT_STEP)]
+    return [(w, 1.0) for w in fusion_grid(WEIGHT_STEP)]
+
+
+def fit_rule(stack: np.ndarray, y: np.ndarray, rule: str
+             ) -> tuple[tuple[float, ...], float, list[dict[str, Any]]]:
+    """The setting of ``rule`` with the best accuracy on these rows (ties: lower log loss),
+    and the table of every setting."""
+    table, best = [], None
+    for w, g in rule_settings(rule):
+        correct, ll = _scored(stack, y, w, rule, g)
+        table.append({"weights": dict(zip(MEMBERS, w, strict=True)), "gate": g,
+                      "accuracy": round(correct / len(y), 4), "log_loss": round(ll, 4)})
+        if best is None or (correct, -ll) > (best[0], -best[1]):
+            best = (correct, ll, w, g)
     assert best is not None
-    return dict(zip(MEMBERS, best[2], strict=True)), table
+    return best[2], best[3], table
+
+
+def choose_fusion(stack: np.ndarray, y: np.ndarray, fold: np.ndarray, n_photos: int
+                  ) -> tuple[str, dict[str, float], float, list[dict[str, Any]],
+                             list[dict[str, Any]]]:
+    """The fusion rule, weights and gate, by nested cross-validation on out-of-fold member
+    probabilities ``stack`` ``(M, n, C)`` (NaN: no output) of the training photos whose hand
+    was found.
+
+    For each rule, its setting is chosen on the other folds' rows and scored on each fold's
+    (``fold``: the fold of each row): that estimates the accuracy of choosing the setting,
+    which the accuracy of the setting chosen on every row overstates. The rule with the best
+    nested accuracy wins (ties: the earlier, simpler rule); its setting is then chosen on every
+    row. Accuracy over ``n_photos`` (a photo with no hand found is wrong)."""
+    rules = []
+    for rule in FUSION_RULES:
+        nested = 0
+        for k in np.unique(fold):
+            w, g, _ = fit_rule(stack[:, fold != k], y[fold != k], rule)
+            nested += _scored(stack[:, fold == k], y[fold == k], w, rule, g)[0]
+        w, g, table = fit_rule(stack, y, rule)
+        chosen, _ = _scored(stack, y, w, rule, g)
+        rules.append({"rule": rule, "nested_cv_accuracy": round(nested / n_photos, 4),
+                      "weights": dict(zip(MEMBERS, w, strict=True)), "gate": g,
+                      "cv_accuracy_of_chosen_setting": round(chosen / n_photos, 4),
+                      "table": table})
+    best = max(rules, key=lambda r: r["nested_cv_accuracy"])  # first of equals
+    top = sorted(best["table"], key=lambda r: (-r["accuracy"], r["log_loss"]))[:10]
+    summary = [{k: v for k, v in r.items() if k != "table"} for r in rules]
+    return best["rule"], best["weights"], best["gate"], summary, top
 
 
 def quantise_cnn(fp32: Path, int8: Path, crops: np.ndarray, input_name: str) -> None:
@@ -188,7 +237,8 @@ def quantise_cnn(fp32: Path, int8: Path, crops: np.ndarray, input_name: str) -> 
 
 def _entry(path: Path, folder: Path, input_name: str) -> dict[str, Any]:
     return {"file": path.name, "kind": "cnn", "sha256": sha256_file(path),
-            "size_bytes": path.stat().st_size, "input": {"name": input_name, "shape": ["batch", 3, CROP_SIZE, CROP_SIZE],
+            "size_bytes": path.stat().st_size,
+            "input": {"name": input_name, "shape": ["batch", 3, CROP_SIZE, CROP_SIZE],
                       "dtype": "float32"}, "outputs": ["probs"]}
 
 
@@ -365,17 +415,20 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
            "contour": np.where(have[:, None], distances_to_probs(np.nan_to_num(dist), temperature),
                                np.nan)}
     rows = train[ps.found[train]]
-    # A member with no output for a photo (the contour matcher without a region) contributes
-    # nothing, as at run time: its weight goes to the others.
-    probs = {m: np.nan_to_num(oof[m][rows], nan=1.0 / n_cls) for m in MEMBERS}
-    weights, w_table = choose_weights(probs, ps.y[rows])
-    member_cv = {m: round(float((probs[m].argmax(1) == ps.y[rows]).sum() / len(train)), 4)
-                 for m in MEMBERS}
-    fused = np.tensordot(np.array([weights[m] for m in MEMBERS]),
-                         np.stack([probs[m] for m in MEMBERS]), 1)
-    fusion_cv = float((fused.argmax(1) == ps.y[rows]).sum() / len(train))
-    log(f"  fusion weights {weights}: cv accuracy {fusion_cv * 100:.2f} % (members "
-        f"{member_cv})")
+    # A member with no output for a photo (NaN: the contour matcher without a region) is left
+    # out and its weight goes to the others, as at run time (edge.image_models.fuse).
+    stack = np.stack([oof[m][rows] for m in MEMBERS])
+    fold_of = np.zeros(len(ps.y), int)
+    for k, (_, f_te) in enumerate(folds):
+        fold_of[f_te] = k
+    rule, weights, fusion_gate, rule_table, w_table = choose_fusion(
+        stack, ps.y[rows], fold_of[rows], len(train))
+    member_cv = {m: round(float((np.nan_to_num(oof[m][rows], nan=-1).argmax(1)
+                                 == ps.y[rows]).sum() / len(train)), 4) for m in MEMBERS}
+    fusion_cv = next(r["nested_cv_accuracy"] for r in rule_table if r["rule"] == rule)
+    nested = {r["rule"]: r["nested_cv_accuracy"] for r in rule_table}
+    log(f"  fusion rule {rule}, weights {weights}, gate {fusion_gate}: nested cv accuracy "
+        f"{fusion_cv * 100:.2f} % (rules {nested}; members {member_cv})")
 
     # --- shipped models ---------------------------------------------------------------------
     log(f"  final cnn {cnn_cfg.as_dict()} on {len(train)} photos")
@@ -486,20 +539,22 @@ def run(data: Path, models: Path, cache: Path, seed: int, log: Log,
         "preprocessing": {"crop": "edge.crops.crop_hand", "size": CROP_SIZE,
                           "run_time_region": "HandResult.roi (landmark network's ROI)"},
         "models": fusion_models(models, manifest_image["models"]),
-        "rule": "weighted mean of member probabilities; a member without output is left out "
-                "and the others' weights renormalised",
+        "rule": {"name": rule, "gate": fusion_gate,
+                 "about": "edge.image_models.fuse: a member without output is left out and "
+                          "the others' weights renormalised"},
         "training": {"data": "hand-photos/labels.csv", "data_sha256": ps.labels_sha256,
                      "seed": split_seed, "cv_folds": CV_FOLDS, "weight_step": WEIGHT_STEP,
+                     "gates": list(GATES), "gated_weight_step": GATED_WEIGHT_STEP,
                      "cv_accuracy": round(fusion_cv, 4), "member_cv_accuracy": member_cv,
-                     "grid_top": sorted(w_table, key=lambda r: (-r["accuracy"],
-                                                                r["log_loss"]))[:10]},
+                     "rules": rule_table, "grid_top": w_table},
         "versions": _versions(),
     }
     (fusion_dir / "manifest.json").write_text(json.dumps(manifest_fusion, indent=2) + "\n")
     log(f"crops: done in {time.monotonic() - t_start:.0f} s")
     return {"cnn": cnn_table, "cnn_chosen": {**cnn_cfg.as_dict(), "views": cnn_views}, "gate": gate,
             "contour_cv": contour_cv, "contour_ms": contour_ms, "temperatures": t_table,
-            "weights": weights, "fusion_cv": fusion_cv, "member_cv": member_cv}
+            "rule": rule, "weights": weights, "fusion_gate": fusion_gate, "fusion_cv": fusion_cv,
+            "rules": rule_table, "member_cv": member_cv}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
