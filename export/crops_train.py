@@ -13,8 +13,11 @@ photos are never used here, by any member, for any choice. On the other ("traini
 3. the contour matcher's templates are fitted on each fold's box crops and its distances to
    probabilities temperature chosen by the out-of-fold log loss;
 4. the landmark SVM (``models/hand-fingers``' kernel and C) is refitted per fold, so that all
-   three members have out-of-fold probabilities on the same photos; the fusion weights are the
-   grid point (step ``WEIGHT_STEP``) with the best out-of-fold accuracy (ties: lower log loss);
+   three members have out-of-fold probabilities on the same photos; the fusion's rule
+   (``edge.image_models.FUSION_RULES``) is the one with the best nested cross-validated
+   accuracy (``choose_fusion``: each rule's weights chosen on two folds, scored on the third),
+   and its weights the grid point with the best out-of-fold accuracy on all of them (ties:
+   lower log loss);
 5. the shipped CNN and templates are fitted on all training photos; the CNN is exported fp32 and
    int8 (static QDQ, per-channel, calibrated on training crops) and int8 gated against fp32;
 6. the held-out photos are scored once, at the end, by ``export.crops_eval`` (the same code as
