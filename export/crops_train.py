@@ -64,9 +64,12 @@ CV_FOLDS = 3
 #: Each with its training views: "box" the labelled boxes only; "box+roi" also the run-time
 #: ROI of each training photo whose hand the landmark pipeline found (the same crop function
 #: and augmentation, on the region the recogniser sees at run time).
+#: The last one: the paper's ~60 epochs for the best 30-epoch setting, whose training loss
+#: was still falling (0.5) at 30.
 CNN_CANDIDATES = ((CnnConfig(lr=0.01, dropout=0.7), "box"),
                   (CnnConfig(lr=0.001, dropout=0.3), "box+roi"),
-                  (CnnConfig(lr=0.01, dropout=0.3), "box+roi"))
+                  (CnnConfig(lr=0.01, dropout=0.3), "box+roi"),
+                  (CnnConfig(lr=0.01, dropout=0.3, epochs=60), "box+roi"))
 #: Temperatures tried for the contour matcher's softmax(-d / T) (Bhattacharyya d is 0..1; the
 #: class distances of one crop differ by ~0.01-0.1).
 TEMPERATURES = (0.003, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1)

@@ -123,5 +123,5 @@ def test_edge_eval_photos_json_has_one_shape_for_every_kind(shared_data: Path, t
         r = out[variant]
         assert r["windows"] == len(rows)
         assert sum(map(sum, r["confusion"])) + r["missed"] == len(rows)
-        shapes[name] = set(r) - {"per_session"}
+        shapes[name] = set(r) - {"per_session", "per_brightness"}  # image-path extras
     assert len({frozenset(s) for s in shapes.values()}) == 1, shapes
