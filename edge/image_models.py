@@ -450,6 +450,9 @@ class FrameRecogniser:
         self._outputs = [0] * len(members)
         self._agree = [0] * len(members)
         self._lock = threading.Lock()
+        #: The hand of the latest frame (None: none in view); ``.tracked`` tells whether the
+        #: palm detector ran for it. Written by the recognition thread only.
+        self.last_hand: HandResult | None = None
 
     @property
     def kind(self) -> str:
@@ -457,7 +460,7 @@ class FrameRecogniser:
 
     def predict(self, frame: np.ndarray) -> np.ndarray:
         rgb = np.asarray(frame)
-        hand = self.tracker.process_one(rgb)
+        hand = self.last_hand = self.tracker.process_one(rgb)
         view = None if hand is None else HandView(rgb, hand, self.manifest.preprocessing.size)
         if view is None:
             fused, outputs = None, []

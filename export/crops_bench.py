@@ -8,7 +8,8 @@ Plays the longest run of consecutive frames of one session as a camera stream
 (``export.hands_bench.consecutive_frames``) through the tracker (int8 landmark network when it
 is gated, else fp32), and times per crop: ``crop_hand``, the int8 and fp32 CNN, the contour
 matcher; and per tracking frame: tracker + crop + every member of ``models/hand-fusion`` (all
-three recognisers, whatever their weight). Wall
+three recognisers, whatever their weight); and per frame what ``edge-run`` runs
+(``FrameRecogniser`` of ``models/hand-fusion``: fp32 landmarks, the fused members). Wall
 time and the calling thread's CPU time (one onnxruntime thread: all the work runs on it), p50 /
 p90 / p99 in milliseconds.
 """
@@ -31,6 +32,7 @@ from edge.image_models import (
     load_recogniser,
 )
 from edge.image_models import tracker_for as tracker_of
+from edge.inference import load_recogniser as load_runtime_recogniser
 from export.hands_bench import clocks, consecutive_frames, percentiles, since, timed
 
 
@@ -65,6 +67,23 @@ def bench(photos: Path, models: Path, frames_n: int, repeats: int) -> tuple[dict
         raise ModelError(f"no hand found in the {len(frames)} frames of {photos}")
     res = {f"tracking frame: tracker ({lm} landmarks) + crop + landmark SVM, CNN int8, contour":
            frame_samples}
+    # edge-run's own path: FrameRecogniser.predict (fp32 landmarks, as the held-out figures),
+    # every frame but each pass's first, so a palm detection after a lost hand counts too.
+    runtime = load_runtime_recogniser(models / "hand-fusion", "int8", threads=1)
+    every, tracked = [], []
+    for r in range(repeats + 1):
+        runtime.tracker.reset()
+        for k, img in enumerate(frames):
+            t0 = clocks()
+            runtime.predict(img)
+            dt = since(t0)
+            if r > 0 and k > 0:
+                every.append(dt)
+                if runtime.last_hand is not None and runtime.last_hand.tracked:
+                    tracked.append(dt)
+    what = "edge-run frame (FrameRecogniser, hand-fusion int8, fp32 landmarks, fusion)"
+    res[f"{what}: tracked frames"] = tracked
+    res[f"{what}: every frame but each pass's first (palm detections included)"] = every
     n = len(views) * repeats
     k = iter(range(10**9))
 
