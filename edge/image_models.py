@@ -412,10 +412,11 @@ class FrameRecogniser:
     them, one-hot ``none`` when no hand is in view or no member sees one. The profile's
     ``variant`` picks the CNN graph (int8 or fp32); the landmark network is the fp32 one the
     held-out figures were measured with. Blocks for one landmark run (plus a palm detection
-    when no hand is tracked) and the members: about 8 ms CPU per tracking frame on one x86
-    core here (``models/hand-crops/latency.md``). One stream only (tracking state): the
-    pipeline's single recognition thread calls it. ``run_summary()`` says, per member, on how
-    many hands it gave an output and how often its own answer was the fused one.
+    when no hand is tracked) and the members: about 11 ms CPU per tracked frame on one x86
+    core here (p99 12.5 ms; up to 38 ms with a palm detection;
+    ``models/hand-crops/latency.md``). One stream only (tracking state): the pipeline's single
+    recognition thread calls it. ``run_summary()`` says, per member, on how many hands it gave
+    an output and how often its own answer was the fused one.
     """
 
     window = 1
