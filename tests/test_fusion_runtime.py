@@ -8,12 +8,21 @@ import math
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
+import tomllib
 from test_fusion import contour_model, fusion_model, hand_view
 
 from edge.errors import ModelError
-from edge.image_models import FrameRecogniser, FusedRecogniser, fuse, load_recogniser
+from edge.image_models import (
+    FrameRecogniser,
+    FusedRecogniser,
+    HandView,
+    fuse,
+    load_recogniser,
+    tracker_for,
+)
 from edge.inference import load_recogniser as runtime_recogniser
 from export.crops_train import choose_fusion
 
@@ -136,3 +145,21 @@ def test_a_chain_out_of_order_or_an_unfit_int8_is_refused(models_copy: Path) -> 
     _edit(models_copy, lambda m: m["models"]["int8"].update(fit=False))
     with pytest.raises(ModelError, match="unfit"):
         runtime_recogniser(models_copy, "int8")
+
+
+def test_a_frame_gets_the_fused_probabilities_of_its_hand(shared_data: Path) -> None:
+    """A held-out photo through edge-run's recogniser equals the fusion on the tracker's hand
+    in that frame (same code, same process), with 0 for none; the summary counts the hand."""
+    demo = tomllib.loads((REPO / "profiles" / "camera-demo-script.toml").read_text())
+    seg = next(s for s in demo["segment"] if s["label"] == "3")
+    bgr = cv2.imread(str(shared_data / "hand-photos" / seg["file"]))
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    r = runtime_recogniser(MODELS / "hand-fusion", "int8")
+    p = r.predict(rgb)
+    hand = tracker_for(MODELS / "hand-fusion").process_one(rgb)
+    assert hand is not None and r.last_hand is not None
+    fused = load_recogniser(MODELS / "hand-fusion", "int8").predict_view(HandView(rgb, hand))
+    assert fused is not None
+    assert p[:-1] == pytest.approx(fused, abs=1e-6) and p[-1] == 0
+    assert r.classes[int(np.argmax(p))] == "3"
+    assert "1 frames, 1 with a hand" in r.run_summary()
