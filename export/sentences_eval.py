@@ -176,7 +176,7 @@ def calibration_confusion(manifest_path: Path, cal: Sequence[Recording], classes
         folder = calibrate(manifest, fit, tuple(classes), tmp / f"cv-{held[0]}-{held[1]}",
                            CalibrationConfig(threads=threads), log=lambda s: None)
         clf = Classifier.from_manifest(folder.out, variant, threads=threads, force=True)
-        pred, y, _ = predict_recordings(clf, test)
+        pred, y, *_ = predict_recordings(clf, test)
         np.add.at(counts, (y, pred), 1.0)
     return Confusion(tuple(classes), counts, "cross-validation inside the calibration cycles")
 
@@ -269,7 +269,7 @@ def prepare_person(manifest: Manifest, ds: Dataset, person: str, settings: Sente
         confusion: Confusion | None = calibration_confusion(
             manifest.path, cal, classes, tmp / f"{person}-cv", variant, threads)
     elif confusion_source == "calibration-fit":
-        pred, y, _ = predict_recordings(clf, cal)
+        pred, y, *_ = predict_recordings(clf, cal)
         confusion = Confusion.from_predictions(y, pred, classes, "calibration fit")
     else:
         confusion = None
@@ -365,7 +365,7 @@ def shipped_confusion(model: str | Path, ds: Dataset, persons: Sequence[str], va
     """The confusion counts of the model as shipped on every window of ``persons`` (the
     numbers behind the export report's cross-subject confusion matrix)."""
     clf = Classifier.from_manifest(model, variant, threads=threads, force=True)
-    pred, y, _ = predict_recordings(clf, ds.select(persons))
+    pred, y, *_ = predict_recordings(clf, ds.select(persons))
     return Confusion.from_predictions(
         y, pred, ds.classes, f"{Path(model).name} {variant} as shipped, every window of "
                              f"{', '.join(persons)} ({ds.root.name})")

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import tomllib
 from test_e2e_run import edge_run, ros_probe
@@ -205,3 +206,33 @@ def test_the_sweep_never_chooses_more_wrong_commands_than_the_current_settings()
     assert choose_setting([riskier, better, fewer_repeats], current) is fewer_repeats
     assert choose_setting([riskier], current) is current
     assert choose_setting([row("same", 0.93, 0.0, 0.06)], current) is current
+
+
+def test_prepare_person_calibrates_counts_confusions_inside_calibration_and_spells(
+        myo_root: Path, tmp_path: Path) -> None:
+    """The evaluator's per-person step on real EMG: the confusions are counted on the
+    calibration cycles only (each window once, the cycle left out of each calibration), and
+    the model runs over the spelled test stream."""
+    from edge.manifest import load_manifest
+    from edge.sentences import load_codebook
+    from export.data import load_dataset, windows_of
+    from export.sentences_eval import load_script, prepare_person
+
+    manifest = load_manifest(MANIFEST)
+    ds = load_dataset(myo_root, channels=manifest.preprocessing.channels)
+    table = tomllib.loads((SENTENCES / "emg-signs.toml").read_text(encoding="utf-8"))
+    settings = sentence_settings_from_dict(table["sentences"])
+    codebook = load_codebook(SENTENCES / settings.codebook)
+    script_file = tmp_path / "script.toml"
+    script_file.write_text('[[sentence]]\ncommand = "get_T"\nstate = "idle"\n', encoding="utf-8")
+    script = load_script(script_file, codebook)
+    stream = prepare_person(manifest, ds, "Female2", settings, codebook, script, tmp_path,
+                            calibration_cycles=(0, 1), calibration_session=None,
+                            variant="int8", confusion_source="calibration-cv", threads=1)
+    _, y, _ = windows_of(ds.select(["Female2"], None, [0, 1]), manifest.preprocessing)
+    assert stream.confusion is not None
+    assert stream.confusion.counts.sum() == len(y)
+    assert stream.confusion.counts.sum(axis=1).tolist() == np.bincount(y, minlength=7).tolist()
+    (sentence,) = stream.sentences
+    assert sentence.command == "get_T"
+    assert stream.probabilities.shape == (len(stream.t_ns), 7)
