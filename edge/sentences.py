@@ -12,7 +12,8 @@ symbols (EMG gestures today, camera hand shapes later).
    been held ``min_sign_s``. An accepted label the profile maps to no sign and not to rest is
    the unreadable sign ``UNKNOWN`` ("?"). A sentence starts with the first sign after rest
    (rest stands in for the paper's "hand lowered"), and ends after ``end_rest_s`` without a
-   sign, at once on the explicit end sign (if the profile has one), or when it grows longer
+   sign (a gesture held shorter than ``min_sign_s`` is none and does not keep the sentence
+   open), at once on the explicit end sign (if the profile has one), or when it grows longer
    than ``max_signs``. A held sign counts once, and so does a sign re-accepted after a
    flicker: no code has the same sign twice in a row (``Codebook`` refuses one), so a
    doubled sign can only be a hold.
@@ -489,7 +490,9 @@ class Segmenter:
 
     ``update`` takes, per window, the sign symbol the decision layer holds (None for no sign:
     rest or nothing accepted), whether that window is an accepted rest, and whether it is the
-    end sign.
+    end sign. A gesture held shorter than ``min_sign_s`` is no sign: it neither enters the
+    sentence nor keeps the sentence open (only a sign that counts restarts the ``end_rest_s``
+    clock), so a twitch during the rest after a sentence cannot join it to the next one.
     """
 
     def __init__(self, end_rest_s: float, max_signs: int, min_sign_s: float = 0.0) -> None:
@@ -522,20 +525,24 @@ class Segmenter:
                 self._armed = False  # the next sentence waits for the hand to go down
                 return self._close(t_ns, "end sign")
             return None
-        if sign is None:
+        if sign is None and rest:
             # Rest ends a hold; an uncertain window (nothing accepted) does not: a flicker in
             # the middle of a held sign must not make it count twice or start its hold anew.
-            if rest:
-                self._held = None
-                self._armed = True
+            self._held = None
+            self._armed = True
+        if sign is not None and sign != self._held:
+            self._held, self._held_since_ns, self._held_counted = sign, t_ns, False
+        if sign is None or t_ns - self._held_since_ns < self.min_sign_ns:
+            # No sign (yet): rest, an uncertain window, or a hold shorter than min_sign_s (a
+            # transition between two gestures, or a twitch at rest). Replayed real EMG has
+            # 0.1-0.3 s bursts of a gesture inside neutral recordings; when they restarted the
+            # clock, 2 s of rest did not end the sentence and the next one joined it.
             if self._signs and t_ns - self._last_sign_ns >= self.end_rest_ns:
                 self._armed = True
                 return self._close(t_ns, "rest")
             return None
         self._last_sign_ns = t_ns
-        if sign != self._held:
-            self._held, self._held_since_ns, self._held_counted = sign, t_ns, False
-        if self._held_counted or t_ns - self._held_since_ns < self.min_sign_ns:
+        if self._held_counted:
             return None
         self._held_counted = True
         if not self._signs:

@@ -137,6 +137,23 @@ def test_a_sign_must_be_held_min_sign_s() -> None:
     assert [o.signs for o in out] == [("4", "1")]
 
 
+def test_a_twitch_shorter_than_min_sign_s_does_not_keep_the_sentence_open() -> None:
+    """Real neutral recordings hold 0.1-0.3 s bursts of a gesture; the rest after a sentence
+    must still end it, so the next sentence does not join it."""
+    seg = Segmenter(end_rest_s=1.0, max_signs=4, min_sign_s=0.4)
+    # Sign 4, then rest with a 0.3 s twitch of sign 2 every 0.7 s: no stretch of rest between
+    # twitches is 1 s long, but no twitch is a sign either.
+    steps: list[tuple[str | None, int]] = [(None, 4), ("4", 40)]
+    steps += [(None, 16), ("2", 12)] * 4 + [(None, 4)]
+    out, t = feed(seg, steps)
+    assert [(o.signs, o.ended_by) for o in out] == [(("4",), "rest")]
+    # 1 s after the last window of sign 4: 40 windows of it from t = 0.125 s.
+    assert out[0].t_end_ns == (4 + 40) * 25 * MS + 1000 * MS
+    # The next sentence starts on its own.
+    out, _ = feed(seg, [("1", 40), (None, 60)], t0=t)
+    assert [o.signs for o in out] == [("1",)]
+
+
 def test_a_too_long_sequence_is_cut_and_asks_to_repeat(codebook: Codebook) -> None:
     lay = layer(codebook, max_signs=4)
     out, _ = feed(lay, [("neutral", 4)] + [(g, 20) for g in ("radial_deviation",
