@@ -1007,6 +1007,9 @@ def score_sentences(script: Sequence[ScriptedSentence], events: Sequence[Sentenc
     nothing wrong was done, *missed* if it gave no event. Events outside every interval are
     counted as ``spurious`` (and a spurious command as ``spurious_commands``). Sign accuracy:
     1 - edit distance / code length of the first event's observed signs, summed over sentences.
+    ``signs_right_rate``: sentences given as one event whose observed signs are exactly the
+    code, i.e. every sign read right. It bounds what a layer that never guesses can reach;
+    only word correction (a likely confusion undone) gets above it.
     """
     ordered = sorted(script, key=lambda s: s.t_start_ns)
     buckets: list[list[SentenceEvent]] = [[] for _ in ordered]
@@ -1019,7 +1022,7 @@ def score_sentences(script: Sequence[ScriptedSentence], events: Sequence[Sentenc
         else:
             spurious.append(e)
     outcome = {"right": 0, "wrong": 0, "repeat": 0, "missed": 0}
-    corrected_right = 0
+    corrected_right = signs_right = 0
     sign_errors = sign_total = 0
     rows = []
     for s, evs in zip(ordered, buckets, strict=True):
@@ -1037,6 +1040,7 @@ def score_sentences(script: Sequence[ScriptedSentence], events: Sequence[Sentenc
             result = "missed"
         outcome[result] += 1
         observed = evs[0].signs if evs else ()
+        signs_right += len(evs) == 1 and observed == code
         sign_errors += min(len(code), _edit_distance(observed, code))
         rows.append({"command": s.command, "state": s.state, "result": result,
                      "events": [e.to_json() for e in evs]})
@@ -1050,6 +1054,7 @@ def score_sentences(script: Sequence[ScriptedSentence], events: Sequence[Sentenc
         "missed_rate": rate(outcome["missed"]),
         "corrected_right": corrected_right,
         "sign_accuracy": 1.0 - sign_errors / sign_total if sign_total else float("nan"),
+        "signs_right_rate": rate(signs_right),
         "counts": outcome,
         "spurious": len(spurious),
         "spurious_commands": sum(not e.repeat for e in spurious),

@@ -216,7 +216,8 @@ def evaluate_sentences_per_user(model: str | Path, ds: Dataset, persons: Sequenc
                 f"{score['repeat_rate'] * 100:.1f} % repeat, "
                 f"{score['wrong_command_rate'] * 100:.1f} % wrong, "
                 f"{score['missed_rate'] * 100:.1f} % missed; signs "
-                f"{score['sign_accuracy'] * 100:.1f} % ({score['sentences']} sentences, "
+                f"{score['sign_accuracy'] * 100:.1f} %, every sign right in "
+                f"{score['signs_right_rate'] * 100:.1f} % ({score['sentences']} sentences, "
                 f"{score['corrected_right']} right after correction)")
     pooled = pooled_score(streams, settings, settings_base, decision_cfg, codebook)
     for p in per_person.values():
@@ -343,7 +344,7 @@ def sweep_sentences(model: str | Path, ds: Dataset, persons: Sequence[str],
 def _sweep_row(changed: Mapping[str, Any], pooled: Mapping[str, Any]) -> dict[str, Any]:
     return {"settings": dict(changed), **{k: pooled[k] for k in (
         "sentences", "sentence_accuracy", "repeat_rate", "wrong_command_rate", "missed_rate",
-        "sign_accuracy")}}
+        "sign_accuracy", "signs_right_rate")}}
 
 
 def choose_setting(rows: Sequence[Mapping[str, Any]], current: Mapping[str, Any]
@@ -458,7 +459,8 @@ def main(argv: Sequence[str] | None = None,
     print(f"pooled: {p['sentences']} sentences: {p['sentence_accuracy'] * 100:.1f} % right, "
           f"{p['repeat_rate'] * 100:.1f} % repeat, {p['wrong_command_rate'] * 100:.2f} % wrong "
           f"command, {p['missed_rate'] * 100:.1f} % missed; per-sign accuracy "
-          f"{p['sign_accuracy'] * 100:.1f} %; spurious events {p['spurious']}")
+          f"{p['sign_accuracy'] * 100:.1f} %, every sign right in "
+          f"{p['signs_right_rate'] * 100:.1f} % of sentences; spurious events {p['spurious']}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     return 0

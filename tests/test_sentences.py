@@ -421,6 +421,10 @@ def test_score_counts_right_wrong_repeat_and_missed(codebook: Codebook) -> None:
     # signs: T right (0 errors), yes vs 3 4 5 (1 sign, capped at 1), no missed (1),
     # place_hand vs 4 1 (1 of 2): 3 errors in 6 signs.
     assert r["sign_accuracy"] == pytest.approx(0.5)
+    assert r["signs_right_rate"] == 0.25  # only get_T was read sign for sign
+    # A sentence read right but split in two events is not every sign right in one sentence.
+    split = [ev(1 * s, None, ("2",)), ev(2 * s, "get_T", ("2", "1"))]
+    assert score_sentences(script[:1], split, codebook)["signs_right_rate"] == 0.0
 
 
 def test_settings_is_a_plain_dataclass_for_the_profile_loader() -> None:
