@@ -28,9 +28,9 @@ symbols (EMG gestures today, camera hand shapes later).
 4. **Output** (``SentenceEvent``): one record per sentence, JSON-ready for the events topic and
    the ``--events`` file. ``SentenceSink`` adapts the layer to the pipeline's ``CommandSink``.
 
-``replay_sentences`` + ``score_sentences`` are the evaluator behind ``edge-eval --pipeline
-sentences`` (``export.sentences_eval``): sentence accuracy, repeat rate and wrong-command rate
-on top of per-sign accuracy.
+``replay_sentences`` (or ``replay_verdicts``) + ``score_sentences`` are the evaluator behind
+``edge-eval --pipeline sentences`` (``export.sentences_eval``): sentence accuracy, repeat rate
+and wrong-command rate on top of per-sign accuracy.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import math
 import shutil
 import subprocess
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -979,19 +979,29 @@ def replay_sentences(t_ns: np.ndarray, probabilities: np.ndarray, layer: Sentenc
     Before the first window of each scripted sentence the layer is put in the sentence's
     state, as the dialogue would have it. Returns every event. CPU only, no blocking.
     """
+    return replay_verdicts((decision.update(t, p) for t, p in
+                            zip(t_ns.tolist(), probabilities, strict=True)), layer, script)
+
+
+def replay_verdicts(verdicts: Iterable[Verdict], layer: SentenceLayer,
+                    script: Sequence[ScriptedSentence]) -> list[SentenceEvent]:
+    """``replay_sentences`` from the decision layer's verdicts, which do not depend on the
+    sentence settings: a settings sweep computes them once per person and replays only this."""
     events: list[SentenceEvent] = []
     starts = sorted(script, key=lambda s: s.t_start_ns)
     k = 0
-    for t, p in zip(t_ns.tolist(), probabilities, strict=True):
-        while k < len(starts) and t >= starts[k].t_start_ns:
+    last_t: int | None = None
+    for verdict in verdicts:
+        last_t = verdict.t_ns
+        while k < len(starts) and last_t >= starts[k].t_start_ns:
             if not layer.segmenter.in_sentence:
                 layer.set_state(starts[k].state)
             k += 1
-        event = layer.update_verdict(decision.update(t, p))
+        event = layer.update_verdict(verdict)
         if event is not None:
             events.append(event)
-    if len(t_ns):
-        last = layer.finish(int(t_ns[-1]))
+    if last_t is not None:
+        last = layer.finish(int(last_t))
         if last is not None:
             events.append(last)
     return events

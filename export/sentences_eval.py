@@ -24,14 +24,14 @@ import json
 import sys
 import tempfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from edge.config import build, read_toml
-from edge.decision import DecisionConfig, DecisionLayer, DecisionSettings
+from edge.decision import DecisionConfig, DecisionLayer, DecisionSettings, Verdict
 from edge.errors import ConfigError, DatasetError, GestureEdgeError
 from edge.inference import Classifier
 from edge.manifest import Manifest, load_manifest
@@ -45,7 +45,7 @@ from edge.sentences import (
     SentenceSettings,
     build_layer,
     load_codebook,
-    replay_sentences,
+    replay_verdicts,
     score_sentences,
     sentence_settings_from_dict,
 )
@@ -238,13 +238,22 @@ class PersonStream:
     t_ns: np.ndarray
     probabilities: np.ndarray
     sentences: list[ScriptedSentence]
+    # The decision layer's verdicts of every window and the settings they came from: they do
+    # not depend on the sentence settings, and they are most of a replay's time.
+    _verdicts: tuple[DecisionConfig, list[Verdict]] | None = field(default=None, repr=False)
+
+    def verdicts(self, decision_cfg: DecisionConfig) -> list[Verdict]:
+        if self._verdicts is None or self._verdicts[0] != decision_cfg:
+            decision = DecisionLayer(decision_cfg)
+            self._verdicts = (decision_cfg, [decision.update(t, p) for t, p in zip(
+                self.t_ns.tolist(), self.probabilities, strict=True)])
+        return self._verdicts[1]
 
     def events(self, settings: SentenceSettings, base: Path, decision_cfg: DecisionConfig
                ) -> list[SentenceEvent]:
         layer = build_layer(settings, decision_cfg.labels, base=base, decision=decision_cfg,
                             confusion=self.confusion)
-        return replay_sentences(self.t_ns, self.probabilities, layer,
-                                DecisionLayer(decision_cfg), self.sentences)
+        return replay_verdicts(self.verdicts(decision_cfg), layer, self.sentences)
 
     def score(self, settings: SentenceSettings, base: Path, decision_cfg: DecisionConfig,
               codebook: Codebook) -> dict[str, Any]:
@@ -283,18 +292,28 @@ def pooled_score(streams: Sequence[PersonStream], settings: SentenceSettings, ba
                  decision_cfg: DecisionConfig, codebook: Codebook) -> dict[str, Any]:
     """Every person's sentences scored together, on one time line so that the intervals of
     different persons never overlap."""
+    return score_streams(streams, settings, base, decision_cfg, codebook)[0]
+
+
+def score_streams(streams: Sequence[PersonStream], settings: SentenceSettings, base: Path,
+                  decision_cfg: DecisionConfig, codebook: Codebook
+                  ) -> tuple[dict[str, Any], dict[str, dict[str, int]]]:
+    """``pooled_score`` and each person's outcome counts, from one replay per person."""
     script: list[ScriptedSentence] = []
     events: list[SentenceEvent] = []
+    per_person: dict[str, dict[str, int]] = {}
     shift = 0
     for st in streams:
+        own = st.events(settings, base, decision_cfg)
+        per_person[st.person] = score_sentences(st.sentences, own, codebook)["counts"]
         script += [ScriptedSentence(s.command, s.state, s.t_start_ns + shift, s.t_end_ns + shift)
                    for s in st.sentences]
         events += [replace(e, t_ns=e.t_ns + shift, t_start_ns=e.t_start_ns + shift)
-                   for e in st.events(settings, base, decision_cfg)]
+                   for e in own]
         shift += int(st.t_ns[-1]) + 10**12
     pooled = score_sentences(script, events, codebook)
     pooled.pop("rows")
-    return pooled
+    return pooled, per_person
 
 
 def sweep_sentences(model: str | Path, ds: Dataset, persons: Sequence[str],
@@ -303,18 +322,22 @@ def sweep_sentences(model: str | Path, ds: Dataset, persons: Sequence[str],
                     calibration_cycles: Sequence[int] = (0, 1),
                     calibration_session: str | None = None, variant: str = "int8",
                     confusion_source: str = "calibration-cv", threads: int = 2,
-                    log: Log = print) -> dict[str, Any]:
+                    folds: int = 0, log: Log = print) -> dict[str, Any]:
     """Compare sentence settings (every combination of ``grid``: field -> values) on
     ``persons``, pooled; for choosing settings on people who are not test people.
 
-    Each person is calibrated once (``prepare_person``); each setting then costs one replay
-    of the decision and sentence layers (seconds). The choice (``choose_setting``): no more
-    wrong commands than ``settings`` give, then the most sentences right, then the fewest
-    repeats. Blocks for the whole sweep.
+    Each person is calibrated once (``prepare_person``) and run through the decision layer
+    once; each setting then costs one replay of the sentence layer (well under a second per
+    person). The choice (``choose_setting``): no more wrong commands than ``settings`` give,
+    then the most sentences right, then the fewest repeats. With ``folds`` >= 2 the rule is
+    also cross-validated over persons (``cross_validate_choice``). Blocks for the whole sweep.
     """
     unknown = sorted(set(grid) - set(SentenceSettings.__dataclass_fields__))
     if unknown:
         raise ConfigError(f"grid names {unknown}, not [sentences] fields")
+    if folds == 1 or folds < 0 or folds > len(persons):
+        raise ConfigError(f"--folds {folds}; allowed: 0 (no cross-validation) or 2 .. the "
+                          f"number of persons ({len(persons)})")
     manifest = load_manifest(model)
     decision_cfg = profile_decision_config(profile_path, tuple(ds.classes))
     codebook = load_codebook(settings.resolve(settings.codebook, settings_base))
@@ -326,25 +349,72 @@ def sweep_sentences(model: str | Path, ds: Dataset, persons: Sequence[str],
                                   confusion_source=confusion_source, threads=threads)
                    for person in persons]
     names = sorted(grid)
-    current = _sweep_row({}, pooled_score(streams, settings, settings_base, decision_cfg,
-                                          codebook))
+    current = _sweep_row({}, *score_streams(streams, settings, settings_base, decision_cfg,
+                                            codebook))
     rows = []
     for values in itertools.product(*(grid[n] for n in names)):
         changed = dict(zip(names, values, strict=True))
         trial = replace(settings, **changed)  # validated by SentenceSettings itself
-        p = pooled_score(streams, trial, settings_base, decision_cfg, codebook)
-        rows.append(_sweep_row(changed, p))
-        log(f"  {changed}: {p['sentence_accuracy'] * 100:.1f} % right, "
-            f"{p['wrong_command_rate'] * 100:.2f} % wrong, {p['repeat_rate'] * 100:.1f} % "
-            f"repeat, {p['missed_rate'] * 100:.1f} % missed")
-    return {"persons": list(persons), "rows": rows, "current": current,
-            "choice": choose_setting(rows, current), "grid": dict(grid)}
+        row = _sweep_row(changed, *score_streams(streams, trial, settings_base, decision_cfg,
+                                                 codebook))
+        rows.append(row)
+        log(f"  {changed}: {row['sentence_accuracy'] * 100:.1f} % right, "
+            f"{row['wrong_command_rate'] * 100:.2f} % wrong, {row['repeat_rate'] * 100:.1f} % "
+            f"repeat, {row['missed_rate'] * 100:.1f} % missed")
+    out = {"persons": list(persons), "rows": rows, "current": current,
+           "choice": choose_setting(rows, current), "grid": dict(grid)}
+    if folds:
+        out["cross_validation"] = cross_validate_choice(rows, current, folds)
+    return out
 
 
-def _sweep_row(changed: Mapping[str, Any], pooled: Mapping[str, Any]) -> dict[str, Any]:
+def _sweep_row(changed: Mapping[str, Any], pooled: Mapping[str, Any],
+               per_person: Mapping[str, Mapping[str, int]]) -> dict[str, Any]:
     return {"settings": dict(changed), **{k: pooled[k] for k in (
         "sentences", "sentence_accuracy", "repeat_rate", "wrong_command_rate", "missed_rate",
-        "sign_accuracy", "signs_right_rate")}}
+        "sign_accuracy", "signs_right_rate")}, "per_person": {p: dict(c) for p, c in
+                                                             per_person.items()}}
+
+
+def _rates(counts: Mapping[str, int]) -> dict[str, Any]:
+    n = sum(counts.values())
+    return {"sentences": n, **{name: counts[k] / n if n else float("nan") for name, k in (
+        ("sentence_accuracy", "right"), ("repeat_rate", "repeat"),
+        ("wrong_command_rate", "wrong"), ("missed_rate", "missed"))}}
+
+
+def _rates_of(row: Mapping[str, Any], persons: Sequence[str]) -> dict[str, Any]:
+    """A sweep row's rates over ``persons`` only, from its per-person counts."""
+    total = {k: sum(row["per_person"][p][k] for p in persons)
+             for k in ("right", "wrong", "repeat", "missed")}
+    return {"settings": row["settings"], **_rates(total)}
+
+
+def cross_validate_choice(rows: Sequence[Mapping[str, Any]], current: Mapping[str, Any],
+                          folds: int) -> dict[str, Any]:
+    """How the sweep's choice does on persons it was not made on.
+
+    The persons (sorted) are dealt into ``folds`` parts; for each part ``choose_setting``
+    chooses on the other persons, and the chosen setting and the current one are scored on
+    the part. ``chosen`` and ``current`` pool those held-out scores: if ``chosen`` is not
+    better than ``current``, the sweep's choice is fitting its persons, not the task.
+    """
+    persons = sorted(current["per_person"])
+    parts = [persons[i::folds] for i in range(folds)]
+    held: dict[str, dict[str, int]] = {"chosen": {}, "current": {}}
+    out_folds = []
+    for part in parts:
+        fit = [p for p in persons if p not in part]
+        choice = choose_setting([_rates_of(r, fit) for r in rows], _rates_of(current, fit))
+        row = next((r for r in rows if r["settings"] == choice["settings"]), current)
+        for name, r in (("chosen", row), ("current", current)):
+            for k in ("right", "wrong", "repeat", "missed"):
+                held[name][k] = held[name].get(k, 0) + sum(r["per_person"][p][k] for p in part)
+        out_folds.append({"held_out": part, "choice": dict(choice["settings"]),
+                          "held_out_chosen": _rates_of(row, part),
+                          "held_out_current": _rates_of(current, part)})
+    return {"folds": out_folds, "chosen": _rates(held["chosen"]),
+            "current": _rates(held["current"])}
 
 
 def choose_setting(rows: Sequence[Mapping[str, Any]], current: Mapping[str, Any]
@@ -370,6 +440,11 @@ def shipped_confusion(model: str | Path, ds: Dataset, persons: Sequence[str], va
     return Confusion.from_predictions(
         y, pred, ds.classes, f"{Path(model).name} {variant} as shipped, every window of "
                              f"{', '.join(persons)} ({ds.root.name})")
+
+
+def _rate_line(r: Mapping[str, Any]) -> str:
+    return (f"{r['sentence_accuracy'] * 100:.1f} % right, {r['wrong_command_rate'] * 100:.2f} % "
+            f"wrong, {r['repeat_rate'] * 100:.1f} % repeat")
 
 
 def confusion_text(conf: Confusion) -> str:
@@ -411,6 +486,9 @@ def main(argv: Sequence[str] | None = None,
     ap.add_argument("--grid", type=Path,
                     help="TOML [grid] table of [sentences] field = [values]: compare every "
                          "combination on --persons (never the test persons) instead")
+    ap.add_argument("--folds", type=int, default=4,
+                    help="with --grid: cross-validate the choice over this many parts of "
+                         "--persons (0: do not)")
     args = ap.parse_args(argv)
     try:
         if args.write_confusion is None:  # checked before the (slow) dataset is read
@@ -443,8 +521,12 @@ def main(argv: Sequence[str] | None = None,
                 args.model, ds, persons, settings, args.sentences.parent, args.profile,
                 args.script, grid, calibration_cycles=cycles,
                 calibration_session=args.calibration_session, variant=args.variant,
-                confusion_source=args.confusion, threads=args.threads)
-            print(f"choice: {sweep['choice']}")
+                confusion_source=args.confusion, threads=args.threads, folds=args.folds)
+            print(f"choice: {_rates_of(sweep['choice'], sweep['persons'])}")
+            if "cross_validation" in sweep:
+                cv = sweep["cross_validation"]
+                print(f"cross-validated over {args.folds} parts of the persons: chosen "
+                      f"{_rate_line(cv['chosen'])}; current {_rate_line(cv['current'])}")
             if args.json:
                 args.json.write_text(json.dumps(sweep, indent=2, sort_keys=True) + "\n")
             return 0

@@ -236,3 +236,50 @@ def test_prepare_person_calibrates_counts_confusions_inside_calibration_and_spel
     (sentence,) = stream.sentences
     assert sentence.command == "get_T"
     assert stream.probabilities.shape == (len(stream.t_ns), 7)
+
+
+def test_cross_validation_exposes_a_choice_that_only_fits_the_persons_it_was_made_on() -> None:
+    from export.sentences_eval import cross_validate_choice
+
+    def row(name: str, per_person: dict[str, tuple[int, int, int]]) -> dict[str, Any]:
+        return {"settings": {"x": name} if name else {},
+                "per_person": {p: {"right": r, "wrong": w, "repeat": q, "missed": 0}
+                               for p, (r, w, q) in per_person.items()}}
+
+    current = row("", {p: (90, 0, 10) for p in ("P1", "P2", "P3", "P4")})
+    # Better on P1-P3, but it guesses on P4: chosen only when P4 is the held-out person.
+    fitted = row("fitted", {"P1": (95, 0, 5), "P2": (95, 0, 5), "P3": (95, 0, 5),
+                            "P4": (50, 20, 30)})
+    cv = cross_validate_choice([fitted], current, 4)
+    assert [f["choice"] for f in cv["folds"]] == [{}, {}, {}, {"x": "fitted"}]
+    assert cv["chosen"]["sentence_accuracy"] == 320 / 400
+    assert cv["chosen"]["wrong_command_rate"] == 20 / 400
+    assert cv["current"]["sentence_accuracy"] == 360 / 400
+    assert cv["current"]["wrong_command_rate"] == 0.0
+
+
+def test_a_person_stream_replays_cached_verdicts_like_a_fresh_decision_layer() -> None:
+    from edge.decision import DecisionLayer
+    from edge.sentences import ScriptedSentence, build_layer, replay_sentences
+    from export.sentences_eval import PersonStream, profile_decision_config
+
+    labels = ("neutral", "radial_deviation", "wrist_flexion", "ulnar_deviation",
+              "wrist_extension", "hand_close", "hand_open")
+    decision_cfg = profile_decision_config(REPO / "profiles" / "dev-2core.toml", labels)
+    # Rest, sign 2 then sign 1 (get_T) for 1.5 s each, rest: windows every 25 ms.
+    runs = [(0, 60), (2, 60), (1, 60), (0, 100)]
+    probs = np.concatenate([np.tile(np.eye(7)[k] * 0.94 + 0.01, (n, 1)) for k, n in runs])
+    t = np.arange(len(probs), dtype=np.int64) * 25_000_000
+    script = [ScriptedSentence("get_T", "idle", 60 * 25_000_000, len(probs) * 25_000_000)]
+    table = tomllib.loads((SENTENCES / "emg-signs.toml").read_text(encoding="utf-8"))
+    settings = sentence_settings_from_dict(table["sentences"])
+    stream = PersonStream("P", "test", None, t, probs, script)
+    first = stream.events(settings, SENTENCES, decision_cfg)
+    fresh = replay_sentences(t, probs, build_layer(settings, labels, base=SENTENCES,
+                                                   decision=decision_cfg),
+                             DecisionLayer(decision_cfg), script)
+    assert [e.sentence for e in first] == ["get_T"]
+    assert first == fresh
+    cached = stream.verdicts(decision_cfg)
+    assert stream.verdicts(decision_cfg) is cached  # computed once per decision setting
+    assert stream.events(settings, SENTENCES, decision_cfg) == first
