@@ -442,6 +442,15 @@ def shipped_confusion(model: str | Path, ds: Dataset, persons: Sequence[str], va
                              f"{', '.join(persons)} ({ds.root.name})")
 
 
+def _without_per_person(sweep: Mapping[str, Any]) -> dict[str, Any]:
+    """The sweep for its JSON file: the rows' per-person counts (16 persons x hundreds of
+    settings) are what the cross-validation section summarises, so they are left out."""
+    def strip(row: Mapping[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in row.items() if k != "per_person"}
+    return {**sweep, "rows": [strip(r) for r in sweep["rows"]], "current": strip(sweep["current"]),
+            "choice": strip(sweep["choice"])}
+
+
 def _rate_line(r: Mapping[str, Any]) -> str:
     return (f"{r['sentence_accuracy'] * 100:.1f} % right, {r['wrong_command_rate'] * 100:.2f} % "
             f"wrong, {r['repeat_rate'] * 100:.1f} % repeat")
@@ -528,7 +537,8 @@ def main(argv: Sequence[str] | None = None,
                 print(f"cross-validated over {args.folds} parts of the persons: chosen "
                       f"{_rate_line(cv['chosen'])}; current {_rate_line(cv['current'])}")
             if args.json:
-                args.json.write_text(json.dumps(sweep, indent=2, sort_keys=True) + "\n")
+                args.json.write_text(json.dumps(_without_per_person(sweep), indent=2,
+                                                sort_keys=True) + "\n")
             return 0
         result = evaluate_sentences_per_user(
             args.model, ds, persons, settings, args.sentences.parent, args.profile,
