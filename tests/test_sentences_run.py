@@ -283,3 +283,20 @@ def test_a_person_stream_replays_cached_verdicts_like_a_fresh_decision_layer() -
     cached = stream.verdicts(decision_cfg)
     assert stream.verdicts(decision_cfg) is cached  # computed once per decision setting
     assert stream.events(settings, SENTENCES, decision_cfg) == first
+
+
+def test_the_sweep_file_leaves_out_the_per_person_counts_only() -> None:
+    from export.sentences_eval import _without_per_person
+
+    counts = {"P1": {"right": 1, "wrong": 0, "repeat": 0, "missed": 0}}
+    row = {"settings": {"x": 1}, "sentence_accuracy": 1.0, "per_person": counts}
+    current = {"settings": {}, "sentence_accuracy": 0.5, "per_person": counts}
+    sweep = {"persons": ["P1"], "rows": [row], "current": current, "choice": row,
+             "grid": {"x": [1]}, "cross_validation": {"folds": []}}
+    out = _without_per_person(sweep)
+    assert out["rows"] == [{"settings": {"x": 1}, "sentence_accuracy": 1.0}]
+    assert out["current"] == {"settings": {}, "sentence_accuracy": 0.5}
+    assert out["choice"] == out["rows"][0]
+    assert {k: out[k] for k in ("persons", "grid", "cross_validation")} == {
+        k: sweep[k] for k in ("persons", "grid", "cross_validation")}
+    assert "per_person" in row  # the sweep itself is not changed
