@@ -12,7 +12,8 @@ symbols (EMG gestures today, camera hand shapes later).
    been held ``min_sign_s``. An accepted label the profile maps to no sign and not to rest is
    the unreadable sign ``UNKNOWN`` ("?"). A sentence starts with the first sign after rest
    (rest stands in for the paper's "hand lowered"), and ends after ``end_rest_s`` without a
-   sign, at once on the explicit end sign (if the profile has one), or when it grows longer
+   sign (a gesture held shorter than ``min_sign_s`` is none and does not keep the sentence
+   open), at once on the explicit end sign (if the profile has one), or when it grows longer
    than ``max_signs``. A held sign counts once, and so does a sign re-accepted after a
    flicker: no code has the same sign twice in a row (``Codebook`` refuses one), so a
    doubled sign can only be a hold.
@@ -27,9 +28,9 @@ symbols (EMG gestures today, camera hand shapes later).
 4. **Output** (``SentenceEvent``): one record per sentence, JSON-ready for the events topic and
    the ``--events`` file. ``SentenceSink`` adapts the layer to the pipeline's ``CommandSink``.
 
-``replay_sentences`` + ``score_sentences`` are the evaluator behind ``edge-eval --pipeline
-sentences`` (``export.sentences_eval``): sentence accuracy, repeat rate and wrong-command rate
-on top of per-sign accuracy.
+``replay_sentences`` (or ``replay_verdicts``) + ``score_sentences`` are the evaluator behind
+``edge-eval --pipeline sentences`` (``export.sentences_eval``): sentence accuracy, repeat rate
+and wrong-command rate on top of per-sign accuracy.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import math
 import shutil
 import subprocess
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -489,7 +490,9 @@ class Segmenter:
 
     ``update`` takes, per window, the sign symbol the decision layer holds (None for no sign:
     rest or nothing accepted), whether that window is an accepted rest, and whether it is the
-    end sign.
+    end sign. A gesture held shorter than ``min_sign_s`` is no sign: it neither enters the
+    sentence nor keeps the sentence open (only a sign that counts restarts the ``end_rest_s``
+    clock), so a twitch during the rest after a sentence cannot join it to the next one.
     """
 
     def __init__(self, end_rest_s: float, max_signs: int, min_sign_s: float = 0.0) -> None:
@@ -522,20 +525,24 @@ class Segmenter:
                 self._armed = False  # the next sentence waits for the hand to go down
                 return self._close(t_ns, "end sign")
             return None
-        if sign is None:
+        if sign is None and rest:
             # Rest ends a hold; an uncertain window (nothing accepted) does not: a flicker in
             # the middle of a held sign must not make it count twice or start its hold anew.
-            if rest:
-                self._held = None
-                self._armed = True
+            self._held = None
+            self._armed = True
+        if sign is not None and sign != self._held:
+            self._held, self._held_since_ns, self._held_counted = sign, t_ns, False
+        if sign is None or t_ns - self._held_since_ns < self.min_sign_ns:
+            # No sign (yet): rest, an uncertain window, or a hold shorter than min_sign_s (a
+            # transition between two gestures, or a twitch at rest). Replayed real EMG has
+            # 0.1-0.3 s bursts of a gesture inside neutral recordings; when they restarted the
+            # clock, 2 s of rest did not end the sentence and the next one joined it.
             if self._signs and t_ns - self._last_sign_ns >= self.end_rest_ns:
                 self._armed = True
                 return self._close(t_ns, "rest")
             return None
         self._last_sign_ns = t_ns
-        if sign != self._held:
-            self._held, self._held_since_ns, self._held_counted = sign, t_ns, False
-        if self._held_counted or t_ns - self._held_since_ns < self.min_sign_ns:
+        if self._held_counted:
             return None
         self._held_counted = True
         if not self._signs:
@@ -972,19 +979,29 @@ def replay_sentences(t_ns: np.ndarray, probabilities: np.ndarray, layer: Sentenc
     Before the first window of each scripted sentence the layer is put in the sentence's
     state, as the dialogue would have it. Returns every event. CPU only, no blocking.
     """
+    return replay_verdicts((decision.update(t, p) for t, p in
+                            zip(t_ns.tolist(), probabilities, strict=True)), layer, script)
+
+
+def replay_verdicts(verdicts: Iterable[Verdict], layer: SentenceLayer,
+                    script: Sequence[ScriptedSentence]) -> list[SentenceEvent]:
+    """``replay_sentences`` from the decision layer's verdicts, which do not depend on the
+    sentence settings: a settings sweep computes them once per person and replays only this."""
     events: list[SentenceEvent] = []
     starts = sorted(script, key=lambda s: s.t_start_ns)
     k = 0
-    for t, p in zip(t_ns.tolist(), probabilities, strict=True):
-        while k < len(starts) and t >= starts[k].t_start_ns:
+    last_t: int | None = None
+    for verdict in verdicts:
+        last_t = verdict.t_ns
+        while k < len(starts) and last_t >= starts[k].t_start_ns:
             if not layer.segmenter.in_sentence:
                 layer.set_state(starts[k].state)
             k += 1
-        event = layer.update_verdict(decision.update(t, p))
+        event = layer.update_verdict(verdict)
         if event is not None:
             events.append(event)
-    if len(t_ns):
-        last = layer.finish(int(t_ns[-1]))
+    if last_t is not None:
+        last = layer.finish(int(last_t))
         if last is not None:
             events.append(last)
     return events
@@ -1000,6 +1017,9 @@ def score_sentences(script: Sequence[ScriptedSentence], events: Sequence[Sentenc
     nothing wrong was done, *missed* if it gave no event. Events outside every interval are
     counted as ``spurious`` (and a spurious command as ``spurious_commands``). Sign accuracy:
     1 - edit distance / code length of the first event's observed signs, summed over sentences.
+    ``signs_right_rate``: sentences given as one event whose observed signs are exactly the
+    code, i.e. every sign read right. It bounds what a layer that never guesses can reach;
+    only word correction (a likely confusion undone) gets above it.
     """
     ordered = sorted(script, key=lambda s: s.t_start_ns)
     buckets: list[list[SentenceEvent]] = [[] for _ in ordered]
@@ -1012,7 +1032,7 @@ def score_sentences(script: Sequence[ScriptedSentence], events: Sequence[Sentenc
         else:
             spurious.append(e)
     outcome = {"right": 0, "wrong": 0, "repeat": 0, "missed": 0}
-    corrected_right = 0
+    corrected_right = signs_right = 0
     sign_errors = sign_total = 0
     rows = []
     for s, evs in zip(ordered, buckets, strict=True):
@@ -1030,6 +1050,7 @@ def score_sentences(script: Sequence[ScriptedSentence], events: Sequence[Sentenc
             result = "missed"
         outcome[result] += 1
         observed = evs[0].signs if evs else ()
+        signs_right += len(evs) == 1 and observed == code
         sign_errors += min(len(code), _edit_distance(observed, code))
         rows.append({"command": s.command, "state": s.state, "result": result,
                      "events": [e.to_json() for e in evs]})
@@ -1043,6 +1064,7 @@ def score_sentences(script: Sequence[ScriptedSentence], events: Sequence[Sentenc
         "missed_rate": rate(outcome["missed"]),
         "corrected_right": corrected_right,
         "sign_accuracy": 1.0 - sign_errors / sign_total if sign_total else float("nan"),
+        "signs_right_rate": rate(signs_right),
         "counts": outcome,
         "spurious": len(spurious),
         "spurious_commands": sum(not e.repeat for e in spurious),
