@@ -2,6 +2,7 @@
 
     edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--duration S]
              [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet] [--cores 0,1]
+             [--record FILE.mcap]
 
 The sensor is any kind in the sensor registry (``[sensor] kind``): the Myo armband (``myo``,
 with ``--source``) or a camera (``camera``, ``drivers.camera``: picamera2, V4L2 or a replay of
@@ -17,6 +18,10 @@ With ``--source sim`` it starts the simulated armband (``firmware_sim.myo``, HCI
 free loopback port) and, when the profile's ``robots.simulate`` is true, the simulated robots
 (``edge-sim-robots``), both as subprocesses, and ends by itself when the replay script ends.
 
+``--record FILE.mcap`` writes the run as a rosbag2-compatible MCAP file (``app.recording``,
+docs/recording.md): the raw EMG with its arrival stamps, the decisions and every message the
+ROS node published; ``edge-replay FILE.mcap`` runs it again and compares the decisions.
+
 ``--cores 0,1`` pins the runtime (and the simulators it starts, which inherit it) to those cores
 with ``os.sched_setaffinity`` before the model loads, the way ``edge-profile --cores`` measures.
 
@@ -30,6 +35,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import sys
@@ -131,6 +137,23 @@ class RosSink:
             )
         if outcome is not None and outcome.status == "refused":
             raise SafetyError(outcome.detail)
+
+
+class BesideSinks:
+    """A ``CommandSink`` that hands each decision to ``primary`` (the ROS sink), then to every
+    sink beside it (``--record``), whatever the primary did; a refusal still propagates.
+    The sinks beside must only queue: they run on the transmission thread."""
+
+    def __init__(self, primary: Any, beside: list[Any]) -> None:
+        self.primary = primary
+        self.beside = beside
+
+    def send(self, decision: Decision) -> None:
+        try:
+            self.primary.send(decision)
+        finally:
+            for sink in self.beside:
+                sink.send(decision)
 
 
 def sentence_sink(inner: Any, layer: SentenceLayer, profile: Profile, reporter: Reporter,
@@ -257,6 +280,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="do not start or talk to robots (decisions are only printed)")
     ap.add_argument("--quiet", action="store_true", help="print only decisions with a command")
     ap.add_argument("--cores", type=parse_cores, help="pin to these CPU cores, e.g. 0,1")
+    ap.add_argument("--record", type=Path, metavar="FILE.mcap",
+                    help="record the sensor stream, decisions and ROS messages to this MCAP"
+                         " file (docs/recording.md; needs the record extra)")
     # For edge-profile: run another variant / thread count than the profile's (VARIANT:THREADS);
     # forced, so an unfit int8 is measured too (the profiler's recommendation skips it).
     ap.add_argument("--model-override", help=argparse.SUPPRESS)
@@ -333,6 +359,7 @@ def _run(args: argparse.Namespace) -> int:
     node: Any = None
     pipeline: Pipeline | None = None
     events: IO[str] | None = None
+    recorder: Any = None
     robot_stats: Path | None = None
     driver_stopped = False
     status = 0
@@ -343,6 +370,8 @@ def _run(args: argparse.Namespace) -> int:
                     events = st.enter_context(open(args.events, "w", encoding="utf-8"))
                 except OSError as exc:
                     raise ConfigError(f"--events {args.events}: {exc.strerror}") from None
+            if args.record is not None:
+                recorder = _open_recording(args, profile, model, ring, sys.argv)
             sim: Subprocess | None = None
             robots_sim: Subprocess | None = None
             use_robots = not args.no_robots and bool(profile.robots.targets)
@@ -391,6 +420,8 @@ def _run(args: argparse.Namespace) -> int:
                     raise DeviceError(f"the ROS 2 node cannot load ({exc}); install the ros"
                                       " extra or run with --no-robots") from None
                 node = EdgeRosNode(node_config(profile.robots, profile.topics))
+                if recorder is not None:
+                    node.publish_listeners.append(recorder.on_published)
                 node.start()
                 node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
                 sink = RosSink(node, profile.arm.step_limits())
@@ -416,6 +447,8 @@ def _run(args: argparse.Namespace) -> int:
             driver.add_state_listener(reporter.on_sensor_state)
             if sentences is not None:
                 sink = sentence_out = sentence_sink(sink, sentences, profile, reporter, node)
+            if recorder is not None:
+                sink = BesideSinks(sink, [recorder])
             pipeline = Pipeline(
                 acquisition, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
                 queue_depth=profile.pipeline.queue_depth,
@@ -443,6 +476,7 @@ def _run(args: argparse.Namespace) -> int:
             # pipeline drains, then the node closes (stopping the robots once more), then the
             # simulators. Every step runs even when an earlier one failed.
             alive: list[str] = []
+            extra: dict[str, Any] = {}
             steps: list[tuple[str, Any]] = []
             if driver is not None and not driver_stopped:
                 steps.append((f"{sensor_cfg.kind} sensor stop", driver.stop))
@@ -455,6 +489,10 @@ def _run(args: argparse.Namespace) -> int:
                     time.monotonic_ns(), act=False)))
             if node is not None:
                 steps.append(("ROS node close", node.close))
+            if recorder is not None:
+                # After the node: its last stop messages go into the file too.
+                steps.append(("recording close", lambda: _close_recording(
+                    recorder, pipeline, driver, extra)))
             for h in reversed(helpers):
                 # The robots' launcher stops its children in order and writes its stats.
                 steps.append((f"{h.name} stop", lambda h=h: h.close(
@@ -465,7 +503,7 @@ def _run(args: argparse.Namespace) -> int:
             if isinstance(failure, GestureEdgeError):
                 raise failure
             raise ModelError(f"the pipeline failed: {type(failure).__name__}: {failure}")
-        extra: dict[str, Any] = {"model": model.description}
+        extra["model"] = model.description
         if driver is not None and armband:
             s = driver.stats()
             extra["sensor"] = (f"{s.get('samples', 0)} samples, lost notifications "
@@ -482,9 +520,40 @@ def _run(args: argparse.Namespace) -> int:
             extra["simulated robots"] = describe_sim_robots(robot_stats)
         if alive:
             extra["threads not stopped"] = alive
+        if "recording" in extra:
+            extra["recording"] = extra.pop("recording")  # last, after what it recorded
         sys.stdout.write(reporter.summary(pipeline.stats.as_dict(), extra))
         sys.stdout.flush()
     return status
+
+
+def _open_recording(args: argparse.Namespace, profile: Profile, model: ModelInfo,
+                    ring: SampleRing | None, argv: list[str]) -> Any:
+    """The ``--record`` recorder, its file open and its writer thread running."""
+    try:
+        from app.recording import McapRecorder, run_metadata
+    except ImportError as exc:
+        raise ConfigError(f"--record needs the mcap packages ({exc}); install the record"
+                          " extra: pip install '.[record]'") from None
+    if ring is None:
+        print(f"edge-run: warning: --record: {profile.sensor.kind} frames are not recorded yet;"
+              " the decisions and ROS messages are", file=sys.stderr)
+    recorder = McapRecorder(args.record, run_metadata(
+        profile, model=model.description, window=model.window, labels=model.labels,
+        argv=argv), ring=ring, frame_id=str(profile.sensor.kind))
+    recorder.start()
+    return recorder
+
+
+def _close_recording(recorder: Any, pipeline: Pipeline | None, driver: Sensor | None,
+                     extra: dict[str, Any]) -> None:
+    """Close the ``--record`` file with the run's counters; its line goes into the summary."""
+    if pipeline is not None:
+        recorder.final_stats["pipeline"] = json.dumps(pipeline.stats.as_dict())
+    if driver is not None:
+        recorder.final_stats["sensor"] = json.dumps(driver.stats(), default=str)
+    stats = recorder.close()
+    extra["recording"] = stats.line()
 
 
 def _start_sim_robots(profile: Profile, stats: Path) -> Subprocess:

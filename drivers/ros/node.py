@@ -120,6 +120,9 @@ class EdgeRosNode:
         )
         self._previous_handlers: dict[int, Any] = {}
         self.stop_listeners: list[Callable[[str], None]] = []
+        # Called with (topic, message) after every message this node sends (a recorder):
+        # from the publishing thread, so a listener must only queue, never block or raise.
+        self.publish_listeners: list[Callable[[str, Any], None]] = []
 
     # ----------------------------------------------------------------- life cycle
     def __enter__(self) -> EdgeRosNode:
@@ -175,6 +178,7 @@ class EdgeRosNode:
                 from control_msgs.action import ParallelGripperCommand as GripperAction
             self._gripper_action_type = GripperAction
             self._gripper_client = ActionClient(node, GripperAction, cfg.gripper_action)
+            self._gripper_goal_topic = node.resolve_topic_name(f"{cfg.gripper_action}/goal")
         self._events_pub = node.create_publisher(String, cfg.events_topic, qos.EVENTS)
         self._diag_pub = node.create_publisher(DiagnosticArray, cfg.diagnostics_topic, qos.EVENTS)
         self._watchdog_timer = node.create_timer(cfg.watchdog_period_s, self._on_watchdog)
@@ -368,6 +372,10 @@ class EdgeRosNode:
             assert self._executor is not None
             self._executor.create_task(self._on_gripper_wake)
 
+    def _published(self, topic: str, msg: Any) -> None:
+        for listener in self.publish_listeners:
+            listener(topic, msg)
+
     def _after_stop(self, actions: Actions, wait_s: float = 0.0) -> None:
         """For a stop: wait up to ``wait_s`` for the robots' acks, then tell the listeners."""
         if actions.stop_reason is None:
@@ -402,6 +410,8 @@ class EdgeRosNode:
             "t_sent_ns": time.monotonic_ns(),
         }
         future = self._gripper_client.send_goal_async(goal)
+        # An action goal is no topic; a recording keeps it under the action's name.
+        self._published(self._gripper_goal_topic, goal)
         # Each goal's callbacks fill in its own record, so a late answer to a preempted goal
         # never overwrites the newer goal's.
         future.add_done_callback(lambda f: self._on_gripper_goal_response(f, record))
@@ -490,6 +500,7 @@ class EdgeRosNode:
             msg.linear.x = float(v)
             msg.angular.z = float(w)
         self._twist_pub.publish(msg)
+        self._published(self._twist_pub.topic_name, msg)
         with self._lock:
             self._counts["twists"] += 1
 
@@ -503,6 +514,7 @@ class EdgeRosNode:
         point.time_from_start = _duration_msg(motion.duration_s)
         msg.points = [point]
         self._traj_pub.publish(msg)
+        self._published(self._traj_pub.topic_name, msg)
         with self._lock:
             self._counts["trajectories"] += 1
 
@@ -532,12 +544,16 @@ class EdgeRosNode:
             "detail": None if outcome is None else outcome.detail,
             "latency_ms": dict(latency_ms or {}),
         }
-        self._events_pub.publish(String(data=json.dumps(event)))
+        self._publish_event(String(data=json.dumps(event)))
 
     def report_event(self, record: Mapping[str, Any]) -> None:
         """Publish any other event record (e.g. a sentence, ``type`` "sentence") as JSON on
         the events topic. Any thread; does not block. Not a heartbeat: only decisions are."""
-        self._events_pub.publish(String(data=json.dumps(dict(record))))
+        self._publish_event(String(data=json.dumps(dict(record))))
+
+    def _publish_event(self, msg: String) -> None:
+        self._events_pub.publish(msg)
+        self._published(self._events_pub.topic_name, msg)
 
     def publish_diagnostics(
         self,
@@ -594,6 +610,7 @@ class EdgeRosNode:
             status("robots", ok, "commands", {**counts, **robots}),
         ]
         self._diag_pub.publish(msg)
+        self._published(self._diag_pub.topic_name, msg)
 
     # ----------------------------------------------------------------- signals
     def install_signal_handlers(self) -> None:
