@@ -7,7 +7,7 @@ BIN     := $(VENV)/bin
 DATA    ?= ../shared/data
 PROFILE ?= profiles/dev-2core.toml
 STAMP   := $(VENV)/.installed
-EXTRAS  := edge,ros,ros-build,ble,export,dev
+EXTRAS  := edge,ros,ros-build,ble,export,record,dev
 
 .PHONY: venv device-venv ros-prefix doctor run run-camera test export export-hands profile lint clean-venv
 

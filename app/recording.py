@@ -24,6 +24,7 @@ the messages (``t_ns``) for replay.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
@@ -207,7 +208,11 @@ class McapRecorder:
         close the file. Blocks at most ``timeout_s``. Safe to call twice."""
         if not self._closed:
             self._closed = True
-            self._writer.close(timeout_s)
+            ended = self._writer.close(timeout_s)
+            if ended and self._writer.error is not None and self._file is not None:
+                # The write error is what gets reported; closing may fail the same way.
+                with contextlib.suppress(OSError):
+                    self._file.close()
         return self.stats()
 
     def stats(self) -> RecordingStats:

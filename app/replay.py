@@ -393,7 +393,12 @@ def _main(args: argparse.Namespace) -> int:
                   file=sys.stderr)
     profile = load_profile(profile_path)
     replayed, stats = replay(recording, profile, fast=args.fast)
-    result = compare(recording.decisions, replayed)
+    # Windows after the live run's last decision were never judged live (it was stopping):
+    # they are counted, not compared.
+    last = recording.decisions[-1]["t_ns"] if recording.decisions else None
+    after_end = [r for r in replayed if last is not None and r["t_ns"] > last]
+    result = compare(recording.decisions,
+                     [r for r in replayed if last is None or r["t_ns"] <= last])
     t0 = int(recording.chunks[0].t_ns[0])
     if not args.quiet:
         for d in result.differences[:PRINT_DIFFERENCES]:
@@ -407,6 +412,9 @@ def _main(args: argparse.Namespace) -> int:
           f" recorded decisions ({meta.get('model')}), {result.replayed} replayed ({mode},"
           f" profile {profile.path}, model {profile.manifest_path.parent.name}/"
           f"{profile.model.variant})")
+    if after_end:
+        print(f"edge-replay: note: {len(after_end)} windows after the live run's last decision"
+              " (it was stopping) are not compared")
     missing = recording.missing()
     if missing or live.get("skipped_windows") or any((live.get("dropped") or {}).values()):
         print(f"edge-replay: note: the live run skipped {live.get('skipped_windows', 0)} windows"
@@ -425,6 +433,7 @@ def _main(args: argparse.Namespace) -> int:
         doc = {"recording": str(recording.path), "profile": str(profile.path), "mode": mode,
                "recorded": result.recorded, "replayed": result.replayed,
                "by_field": result.by_field(), "recording_missing_samples": missing,
+               "after_end": len(after_end),
                "differences": [d.__dict__ for d in result.differences]}
         args.json.write_text(json.dumps(doc, indent=1, default=str) + "\n", encoding="utf-8")
     return EXIT_DIFFER if result.differences else EXIT_SAME

@@ -183,7 +183,9 @@ class BackgroundWriter(Generic[T]):
                     self._put("poll", chunk)
             if done:
                 break
-        if self._finish is not None and self.error is None:
+        if self.error is not None:
+            return  # not finished: the owner reports the error
+        if self._finish is not None:
             try:
                 self._finish()
             except Exception as exc:  # reported by the owner

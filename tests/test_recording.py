@@ -1,0 +1,222 @@
+"""Recording (``edge-run --record``, ``app.recording``, ``edge.recorder``) and the replay's
+comparison, without processes: message definitions, the ring tap, the bounded writer, a
+stalled disk under a running pipeline, and ``edge-replay``'s matching of decisions."""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.recording import DECISIONS_TOPIC, EMG_TOPIC, STATS_METADATA, McapRecorder
+from app.replay import compare
+from app.run import BesideSinks
+from drivers.ros.msgdefs import SEPARATOR, field_types, message_definition
+from edge.acquisition import RingWindows
+from edge.decision import DecisionConfig, DecisionLayer
+from edge.mapping import DEFAULT_MAPS, SHARED7_LABELS, DriveLimits, GestureMapper
+from edge.pipeline import NullSink, Pipeline
+from edge.recorder import BackgroundWriter, RingTap
+from edge.ringbuffer import SampleRing
+
+WAIT_S = 20.0  # an upper bound for a thread to catch up on a loaded machine; not a speed goal
+
+
+def wait_until(cond: object, what: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not cond():  # type: ignore[operator]
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.002)
+
+
+# ---- message definitions -------------------------------------------------------------------
+
+
+def test_complete_definition_lists_each_used_type_once_after_the_delimiter() -> None:
+    text = message_definition("trajectory_msgs/msg/JointTrajectory")
+    parts = text.split(SEPARATOR + "\n")
+    assert parts[0].rstrip().endswith("JointTrajectoryPoint[] points")
+    names = [p.splitlines()[0] for p in parts[1:]]
+    assert names == ["MSG: std_msgs/msg/Header", "MSG: builtin_interfaces/msg/Time",
+                     "MSG: trajectory_msgs/msg/JointTrajectoryPoint",
+                     "MSG: builtin_interfaces/msg/Duration"]
+
+
+def test_an_action_goal_is_the_first_section_of_the_action_file() -> None:
+    text = message_definition("control_msgs/action/GripperCommand_Goal")
+    assert text.splitlines()[0] == "GripperCommand command"
+    assert "MSG: control_msgs/msg/GripperCommand" in text
+    assert "reached_goal" not in text  # the result and feedback sections are not the goal
+
+
+def test_field_types_skip_primitives_constants_and_bounds() -> None:
+    text = ("# comment\nbyte OK=0\nstring<=8 name\nint32[4] a\nPoint[] pts  # same package\n"
+            "std_msgs/Header header\nfloat64[<=3] b\n")
+    assert field_types(text, "geometry_msgs") == ["geometry_msgs/msg/Point",
+                                                  "std_msgs/msg/Header"]
+
+
+def test_a_missing_definition_names_the_package_to_install() -> None:
+    from edge.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="install the ROS 2 package no_such_msgs"):
+        message_definition("no_such_msgs/msg/Thing")
+
+
+# ---- ring tap and bounded writer -----------------------------------------------------------
+
+
+def test_ring_tap_reads_every_sample_once_and_opens_a_chunk_at_each_gap() -> None:
+    ring = SampleRing(64, 2)
+    tap = RingTap(ring, max_chunk=4)
+    ring.write(np.arange(12).reshape(6, 2), np.arange(6) * 10)
+    ring.mark_gap(3, 55)
+    ring.write(np.arange(4).reshape(2, 2), np.array([60, 70]))
+    chunks = tap.pull()
+    assert [(c.first_index, len(c.t_ns), c.lost_before) for c in chunks] == [
+        (0, 4, 0), (4, 2, 0), (6, 2, 3)]
+    assert chunks[2].gap_t_ns == 55
+    assert tap.pull() == []
+    ring.write(np.zeros((70, 2)), np.arange(70) + 100)  # 78 written, 64 held: 6 unread ones lost
+    chunks = tap.pull()
+    assert tap.overwritten == 6
+    assert chunks[0].first_index == 14
+    assert sum(len(c.t_ns) for c in chunks) == 64
+
+
+def test_a_stalled_writer_drops_and_counts_and_keeps_the_order_of_what_it_wrote() -> None:
+    release = threading.Event()
+    written: list[int] = []
+
+    def write(item: int) -> None:
+        release.wait(WAIT_S)
+        written.append(item)
+
+    w: BackgroundWriter[int] = BackgroundWriter(write, capacity=5)
+    w.start()
+    accepted = [i for i in range(40) if w.offer(i, "n")]  # never blocks
+    assert w.dropped["n"] == 40 - len(accepted) >= 34  # one in the writer, five queued
+    release.set()
+    assert w.close(WAIT_S)
+    assert written == accepted == sorted(accepted)
+    assert w.written["n"] == len(accepted)
+
+
+def test_a_failing_write_is_kept_and_what_follows_is_counted_as_dropped() -> None:
+    def write(item: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    w: BackgroundWriter[int] = BackgroundWriter(write, capacity=8)
+    w.start()
+    w.offer(1, "n")
+    wait_until(lambda: w.error is not None, "the write error")
+    assert not w.offer(2, "n")
+    assert w.close(WAIT_S) and not w.finished
+    assert w.dropped["n"] == 2 and isinstance(w.error, OSError)
+
+
+# ---- a stalled disk under a running pipeline -----------------------------------------------
+
+
+class StallingFile(io.BytesIO):
+    """A file whose writes block while ``stalled`` is clear (a disk that stops answering)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.running = threading.Event()
+        self.running.set()
+        self.blocked = threading.Event()
+
+    def write(self, b: object) -> int:  # type: ignore[override]
+        if not self.running.is_set():
+            self.blocked.set()
+            self.running.wait(WAIT_S * 3)
+        return super().write(b)  # type: ignore[arg-type]
+
+
+class OneHot:
+    """Class index from channel 0 of the newest sample, confident."""
+
+    def predict(self, window: np.ndarray) -> np.ndarray:
+        p = np.full(len(SHARED7_LABELS), 0.01)
+        p[int(window[-1, 0]) % len(SHARED7_LABELS)] = 0.94
+        return p
+
+
+def test_a_stalled_disk_costs_counted_drops_never_a_blocked_pipeline(tmp_path: Path) -> None:
+    ring = SampleRing(8192, 2)
+    out = StallingFile()
+    # Small chunks and queue: the stall reaches the file at once and the queue fills fast.
+    recorder = McapRecorder(tmp_path / "x.mcap", {"format": "test"}, ring=ring, output=out,
+                            chunk_size=512, queue_items=16)
+    recorder.start()
+    cfg = DecisionConfig(labels=SHARED7_LABELS, rest=("neutral",), vote_window=3)
+    pipeline = Pipeline(
+        RingWindows(ring, window=10, stride=5, reset_after_ns=260_000_000), OneHot(),
+        DecisionLayer(cfg), GestureMapper(DEFAULT_MAPS["shared7"], DriveLimits()),
+        BesideSinks(NullSink(), [recorder]))
+    pipeline.start()
+    t_ns = [0]
+
+    def feed(windows: int) -> None:
+        """Write a window's worth, then a stride at a time, each once the pipeline judged the
+        one before (no window skipped: the test waits for the pipeline, not for a time)."""
+        for _ in range(windows):
+            done = pipeline.stats.decisions
+            for _ in range(10 if ring.head == 0 else 5):
+                t_ns[0] += 5_000_000
+                ring.write(np.array([[0, 0]]), t_ns[0])
+            wait_until(lambda done=done: pipeline.stats.decisions > done, "a decision")
+
+    feed(20)
+    out.running.clear()  # the disk stalls
+    wait_until(out.blocked.is_set, "the writer to block on the disk")
+    blocked_at = pipeline.stats.decisions
+    feed(120)  # 120 more windows while the disk is stalled: the pipeline goes on
+    assert pipeline.stats.decisions >= blocked_at + 120
+    stalled = recorder.stats()
+    assert stalled.dropped.get("decisions", 0) > 0
+    out.running.set()  # the disk answers again
+    feed(10)
+    pipeline.stop(drain=True)
+    stats = recorder.close(WAIT_S)
+    assert stats.closed, stats.line()
+    assert stats.written["decisions"] + stats.dropped["decisions"] == pipeline.stats.decisions
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    reader = make_reader(io.BytesIO(out.getvalue()), decoder_factories=[DecoderFactory()])
+    stamps = [json.loads(m.data)["t_ns"] for _, _, _, m in
+              reader.iter_decoded_messages(topics=[DECISIONS_TOPIC], log_time_order=False)]
+    assert len(stamps) == stats.written["decisions"]
+    assert stamps == sorted(stamps)  # what was written kept its order
+    samples = sum(len(m.t_ns) for _, _, _, m in reader.iter_decoded_messages(
+        topics=[EMG_TOPIC], log_time_order=False))
+    assert samples == ring.head  # the ring bridged the stall: no sample lost
+    meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert json.loads(meta[STATS_METADATA]["dropped"])["decisions"] == stats.dropped["decisions"]
+
+
+# ---- the replay's comparison ---------------------------------------------------------------
+
+
+def _record(t: int, gesture: str = "neutral", command: object = None) -> dict[str, object]:
+    return {"t_ns": t, "gesture": gesture, "confidence": 0.9, "command": command,
+            "reason": "rest", "accepted": "neutral"}
+
+
+def test_compare_finds_nothing_in_equal_runs_and_each_kind_of_difference() -> None:
+    recorded = [_record(1), _record(2), _record(2, "hand_close"), _record(3)]
+    assert compare(recorded, [dict(r) for r in recorded]).differences == []
+    replayed = [_record(1), _record(2), _record(2, "hand_open"), _record(4)]
+    replayed[0]["confidence"] = 0.95
+    diffs = compare(recorded, replayed).differences
+    assert [(d.t_ns, d.fields) for d in diffs] == [
+        (1, ["confidence"]), (2, ["gesture"]), (3, ["missing"]), (4, ["missing"])]
+    assert diffs[2].replayed is None and diffs[3].recorded is None
