@@ -5,6 +5,9 @@ What goes in (docs/recording.md has the full description):
 - ``/gesture_edge/emg`` (``gesture_edge_msgs/msg/EmgSamples``, a definition of this package,
   ``EMG_DEFINITION``): every raw sample of the armband's ring with its arrival stamp and the
   driver's gaps, in chunks, read from the ring by the writer thread (``edge.recorder.RingTap``);
+- ``/gesture_edge/camera/compressed`` (``sensor_msgs/msg/CompressedImage``, JPEG) for a camera:
+  every frame put into its latest-frame slot (``LatestFrame.listeners``), stamped with its
+  capture time, JPEG-encoded on the writer thread; the MCAP sequence is the frame counter;
 - ``/gesture_edge/decisions`` (``std_msgs/msg/String``, one JSON object per pipeline decision,
   as the sink beside the ROS sink saw it);
 - every message the ROS node published (trajectories, twists, gripper goals, events,
@@ -35,10 +38,21 @@ from typing import IO, Any
 from app.report import decision_json
 from edge.decision import Decision
 from edge.errors import ConfigError
+from edge.frames import Frame, LatestFrame
 from edge.recorder import BackgroundWriter, RingTap, SampleChunk
 from edge.ringbuffer import SampleRing
 
 EMG_TOPIC = "/gesture_edge/emg"
+CAMERA_TOPIC = "/gesture_edge/camera/compressed"
+IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
+# JPEG quality of recorded frames: 90 keeps a hand's edges (the landmark networks look at them)
+# at a few milliseconds per 640x480 frame on these CPUs.
+JPEG_QUALITY = 90
+# Camera frames waiting for the disk, at most: 2 s at 15 fps, 28 MB of 640x480 RGB (a frame is
+# queued raw and encoded by the writer); beyond that the newest are dropped and counted.
+FRAME_ITEMS = 30
+# The ring is read this often: bigger chunks, fewer messages (the ring holds 10 s).
+RING_POLL_S = 0.05
 DECISIONS_TOPIC = "/gesture_edge/decisions"
 EMG_TYPE = "gesture_edge_msgs/msg/EmgSamples"
 STRING_TYPE = "std_msgs/msg/String"
@@ -139,26 +153,31 @@ class RecordingStats:
 class McapRecorder:
     """Writes one run into an MCAP file; a ``CommandSink`` beside the ROS sink.
 
-    ``McapRecorder(path, metadata, ring=None, output=None, chunk_size=...)``: ``metadata`` (str
+    ``McapRecorder(path, metadata, ring=None, slot=None, output=None, ...)``: ``metadata`` (str
     values) describes the run (profile, model, window, stride, ...); ``ring`` is the sensor's
-    sample ring, recorded in full; ``output`` replaces the file (tests: a slow disk).
+    sample ring, recorded in full; ``slot`` a camera's latest-frame slot (``rgb``: the frames'
+    channel order); ``output`` replaces the file (tests: a slow disk).
     ``start`` opens the file (``ConfigError`` naming the path when it cannot) and the writer
     thread. ``send`` and ``on_published`` only queue: they never block and never raise.
     """
 
     def __init__(self, path: Path, metadata: dict[str, str], *, ring: SampleRing | None = None,
+                 slot: LatestFrame | None = None, rgb: bool = True,
                  output: IO[bytes] | None = None, chunk_size: int = 1024 * 1024,
                  queue_items: int = QUEUE_ITEMS, frame_id: str = "myo") -> None:
         self.path = Path(path)
         self.metadata = dict(metadata)
         self.ring = ring
         self.frame_id = frame_id
+        self.rgb = rgb
         self._output = output
         self._chunk_size = chunk_size
         self._tap = RingTap(ring, max_chunk=EMG_CHUNK) if ring is not None else None
+        self.slot = slot
         self._writer: BackgroundWriter[Any] = BackgroundWriter(
-            self._write, capacity=queue_items,
-            poll=self._pull if self._tap is not None else None, finish=self._finish)
+            self._write, capacity=queue_items, limits={"frames": FRAME_ITEMS},
+            poll=self._pull if self._tap is not None else None, finish=self._finish,
+            poll_s=RING_POLL_S)
         self._file: IO[bytes] | None = None
         self._mcap: Any = None
         self._schemas: dict[str, int] = {}
@@ -192,11 +211,17 @@ class McapRecorder:
         self._mcap.add_metadata(METADATA, {**self.metadata,
                                            "clock_offset_ns": str(self.clock_offset_ns)})
         self._writer.start()
+        if self.slot is not None:
+            self.slot.listeners.append(self.on_frame)
 
     def send(self, decision: Decision) -> None:
         """Record one decision (the pipeline's transmission thread). Never blocks."""
         self._writer.offer(_Json(DECISIONS_TOPIC, decision_record(decision),
                                  time.monotonic_ns()), "decisions")
+
+    def on_frame(self, frame: Frame) -> None:
+        """Record one camera frame (the camera reader's thread). Never blocks."""
+        self._writer.offer(frame, "frames")
 
     def on_published(self, topic: str, message: Any) -> None:
         """Record one message the ROS node published (any thread). Never blocks; the message
@@ -208,6 +233,8 @@ class McapRecorder:
         close the file. Blocks at most ``timeout_s``. Safe to call twice."""
         if not self._closed:
             self._closed = True
+            if self.slot is not None and self.on_frame in self.slot.listeners:
+                self.slot.listeners.remove(self.on_frame)
             ended = self._writer.close(timeout_s)
             if ended and self._writer.error is not None and self._file is not None:
                 # The write error is what gets reported; closing may fail the same way.
@@ -217,10 +244,9 @@ class McapRecorder:
 
     def stats(self) -> RecordingStats:
         w = self._writer
-        written = {("emg" if k == "poll" else str(k)): v for k, v in w.written.items()}
         return RecordingStats(
-            self.path, written, {("emg" if k == "poll" else str(k)): v
-                                 for k, v in w.dropped.items()},
+            self.path, {("emg" if k == "poll" else str(k)): v for k, v in w.written.items()},
+            {("emg" if k == "poll" else str(k)): v for k, v in w.dropped.items()},
             self.emg_samples, self._tap.overwritten if self._tap else 0, w.finished,
             None if w.error is None else f"{type(w.error).__name__}: {w.error}")
 
@@ -272,6 +298,8 @@ class McapRecorder:
             channel = self._channel(EMG_TOPIC, EMG_TYPE, EMG_DEFINITION)
             self._add(channel, t_last, self._encoder(EMG_TYPE, EMG_DEFINITION)(msg))
             self.emg_samples += len(c.t_ns)
+        elif isinstance(item, Frame):
+            self._write_frame(item)
         elif isinstance(item, _Json):
             from drivers.ros.msgdefs import message_definition
 
@@ -287,6 +315,29 @@ class McapRecorder:
             name = type_name(item.message)
             channel = self._channel(item.topic, name, message_definition(name))
             self._add(channel, item.t_ns, serialize_message(item.message))
+
+    def _write_frame(self, frame: Frame) -> None:
+        import cv2
+
+        from drivers.ros.msgdefs import message_definition
+
+        image = frame.image
+        if self.rgb and image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # JPEG's encoder takes BGR
+        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        if not ok:
+            raise ConfigError(f"frame {frame.index} ({frame.image.shape}) cannot be JPEG-encoded")
+        pixels = "mono8" if image.ndim == 2 else ("rgb8" if self.rgb else "bgr8")
+        definition = message_definition(IMAGE_TYPE)
+        channel = self._channel(CAMERA_TOPIC, IMAGE_TYPE, definition)
+        msg = {"header": {"stamp": _stamp(frame.t_ns + self.clock_offset_ns),
+                          "frame_id": self.frame_id},
+               # compressed_image_transport's format: original pixels; codec, its pixels.
+               "format": f"{pixels}; jpeg compressed {'mono8' if image.ndim == 2 else 'bgr8'}",
+               "data": jpeg.tobytes()}
+        log = frame.t_ns + self.clock_offset_ns
+        self._mcap.add_message(channel, log_time=log, publish_time=log, sequence=frame.index,
+                               data=self._encoder(IMAGE_TYPE, definition)(msg))
 
     def _finish(self) -> None:
         s = self.stats()

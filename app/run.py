@@ -370,8 +370,6 @@ def _run(args: argparse.Namespace) -> int:
                     events = st.enter_context(open(args.events, "w", encoding="utf-8"))
                 except OSError as exc:
                     raise ConfigError(f"--events {args.events}: {exc.strerror}") from None
-            if args.record is not None:
-                recorder = _open_recording(args, profile, model, ring, sys.argv)
             sim: Subprocess | None = None
             robots_sim: Subprocess | None = None
             use_robots = not args.no_robots and bool(profile.robots.targets)
@@ -420,8 +418,6 @@ def _run(args: argparse.Namespace) -> int:
                     raise DeviceError(f"the ROS 2 node cannot load ({exc}); install the ros"
                                       " extra or run with --no-robots") from None
                 node = EdgeRosNode(node_config(profile.robots, profile.topics))
-                if recorder is not None:
-                    node.publish_listeners.append(recorder.on_published)
                 node.start()
                 node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
                 sink = RosSink(node, profile.arm.step_limits())
@@ -440,6 +436,10 @@ def _run(args: argparse.Namespace) -> int:
                     reset_after_ns=sensor_cfg.silence_reset_ms * 1_000_000)
             else:
                 driver, acquisition = _frame_sensor(profile, args.data)
+            if args.record is not None:
+                recorder = _open_recording(args, profile, model, ring, acquisition, sys.argv)
+                if node is not None:
+                    node.publish_listeners.append(recorder.on_published)
             t0 = time.monotonic_ns()
             reporter = Reporter(sys.stdout, events, args.quiet, t0)
             if node is not None:
@@ -528,19 +528,20 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _open_recording(args: argparse.Namespace, profile: Profile, model: ModelInfo,
-                    ring: SampleRing | None, argv: list[str]) -> Any:
-    """The ``--record`` recorder, its file open and its writer thread running."""
+                    ring: SampleRing | None, acquisition: Acquisition, argv: list[str]) -> Any:
+    """The ``--record`` recorder of the sensor's ring or frame slot, its file open and its
+    writer thread running."""
     try:
         from app.recording import McapRecorder, run_metadata
     except ImportError as exc:
         raise ConfigError(f"--record needs the mcap packages ({exc}); install the record"
                           " extra: pip install '.[record]'") from None
-    if ring is None:
-        print(f"edge-run: warning: --record: {profile.sensor.kind} frames are not recorded yet;"
-              " the decisions and ROS messages are", file=sys.stderr)
+    slot = acquisition.slot if isinstance(acquisition, LatestFrames) else None
     recorder = McapRecorder(args.record, run_metadata(
         profile, model=model.description, window=model.window, labels=model.labels,
-        argv=argv), ring=ring, frame_id=str(profile.sensor.kind))
+        argv=argv), ring=ring, slot=slot, frame_id=str(profile.sensor.kind),
+        # A camera section's color is a str enum ("rgb" | "bgr"); the Myo has none.
+        rgb=getattr(profile.sensor, "color", "rgb") == "rgb")
     recorder.start()
     return recorder
 

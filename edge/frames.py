@@ -49,6 +49,10 @@ class LatestFrame:
         self.overwritten = 0  # frames replaced in the slot before any reader took them
         self.stale_refused = 0  # reads refused because the frame was older than max_age_ms
         self._taken_index = -1
+        # Called with each frame after it is in the slot, on the writer's (the camera reader's)
+        # thread: a recorder sees every frame, not only the newest at its own pace. A listener
+        # must only queue, never block or raise.
+        self.listeners: list[Callable[[Frame], None]] = []
 
     def put(self, frame: Frame) -> None:
         with self._cond:
@@ -64,6 +68,8 @@ class LatestFrame:
             self._frame = frame
             self.written += 1
             self._cond.notify_all()
+        for listener in self.listeners:
+            listener(frame)
 
     def newest(self) -> Frame | None:
         """The newest frame, seen or not, without waiting."""

@@ -22,7 +22,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -90,13 +90,15 @@ class RingTap:
 class BackgroundWriter(Generic[T]):
     """``write(item)`` on a thread of its own for every item ``offer``ed, in order.
 
-    ``capacity`` bounds the items waiting (memory, and how long a stalled disk can be bridged).
+    ``capacity`` bounds the items waiting (memory, and how long a stalled disk can be bridged);
+    ``limits`` bounds the items of one key below that (large items: camera frames).
     ``poll()``, when given, is called by the writer after each item and every ``poll_s`` while
     idle; what it returns is written too (a ``RingTap``'s chunks). ``finish()`` runs once on
     the writer thread after the last item at ``close`` (the file's summary and index).
     """
 
     def __init__(self, write: Callable[[T], None], *, capacity: int,
+                 limits: Mapping[Hashable, int] | None = None,
                  poll: Callable[[], list[T]] | None = None,
                  finish: Callable[[], None] | None = None, poll_s: float = 0.05,
                  name: str = "edge-recorder") -> None:
@@ -108,6 +110,8 @@ class BackgroundWriter(Generic[T]):
         self.capacity = capacity
         self.poll_s = poll_s
         self._items: deque[tuple[Hashable, T]] = deque()
+        self.limits = dict(limits or {})
+        self._queued: Counter[Hashable] = Counter()
         self._cond = threading.Condition(threading.Lock())
         self._closing = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -123,10 +127,12 @@ class BackgroundWriter(Generic[T]):
         """Queue ``item`` for writing; False (and counted under ``key``) when the queue is full,
         the writer failed or it is closing. Never blocks beyond a short lock."""
         with self._cond:
-            if len(self._items) >= self.capacity or self.error is not None or self._closing:
+            if (len(self._items) >= self.capacity or self.error is not None or self._closing
+                    or self._queued[key] >= self.limits.get(key, self.capacity)):
                 self.dropped[key] += 1
                 return False
             self._items.append((key, item))
+            self._queued[key] += 1
             self._cond.notify()
             return True
 
@@ -152,7 +158,11 @@ class BackgroundWriter(Generic[T]):
         with self._cond:
             if not self._items and not self._closing:
                 self._cond.wait(self.poll_s)
-            return self._items.popleft() if self._items else None
+            if not self._items:
+                return None
+            key, item = self._items.popleft()
+            self._queued[key] -= 1
+            return key, item
 
     def _put(self, key: Hashable, item: T) -> None:
         if self.error is not None:

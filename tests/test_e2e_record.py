@@ -161,3 +161,33 @@ def test_sigterm_during_a_recording_leaves_a_closed_readable_file(
     assert got["counts"][GOALS] >= 1
     replay = edge_replay(str(mcap), "--fast")
     assert replay.returncode == 0, replay.stdout + replay.stderr
+
+
+def test_a_camera_run_records_every_frame_and_replays_with_the_same_decisions(
+    tmp_path: Path, shared_data: Path
+) -> None:
+    import cv2
+    import numpy as np
+
+    from app.recording import CAMERA_TOPIC
+
+    mcap = tmp_path / "camera.mcap"
+    proc, records, _ = edge_run(tmp_path, REPO / "profiles" / "dev-camera.toml", "--data",
+                                str(shared_data), "--record", str(mcap))
+    got = read_back(mcap)
+    assert got["schemas"][CAMERA_TOPIC] == "sensor_msgs/msg/CompressedImage"
+    assert got["schemas"]["/diff_drive_controller/cmd_vel"] == "geometry_msgs/msg/TwistStamped"
+    robots = ast.literal_eval(summary_value(proc.stdout, "robots"))
+    assert got["counts"]["/diff_drive_controller/cmd_vel"] == robots["twists"] > 0
+    assert got["counts"][DECISIONS_TOPIC] == len(records) > 100
+    delivered = int(re.search(r"frames (\d+)", summary_value(proc.stdout, "sensor")).group(1))
+    frames = got["messages"][CAMERA_TOPIC]
+    assert len(frames) == delivered  # every frame the camera put into its slot
+    assert frames[0].format == "rgb8; jpeg compressed bgr8"
+    image = cv2.imdecode(np.frombuffer(bytes(frames[0].data), np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape == (480, 640, 3)
+    same = edge_replay(str(mcap), "--fast", "--json", str(tmp_path / "same.json"))
+    assert same.returncode == 0, same.stdout + same.stderr
+    doc = json.loads((tmp_path / "same.json").read_text())
+    assert doc["recorded"] == doc["replayed"] == len(records)
+    assert "confidence" not in doc["compared"]  # JPEG frames: reported, not compared

@@ -220,3 +220,64 @@ def test_compare_finds_nothing_in_equal_runs_and_each_kind_of_difference() -> No
     assert [(d.t_ns, d.fields) for d in diffs] == [
         (1, ["confidence"]), (2, ["gesture"]), (3, ["missing"]), (4, ["missing"])]
     assert diffs[2].replayed is None and diffs[3].recorded is None
+
+
+def test_a_key_with_a_limit_is_dropped_below_the_queue_capacity() -> None:
+    release = threading.Event()
+    w: BackgroundWriter[int] = BackgroundWriter(lambda item: release.wait(WAIT_S),
+                                                capacity=100, limits={"frames": 3})
+    offered = [w.offer(i, "frames") for i in range(10)]
+    assert offered == [True] * 3 + [False] * 7  # not started: nothing leaves the queue
+    assert w.offer(0, "decisions")  # other keys still fit
+    assert w.dropped == {"frames": 7}
+    release.set()
+    w.start()
+    assert w.close(WAIT_S) and w.written == {"frames": 3, "decisions": 1}
+
+
+def test_every_frame_put_into_the_slot_reaches_its_listeners() -> None:
+    from edge.frames import Frame, LatestFrame
+
+    slot = LatestFrame()
+    seen: list[int] = []
+    slot.listeners.append(lambda f: seen.append(f.index))
+    image = np.zeros((2, 2, 3), np.uint8)
+    for i in (0, 1, 2, 5):
+        slot.put(Frame(image, i, i, i))
+    assert slot.read(0.0) is not None  # the reader took only the newest
+    assert seen == [0, 1, 2, 5]
+
+
+def test_fast_replay_judges_exactly_the_windows_the_live_run_judged() -> None:
+    from app.replay import Feeder, Recording, _Begun
+    from edge.pipeline import RecordingSink
+    from edge.recorder import SampleChunk
+
+    t = 1_000_000_000 + np.arange(200, dtype=np.int64) * 5_000_000
+    data = np.zeros((200, 2), dtype=np.int64)
+    # The live reader was starved twice: windows ending at 20, 25 and at 40..55 were skipped.
+    ends = [10, 15, 30, 35, 60, 65, 70]
+    decisions = [{"t_ns": int(t[e - 1])} for e in ends]
+    chunks = [SampleChunk(i, data[i:i + 50], t[i:i + 50]) for i in range(0, 200, 50)]
+    recording = Recording(Path("x.mcap"), {}, {}, chunks, decisions)
+    ring = SampleRing(1024, 2)
+    feeder = Feeder(recording, ring, window=10, stride=5, fast=True, dtype=np.dtype(np.int16))
+    assert feeder.ends == ends
+    acquisition = _Begun(RingWindows(ring, window=10, stride=5, reset_after_ns=260_000_000))
+    sink = RecordingSink()
+    cfg = DecisionConfig(labels=SHARED7_LABELS, rest=("neutral",), vote_window=3)
+    pipeline = Pipeline(acquisition, OneHot(), DecisionLayer(cfg),
+                        GestureMapper(DEFAULT_MAPS["shared7"], DriveLimits()), sink,
+                        on_decision=feeder.on_decision)
+    pipeline.start()
+    try:
+        feeder.run(acquisition.begun)
+    finally:
+        pipeline.stop(drain=True)
+    judged = [d.t_ns for d in sink.decisions]
+    assert judged[:len(ends)] == [d["t_ns"] for d in decisions]
+    assert pipeline.stats.skipped_windows >= 2 + 4
+    # Stamps that end no window of this grid: every window is judged, and it says so.
+    other = Feeder(recording, SampleRing(1024, 2), window=12, stride=5, fast=True,
+                   dtype=np.dtype(np.int16))
+    assert other.ends is None and other.grid_note is not None
