@@ -124,6 +124,7 @@ class _Ros:
     topic: str
     message: Any
     t_ns: int
+    qos: Any
 
 
 @dataclass
@@ -223,10 +224,11 @@ class McapRecorder:
         """Record one camera frame (the camera reader's thread). Never blocks."""
         self._writer.offer(frame, "frames")
 
-    def on_published(self, topic: str, message: Any) -> None:
-        """Record one message the ROS node published (any thread). Never blocks; the message
-        is serialised later on the writer thread (the node never reuses a sent message)."""
-        self._writer.offer(_Ros(topic, message, time.monotonic_ns()), topic)
+    def on_published(self, topic: str, message: Any, qos: Any = None) -> None:
+        """Record one message the ROS node published with ``qos`` (any thread). Never blocks;
+        the message is serialised later on the writer thread (the node never reuses a sent
+        message)."""
+        self._writer.offer(_Ros(topic, message, time.monotonic_ns(), qos), topic)
 
     def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> RecordingStats:
         """Write what is queued and the rest of the ring, the counts, the summary and index;
@@ -256,7 +258,7 @@ class McapRecorder:
         assert self._tap is not None
         return [_Emg(c) for c in self._tap.pull()]
 
-    def _channel(self, topic: str, type_name: str, definition: str) -> int:
+    def _channel(self, topic: str, type_name: str, definition: str, qos: Any = None) -> int:
         known = self._channels.get(topic)
         if known is not None:
             if known[1] != type_name:
@@ -267,7 +269,11 @@ class McapRecorder:
         if schema is None:
             schema = self._mcap.register_schema(type_name, "ros2msg", definition.encode())
             self._schemas[type_name] = schema
-        channel = self._mcap.register_channel(topic, "cdr", schema)
+        from drivers.ros.msgdefs import offered_qos_yaml
+
+        # rosbag2's MCAP profile: the QoS the topic was offered with (ros2 bag play uses it).
+        channel = self._mcap.register_channel(
+            topic, "cdr", schema, metadata={"offered_qos_profiles": offered_qos_yaml(qos)})
         self._channels[topic] = (channel, type_name)
         return channel
 
@@ -313,7 +319,7 @@ class McapRecorder:
             from drivers.ros.msgdefs import message_definition, type_name
 
             name = type_name(item.message)
-            channel = self._channel(item.topic, name, message_definition(name))
+            channel = self._channel(item.topic, name, message_definition(name), item.qos)
             self._add(channel, item.t_ns, serialize_message(item.message))
 
     def _write_frame(self, frame: Frame) -> None:

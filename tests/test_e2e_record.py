@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from test_e2e_run import (  # noqa: F401 (centroid_manifest is a fixture)
     REPO,
     centroid_manifest,
@@ -66,6 +67,8 @@ def read_back(path: Path) -> dict[str, Any]:
                    for t, c in channels.items()},
         "messages": by_topic,
         "metadata": meta,
+        "qos": {t: yaml.safe_load(c.metadata["offered_qos_profiles"])[0]
+                for t, c in channels.items()},
     }
 
 
@@ -93,6 +96,10 @@ def test_record_the_demo_read_it_back_and_replay_it_with_no_difference(
     assert got["profile"] == "ros2"
     assert got["encodings"] == {("ros2msg", "cdr")}
     assert got["schemas"] == SCHEMAS  # no twist: this profile has no base
+    # rosbag2's QoS description, as the node offered each topic (drivers.ros.qos.COMMANDS).
+    assert {k: got["qos"][TRAJECTORY][k] for k in ("history", "depth", "reliability",
+                                                   "durability")} == {
+        "history": "keep_last", "depth": 1, "reliability": "reliable", "durability": "volatile"}
     counts = got["counts"]
     assert counts[DECISIONS_TOPIC] == counts[EVENTS] == len(records) > 500
     robots = ast.literal_eval(summary_value(proc.stdout, "robots"))

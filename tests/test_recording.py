@@ -281,3 +281,20 @@ def test_fast_replay_judges_exactly_the_windows_the_live_run_judged() -> None:
     other = Feeder(recording, SampleRing(1024, 2), window=12, stride=5, fast=True,
                    dtype=np.dtype(np.int16))
     assert other.ends is None and other.grid_note is not None
+
+
+def test_offered_qos_is_rosbag2s_string_form_of_the_profile() -> None:
+    import yaml
+
+    from drivers.ros import qos
+    from drivers.ros.msgdefs import offered_qos_yaml
+
+    (latched,) = yaml.safe_load(offered_qos_yaml(qos.ROBOT_STATUS_LATCHED))
+    assert latched["history"] == "keep_last" and latched["depth"] == 1
+    assert latched["reliability"] == "reliable"
+    assert latched["durability"] == "transient_local"
+    assert latched["deadline"] == {"sec": 0, "nsec": 0}
+    (sensor,) = yaml.safe_load(offered_qos_yaml(qos.LATEST_STATE))
+    assert sensor["reliability"] == "best_effort" and sensor["depth"] == 4
+    (default,) = yaml.safe_load(offered_qos_yaml(None))
+    assert (default["reliability"], default["depth"]) == ("reliable", 10)

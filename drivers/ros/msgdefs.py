@@ -138,3 +138,33 @@ def message_definition(full_name: str) -> str:
     for dep in seen:
         parts.append(f"{SEPARATOR}\nMSG: {dep}\n{own_definition(dep).rstrip()}")
     return "\n".join(parts) + "\n"
+
+
+def _duration_yaml(d: Any) -> str:
+    ns = int(getattr(d, "nanoseconds", 0))
+    return f"\n    sec: {ns // 1_000_000_000}\n    nsec: {ns % 1_000_000_000}"
+
+
+def offered_qos_yaml(qos: Any | None) -> str:
+    """rosbag2's ``offered_qos_profiles`` of one channel: a YAML list of one profile, in the
+    string form rosbag2 writes since Jazzy (version 9: ``keep_last``, ``reliable``, ...).
+
+    ``qos`` is the publisher's ``rclpy.qos.QoSProfile``; None for a channel the runtime never
+    published over DDS (its sensor stream, its decisions), described as rclpy's default
+    publisher profile (keep last 10, reliable, volatile) for a ``ros2 bag play``.
+    """
+    def name(policy: Any, default: str) -> str:
+        return default if policy is None else str(policy.name).lower()
+
+    depth = 10 if qos is None else int(qos.depth)
+    return (f"- history: {name(getattr(qos, 'history', None), 'keep_last')}\n"
+            f"  depth: {depth}\n"
+            f"  reliability: {name(getattr(qos, 'reliability', None), 'reliable')}\n"
+            f"  durability: {name(getattr(qos, 'durability', None), 'volatile')}\n"
+            f"  deadline:{_duration_yaml(getattr(qos, 'deadline', None))}\n"
+            f"  lifespan:{_duration_yaml(getattr(qos, 'lifespan', None))}\n"
+            f"  liveliness: {name(getattr(qos, 'liveliness', None), 'system_default')}\n"
+            f"  liveliness_lease_duration:"
+            f"{_duration_yaml(getattr(qos, 'liveliness_lease_duration', None))}\n"
+            f"  avoid_ros_namespace_conventions:"
+            f" {str(bool(getattr(qos, 'avoid_ros_namespace_conventions', False))).lower()}\n")

@@ -50,6 +50,7 @@ from rclpy.context import Context
 from rclpy.duration import Duration
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import qos_profile_services_default
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import JointState
@@ -120,9 +121,10 @@ class EdgeRosNode:
         )
         self._previous_handlers: dict[int, Any] = {}
         self.stop_listeners: list[Callable[[str], None]] = []
-        # Called with (topic, message) after every message this node sends (a recorder):
-        # from the publishing thread, so a listener must only queue, never block or raise.
-        self.publish_listeners: list[Callable[[str, Any], None]] = []
+        # Called with (topic, message, QoS profile) after every message this node sends (a
+        # recorder): from the publishing thread, so a listener must only queue, never block
+        # or raise.
+        self.publish_listeners: list[Callable[[str, Any, Any], None]] = []
 
     # ----------------------------------------------------------------- life cycle
     def __enter__(self) -> EdgeRosNode:
@@ -372,9 +374,9 @@ class EdgeRosNode:
             assert self._executor is not None
             self._executor.create_task(self._on_gripper_wake)
 
-    def _published(self, topic: str, msg: Any) -> None:
+    def _published(self, topic: str, msg: Any, qos_profile: Any) -> None:
         for listener in self.publish_listeners:
-            listener(topic, msg)
+            listener(topic, msg, qos_profile)
 
     def _after_stop(self, actions: Actions, wait_s: float = 0.0) -> None:
         """For a stop: wait up to ``wait_s`` for the robots' acks, then tell the listeners."""
@@ -411,7 +413,7 @@ class EdgeRosNode:
         }
         future = self._gripper_client.send_goal_async(goal)
         # An action goal is no topic; a recording keeps it under the action's name.
-        self._published(self._gripper_goal_topic, goal)
+        self._published(self._gripper_goal_topic, goal, qos_profile_services_default)
         # Each goal's callbacks fill in its own record, so a late answer to a preempted goal
         # never overwrites the newer goal's.
         future.add_done_callback(lambda f: self._on_gripper_goal_response(f, record))
@@ -500,7 +502,7 @@ class EdgeRosNode:
             msg.linear.x = float(v)
             msg.angular.z = float(w)
         self._twist_pub.publish(msg)
-        self._published(self._twist_pub.topic_name, msg)
+        self._published(self._twist_pub.topic_name, msg, qos.COMMANDS)
         with self._lock:
             self._counts["twists"] += 1
 
@@ -514,7 +516,7 @@ class EdgeRosNode:
         point.time_from_start = _duration_msg(motion.duration_s)
         msg.points = [point]
         self._traj_pub.publish(msg)
-        self._published(self._traj_pub.topic_name, msg)
+        self._published(self._traj_pub.topic_name, msg, qos.COMMANDS)
         with self._lock:
             self._counts["trajectories"] += 1
 
@@ -553,7 +555,7 @@ class EdgeRosNode:
 
     def _publish_event(self, msg: String) -> None:
         self._events_pub.publish(msg)
-        self._published(self._events_pub.topic_name, msg)
+        self._published(self._events_pub.topic_name, msg, qos.EVENTS)
 
     def publish_diagnostics(
         self,
@@ -610,7 +612,7 @@ class EdgeRosNode:
             status("robots", ok, "commands", {**counts, **robots}),
         ]
         self._diag_pub.publish(msg)
-        self._published(self._diag_pub.topic_name, msg)
+        self._published(self._diag_pub.topic_name, msg, qos.EVENTS)
 
     # ----------------------------------------------------------------- signals
     def install_signal_handlers(self) -> None:
