@@ -14,8 +14,9 @@ The replayed decisions are matched to the recorded ones by the stamp of the wind
 sample (the very stamps the recording holds) and compared in gesture, confidence, command,
 reason and accepted gesture. It prints each difference and a summary; ``--json`` writes them.
 
-Exit status: 0 when the decisions are the same, 1 when they differ (as ``cmp``), 2 for what the
-user must fix (file, profile, model), 130 after SIGINT/SIGTERM.
+Exit status: 0 when the decisions are the same, 1 when they differ (as ``cmp``), 2 when the
+replay could not run (a bad file, profile or model, a pipeline that failed or stalled), 130
+after SIGINT/SIGTERM.
 """
 
 from __future__ import annotations

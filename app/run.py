@@ -19,8 +19,9 @@ free loopback port) and, when the profile's ``robots.simulate`` is true, the sim
 (``edge-sim-robots``), both as subprocesses, and ends by itself when the replay script ends.
 
 ``--record FILE.mcap`` writes the run as a rosbag2-compatible MCAP file (``app.recording``,
-docs/recording.md): the raw EMG with its arrival stamps, the decisions and every message the
-ROS node published; ``edge-replay FILE.mcap`` runs it again and compares the decisions.
+docs/recording.md): the raw EMG with its arrival stamps or the camera's frames (JPEG), the
+decisions and every message the ROS node published; ``edge-replay FILE.mcap`` runs it again
+and compares the decisions.
 
 ``--cores 0,1`` pins the runtime (and the simulators it starts, which inherit it) to those cores
 with ``os.sched_setaffinity`` before the model loads, the way ``edge-profile --cores`` measures.
@@ -345,6 +346,8 @@ def _run(args: argparse.Namespace) -> int:
     if missing:
         raise NotReadyError(missing, profile.path)
     distro = ros_distro.detect().name if needs.robots else None
+    if args.record is not None:
+        _check_record(args.record)  # before any helper starts, like the profile and model
     model = load_model(profile)
     decision_cfg = profile.decision_config(model.labels)
     # While spelling, a sign's own command never leaves the pipeline (a stop does).
@@ -527,15 +530,26 @@ def _run(args: argparse.Namespace) -> int:
     return status
 
 
+def _check_record(path: Path) -> None:
+    """``ConfigError`` when ``--record`` cannot write ``path`` or the record extra is missing."""
+    try:
+        import mcap  # noqa: F401
+        import mcap_ros2  # noqa: F401
+    except ImportError as exc:
+        raise ConfigError(f"--record needs the mcap packages ({exc}); install the record"
+                          " extra: pip install '.[record]'") from None
+    folder = path.resolve().parent
+    if path.is_dir() or not folder.is_dir() or not os.access(folder, os.W_OK):
+        raise ConfigError(f"--record {path}: cannot write a file there (a folder, or its folder"
+                          f" {folder} is missing or read-only); give a writable FILE.mcap")
+
+
 def _open_recording(args: argparse.Namespace, profile: Profile, model: ModelInfo,
                     ring: SampleRing | None, acquisition: Acquisition, argv: list[str]) -> Any:
     """The ``--record`` recorder of the sensor's ring or frame slot, its file open and its
     writer thread running."""
-    try:
-        from app.recording import McapRecorder, run_metadata
-    except ImportError as exc:
-        raise ConfigError(f"--record needs the mcap packages ({exc}); install the record"
-                          " extra: pip install '.[record]'") from None
+    from app.recording import McapRecorder, run_metadata
+
     slot = acquisition.slot if isinstance(acquisition, LatestFrames) else None
     recorder = McapRecorder(args.record, run_metadata(
         profile, model=model.description, window=model.window, labels=model.labels,

@@ -298,3 +298,16 @@ def test_offered_qos_is_rosbag2s_string_form_of_the_profile() -> None:
     assert sensor["reliability"] == "best_effort" and sensor["depth"] == 4
     (default,) = yaml.safe_load(offered_qos_yaml(None))
     assert (default["reliability"], default["depth"]) == ("reliable", 10)
+
+
+def test_an_unwritable_record_path_stops_edge_run_before_anything_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.run import EXIT_USER, main
+
+    profile = Path(__file__).resolve().parents[1] / "profiles" / "dev-2core.toml"
+    status = main(["--profile", str(profile), "--no-robots",
+                   "--record", str(tmp_path / "missing" / "run.mcap")])
+    assert status == EXIT_USER
+    err = capsys.readouterr().err
+    assert "--record" in err and "missing" in err and "writable" in err
