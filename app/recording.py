@@ -54,6 +54,9 @@ FRAME_ITEMS = 30
 # The ring is read this often: bigger chunks, fewer messages (the ring holds 10 s).
 RING_POLL_S = 0.05
 DECISIONS_TOPIC = "/gesture_edge/decisions"
+DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+# The writer thread's name (its CPU is in the diagnostics as cpu.<name>).
+RECORDER_THREAD = "edge-recorder"
 EMG_TYPE = "gesture_edge_msgs/msg/EmgSamples"
 STRING_TYPE = "std_msgs/msg/String"
 METADATA = "gesture_edge"  # the run's settings, written when the file opens
@@ -178,7 +181,7 @@ class McapRecorder:
         self._writer: BackgroundWriter[Any] = BackgroundWriter(
             self._write, capacity=queue_items, limits={"frames": FRAME_ITEMS},
             poll=self._pull if self._tap is not None else None, finish=self._finish,
-            poll_s=RING_POLL_S)
+            poll_s=RING_POLL_S, name=RECORDER_THREAD)
         self._file: IO[bytes] | None = None
         self._mcap: Any = None
         self._schemas: dict[str, int] = {}

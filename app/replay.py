@@ -25,6 +25,7 @@ import argparse
 import hashlib
 import json
 import math
+import statistics
 import sys
 import threading
 import time
@@ -39,8 +40,10 @@ from app.profile import Profile, load_profile
 from app.recording import (
     CAMERA_TOPIC,
     DECISIONS_TOPIC,
+    DIAGNOSTICS_TYPE,
     EMG_TOPIC,
     METADATA,
+    RECORDER_THREAD,
     STATS_METADATA,
     decision_record,
 )
@@ -95,6 +98,9 @@ class Recording:
     chunks: list[SampleChunk]
     decisions: list[dict[str, Any]]
     frames: list[RecordedFrame] = field(default_factory=list)
+    #: Per second of the live run, from its diagnostics: (process %, edge-recorder thread %)
+    #: of one core.
+    cpu: list[tuple[float, float]] = field(default_factory=list)
 
     @property
     def samples(self) -> int:
@@ -139,9 +145,18 @@ def read_recording(path: Path) -> Recording:
             chunks: list[SampleChunk] = []
             decisions: list[dict[str, Any]] = []
             frames: list[RecordedFrame] = []
+            cpu: list[tuple[float, float]] = []
+            summary = reader.get_summary()
+            # The diagnostics' topic is the profile's: found by its type.
+            diagnostics = [] if summary is None else [
+                c.topic for c in summary.channels.values()
+                if summary.schemas[c.schema_id].name == DIAGNOSTICS_TYPE]
             for _, channel, raw, msg in reader.iter_decoded_messages(
-                    topics=[EMG_TOPIC, DECISIONS_TOPIC, CAMERA_TOPIC], log_time_order=False):
-                if channel.topic == CAMERA_TOPIC:
+                    topics=[EMG_TOPIC, DECISIONS_TOPIC, CAMERA_TOPIC, *diagnostics],
+                    log_time_order=False):
+                if channel.topic in diagnostics:
+                    cpu += _cpu_of(msg)
+                elif channel.topic == CAMERA_TOPIC:
                     stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
                     frames.append(RecordedFrame(int(raw.sequence), stamp - offset,
                                                 bytes(msg.data)))
@@ -164,7 +179,19 @@ def read_recording(path: Path) -> Recording:
     frames.sort(key=lambda f: f.index)
     decisions.sort(key=lambda d: d["t_ns"])
     return Recording(path, metadata[METADATA], metadata.get(STATS_METADATA, {}), chunks,
-                     decisions, frames)
+                     decisions, frames, cpu)
+
+
+def _cpu_of(diagnostics: Any) -> list[tuple[float, float]]:
+    """(process %, recorder thread %) from one DiagnosticArray of the runtime, if it has them
+    (``EdgeRosNode.publish_diagnostics``: ``cpu.process_percent``, ``cpu.<thread>``; a thread
+    that used no CPU in that second is left out, so it counts 0)."""
+    for status in diagnostics.status:
+        values = {kv.key: kv.value for kv in status.values}
+        if "cpu.process_percent" in values:
+            return [(float(values["cpu.process_percent"]),
+                     float(values.get(f"cpu.{RECORDER_THREAD}", 0.0)))]
+    return []
 
 
 class _Begun:
@@ -565,6 +592,12 @@ def _main(args: argparse.Namespace) -> int:
             print(f"... {len(result.differences) - PRINT_DIFFERENCES} more (--json has all)")
     live = json.loads(recording.stats.get("pipeline", "{}") or "{}")
     mode = "fast" if args.fast else "original timing"
+    if recording.cpu:
+        process = statistics.median(c[0] for c in recording.cpu)
+        writer = statistics.median(c[1] for c in recording.cpu)
+        print(f"edge-replay: the live run's CPU (its diagnostics, median of"
+              f" {len(recording.cpu)} s): process {process:.1f} %, {RECORDER_THREAD} thread"
+              f" {writer:.1f} % of one core")
     print(f"edge-replay: {recording.path}: {recording.stream}, {result.recorded}"
           f" recorded decisions ({meta.get('model')}), {result.replayed} replayed ({mode},"
           f" profile {profile.path}, model {profile.manifest_path.parent.name}/"
