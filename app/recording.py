@@ -145,8 +145,10 @@ class RecordingStats:
     def line(self) -> str:
         written = ", ".join(f"{k} {v}" for k, v in sorted(self.written.items())) or "nothing"
         dropped = ", ".join(f"{k} {v}" for k, v in sorted(self.dropped.items())) or "none"
-        text = (f"{self.path}: {written} messages ({self.emg_samples} EMG samples), dropped"
-                f" {dropped}, EMG samples lost to the recording {self.emg_overwritten}")
+        text = f"{self.path}: {written} messages, dropped {dropped}"
+        if self.emg_samples or self.emg_overwritten:
+            text += (f"; {self.emg_samples} EMG samples, lost to the recording"
+                     f" {self.emg_overwritten}")
         if not self.closed:
             text += "; NOT closed cleanly (no summary: readers must scan it)"
         if self.error:

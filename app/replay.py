@@ -2,17 +2,23 @@
 
     edge-replay FILE.mcap [--fast] [--profile profiles/NAME.toml] [--json OUT.json] [--quiet]
 
-Reads an ``edge-run --record`` file (``app.recording``; docs/recording.md), writes its raw EMG
-samples, with their recorded arrival stamps and gaps, into a sample ring of its own, and runs
-the same pipeline ``edge-run`` runs (``RingWindows`` -> recogniser -> decision layer -> mapper;
-no sensor, no robots) with the recorded profile, or ``--profile``'s. Samples are written on
-their original timing (the recorded spacing of arrivals: windows may be skipped under load, as
-they may be live) or, with ``--fast``, as fast as the pipeline takes them, one window in flight
-at a time, so every window the live run's grid had is judged (the exact check).
+Reads an ``edge-run --record`` file (``app.recording``; docs/recording.md) and runs the same
+pipeline ``edge-run`` runs (acquisition -> recogniser -> decision layer -> mapper; no sensor,
+no robots) with the recorded profile, or ``--profile``'s, on the recorded sensor stream:
 
-The replayed decisions are matched to the recorded ones by the stamp of the window's newest
-sample (the very stamps the recording holds) and compared in gesture, confidence, command,
-reason and accepted gesture. It prints each difference and a summary; ``--json`` writes them.
+- EMG: the raw samples, with their recorded arrival stamps and gaps, written into a sample
+  ring of its own, read by ``RingWindows``;
+- camera: the JPEG frames, decoded, put into a latest-frame slot of its own (stamped as
+  recorded plus one shift, so ``max_age_ms`` sees them fresh), read by ``LatestFrames``.
+
+On their original timing (the recorded spacing: inputs may be skipped under load, as they may
+be live) or, with ``--fast``, as fast as the pipeline takes them, one input in flight at a
+time and exactly the inputs the live run judged (the exact check; ``Feeder``).
+
+The replayed decisions are matched to the recorded ones by the stamp of their input (the
+window's newest sample, the frame) and compared in gesture, confidence (not for JPEG frames:
+reported), command, reason and accepted gesture. It prints each difference and a summary, and
+the live run's CPU from the diagnostics in the file; ``--json`` writes the comparison.
 
 Exit status: 0 when the decisions are the same, 1 when they differ (as ``cmp``), 2 when the
 replay could not run (a bad file, profile or model, a pipeline that failed or stalled), 130
