@@ -210,7 +210,8 @@ class McapRecorder:
             except OSError as exc:
                 raise ConfigError(f"--record {self.path}: {exc.strerror}; give a writable path"
                                   " ending in .mcap") from None
-        out = self._output or self._file
+        out = self._output if self._output is not None else self._file
+        assert out is not None
         self._mcap = Writer(out, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
         # rosbag2's MCAP storage reads files of the "ros2" profile (ros2msg schemas, cdr).
         self._mcap.start(profile="ros2", library="gesture-edge")

@@ -206,15 +206,16 @@ class _Begun:
 
     def __init__(self, inner: Acquisition) -> None:
         self.inner = inner
+        self.reset_after_ns = inner.reset_after_ns
         self.begun = threading.Event()
-
-    @property
-    def reset_after_ns(self) -> int:
-        return self.inner.reset_after_ns
 
     @property
     def skipped(self) -> int:
         return self.inner.skipped
+
+    @skipped.setter
+    def skipped(self, value: int) -> None:
+        self.inner.skipped = value
 
     def begin(self) -> None:
         self.inner.begin()
