@@ -176,7 +176,11 @@ def test_a_stalled_disk_costs_counted_drops_never_a_blocked_pipeline(tmp_path: P
 
     feed(20)
     out.running.clear()  # the disk stalls
-    wait_until(out.blocked.is_set, "the writer to block on the disk")
+    for _ in range(500):  # the writer blocks once its next chunk (512 bytes) is full
+        if out.blocked.is_set():
+            break
+        feed(1)
+    assert out.blocked.is_set(), "the writer never reached the stalled disk"
     blocked_at = pipeline.stats.decisions
     feed(120)  # 120 more windows while the disk is stalled: the pipeline goes on
     assert pipeline.stats.decisions >= blocked_at + 120
@@ -311,3 +315,31 @@ def test_an_unwritable_record_path_stops_edge_run_before_anything_starts(
     assert status == EXIT_USER
     err = capsys.readouterr().err
     assert "--record" in err and "missing" in err and "writable" in err
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_the_feeder_writes_every_sample_with_its_stamp_and_gap_in_either_mode(fast: bool) -> None:
+    from app.replay import Feeder, Recording
+    from edge.recorder import SampleChunk
+
+    t = 5_000_000 * np.arange(1, 61, dtype=np.int64)  # 0.3 s at 200 Hz
+    data = np.arange(120, dtype=np.int64).reshape(60, 2)
+    chunks = [SampleChunk(0, data[:25], t[:25]),
+              SampleChunk(25, data[25:], t[25:], lost_before=4, gap_t_ns=int(t[24]) + 1)]
+    ring = SampleRing(256, 2)
+    feeder = Feeder(Recording(Path("x.mcap"), {}, {}, chunks, []), ring, window=10, stride=5,
+                    fast=fast, dtype=np.dtype(np.int16))
+    begun = threading.Event()
+    begun.set()
+    if fast:
+        # No pipeline here: count each window as judged once its samples are in the ring.
+        judge = threading.Thread(target=lambda: [
+            (ring.wait_for(e - 1, WAIT_S), feeder.on_decision(None))
+            for e in range(10, 61, 5)], daemon=True)
+        judge.start()
+    feeder.run(begun)
+    assert ring.head == 60
+    got = ring.read(0, 60)
+    assert got.t_ns.tolist() == t.tolist()
+    assert got.data.tolist() == data.tolist()
+    assert [(g.index, g.lost, g.t_ns) for g in ring.gaps()] == [(25, 4, int(t[24]) + 1)]
