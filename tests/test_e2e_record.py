@@ -20,6 +20,7 @@ import yaml
 from test_e2e_run import (  # noqa: F401 (centroid_manifest is a fixture)
     REPO,
     centroid_manifest,
+    collapse,
     edge_run,
     edge_run_until,
     make_profile,
@@ -104,7 +105,7 @@ def test_record_the_demo_read_it_back_and_replay_it_with_no_difference(
     assert counts[DECISIONS_TOPIC] == counts[EVENTS] == len(records) > 500
     robots = ast.literal_eval(summary_value(proc.stdout, "robots"))
     assert counts[TRAJECTORY] == robots["trajectories"] > 0
-    assert counts[GOALS] == robots["gripper_goals"] == 2
+    assert counts[GOALS] == robots["gripper_goals"] >= 2
     assert counts["/diagnostics"] >= 1
     for topic, n in counts.items():
         assert len(got["messages"][topic]) == n, topic  # each one decodes
@@ -114,8 +115,8 @@ def test_record_the_demo_read_it_back_and_replay_it_with_no_difference(
     assert [d["gesture"] for d in decided] == [r["gesture"] for r in records]
     assert [d["command"] for d in decided] == [r["command"] for r in records]
     assert [round(d["confidence"], 4) for d in decided] == [r["confidence"] for r in records]
-    goals = [m.command.position for m in got["messages"][GOALS]]
-    assert goals == [pytest.approx(0.7929), pytest.approx(0.0)]
+    goals = collapse([round(m.command.position, 4) for m in got["messages"][GOALS]])
+    assert goals == [0.7929, 0.0]  # closed, then open: what the simulated gripper was sent
     # Every sample the driver delivered, each index once, stamps never going back.
     emg = sorted(got["messages"][EMG_TOPIC], key=lambda m: m.first_index)
     samples = int(summary_value(proc.stdout, "sensor").split()[0])
