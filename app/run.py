@@ -2,7 +2,7 @@
 
     edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--loop]
              [--duration S] [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet]
-             [--cores 0,1] [--view [PORT]]
+             [--cores 0,1] [--view [PORT]] [--record FILE.mcap]
 
 The sensor is any kind in the sensor registry (``[sensor] kind``): the Myo armband (``myo``,
 with ``--source``) or a camera (``camera``, ``drivers.camera``: picamera2, V4L2 or a replay of
@@ -20,6 +20,10 @@ free loopback port) and, when the profile's ``robots.simulate`` is true, the sim
 
 ``--view [PORT]`` serves a live view (Rerun's web viewer, ``app.view``; the ``view`` extra) on
 PORT (default 9090) and prints the page's address.
+``--record FILE.mcap`` writes the run as a rosbag2-compatible MCAP file (``app.recording``,
+docs/recording.md): the raw EMG with its arrival stamps or the camera's frames (JPEG), the
+decisions and every message the ROS node published; ``edge-replay FILE.mcap`` runs it again
+and compares the decisions.
 
 ``--cores 0,1`` pins the runtime (and the simulators it starts, which inherit it) to those cores
 with ``os.sched_setaffinity`` before the model loads, the way ``edge-profile --cores`` measures.
@@ -34,6 +38,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import sys
@@ -137,6 +142,23 @@ class RosSink:
             )
         if outcome is not None and outcome.status == "refused":
             raise SafetyError(outcome.detail)
+
+
+class BesideSinks:
+    """A ``CommandSink`` that hands each decision to ``primary`` (the ROS sink), then to every
+    sink beside it (``--record``), whatever the primary did; a refusal still propagates.
+    The sinks beside must only queue: they run on the transmission thread."""
+
+    def __init__(self, primary: Any, beside: list[Any]) -> None:
+        self.primary = primary
+        self.beside = beside
+
+    def send(self, decision: Decision) -> None:
+        try:
+            self.primary.send(decision)
+        finally:
+            for sink in self.beside:
+                sink.send(decision)
 
 
 def sentence_sink(inner: Any, layer: SentenceLayer, profile: Profile, reporter: Reporter,
@@ -272,6 +294,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--view", nargs="?", const=DEFAULT_VIEW_PORT, type=int, metavar="PORT",
                     help="serve a live view in the browser (Rerun) on PORT (default"
                          f" {DEFAULT_VIEW_PORT})")
+    ap.add_argument("--record", type=Path, metavar="FILE.mcap",
+                    help="record the sensor stream, decisions and ROS messages to this MCAP"
+                         " file (docs/recording.md; needs the record extra)")
     # For edge-profile: run another variant / thread count than the profile's (VARIANT:THREADS);
     # forced, so an unfit int8 is measured too (the profiler's recommendation skips it).
     ap.add_argument("--model-override", help=argparse.SUPPRESS)
@@ -339,6 +364,8 @@ def _run(args: argparse.Namespace) -> int:
     if missing:
         raise NotReadyError(missing, profile.path)
     distro = ros_distro.detect().name if needs.robots else None
+    if args.record is not None:
+        _check_record(args.record)  # before any helper starts, like the profile and model
     model = load_model(profile)
     decision_cfg = profile.decision_config(model.labels)
     check_decision = getattr(model.classifier, "check_decision", None)
@@ -356,6 +383,7 @@ def _run(args: argparse.Namespace) -> int:
     node: Any = None
     pipeline: Pipeline | None = None
     events: IO[str] | None = None
+    recorder: Any = None
     robot_stats: Path | None = None
     view: Any = None
     driver_stopped = False
@@ -433,6 +461,10 @@ def _run(args: argparse.Namespace) -> int:
                     reset_after_ns=sensor_cfg.silence_reset_ms * 1_000_000)
             else:
                 driver, acquisition = _frame_sensor(profile, args.data)
+            if args.record is not None:
+                recorder = _open_recording(args, profile, model, ring, acquisition, sys.argv)
+                if node is not None:
+                    node.publish_listeners.append(recorder.on_published)
             t0 = time.monotonic_ns()
             reporter = Reporter(sys.stdout, events, args.quiet, t0)
             if node is not None:
@@ -443,6 +475,8 @@ def _run(args: argparse.Namespace) -> int:
                 sink = ViewSink(sink, view[0])
             if sentences is not None:
                 sink = sentence_out = sentence_sink(sink, sentences, profile, reporter, node)
+            if recorder is not None:
+                sink = BesideSinks(sink, [recorder])
             pipeline = Pipeline(
                 acquisition, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
                 queue_depth=profile.pipeline.queue_depth,
@@ -470,6 +504,7 @@ def _run(args: argparse.Namespace) -> int:
             # pipeline drains, then the node closes (stopping the robots once more), then the
             # simulators. Every step runs even when an earlier one failed.
             alive: list[str] = []
+            extra: dict[str, Any] = {}
             steps: list[tuple[str, Any]] = []
             if driver is not None and not driver_stopped:
                 steps.append((f"{sensor_cfg.kind} sensor stop", driver.stop))
@@ -485,6 +520,10 @@ def _run(args: argparse.Namespace) -> int:
                               else alive.append("edge-view")))
             if node is not None:
                 steps.append(("ROS node close", node.close))
+            if recorder is not None:
+                # After the node: its last stop messages go into the file too.
+                steps.append(("recording close", lambda: _close_recording(
+                    recorder, pipeline, driver, extra)))
             for h in reversed(helpers):
                 # The robots' launcher stops its children in order and writes its stats.
                 steps.append((f"{h.name} stop", lambda h=h: h.close(
@@ -495,7 +534,7 @@ def _run(args: argparse.Namespace) -> int:
             if isinstance(failure, GestureEdgeError):
                 raise failure
             raise ModelError(f"the pipeline failed: {type(failure).__name__}: {failure}")
-        extra: dict[str, Any] = {"model": model.description}
+        extra["model"] = model.description
         run_summary = getattr(model.classifier, "run_summary", None)
         if callable(run_summary):  # a recogniser that says what ran (the fusion's members)
             extra["recogniser"] = run_summary()
@@ -517,6 +556,8 @@ def _run(args: argparse.Namespace) -> int:
             extra["view"] = view[0].describe()
         if alive:
             extra["threads not stopped"] = alive
+        if "recording" in extra:
+            extra["recording"] = extra.pop("recording")  # last, after what it recorded
         sys.stdout.write(reporter.summary(pipeline.stats.as_dict(), extra))
         sys.stdout.flush()
     return status
@@ -530,6 +571,47 @@ def _start_view(port: int, profile: Profile, model: ModelInfo, ring: SampleRing 
                       rate_hz=float(getattr(profile.sensor, "rate_hz", 0.0)), ring=ring,
                       frames=None if ring is not None else getattr(driver, "slot", None),
                       recogniser=model.classifier, node=node, t0_ns=t0_ns)
+
+
+def _check_record(path: Path) -> None:
+    """``ConfigError`` when ``--record`` cannot write ``path`` or the record extra is missing."""
+    try:
+        import mcap  # noqa: F401
+        import mcap_ros2  # noqa: F401
+    except ImportError as exc:
+        raise ConfigError(f"--record needs the mcap packages ({exc}); install the record"
+                          " extra: pip install '.[record]'") from None
+    folder = path.resolve().parent
+    if path.is_dir() or not folder.is_dir() or not os.access(folder, os.W_OK):
+        raise ConfigError(f"--record {path}: cannot write a file there (a folder, or its folder"
+                          f" {folder} is missing or read-only); give a writable FILE.mcap")
+
+
+def _open_recording(args: argparse.Namespace, profile: Profile, model: ModelInfo,
+                    ring: SampleRing | None, acquisition: Acquisition, argv: list[str]) -> Any:
+    """The ``--record`` recorder of the sensor's ring or frame slot, its file open and its
+    writer thread running."""
+    from app.recording import McapRecorder, run_metadata
+
+    slot = acquisition.slot if isinstance(acquisition, LatestFrames) else None
+    recorder = McapRecorder(args.record, run_metadata(
+        profile, model=model.description, window=model.window, labels=model.labels,
+        argv=argv), ring=ring, slot=slot, frame_id=str(profile.sensor.kind),
+        # A camera section's color is a str enum ("rgb" | "bgr"); the Myo has none.
+        rgb=getattr(profile.sensor, "color", "rgb") == "rgb")
+    recorder.start()
+    return recorder
+
+
+def _close_recording(recorder: Any, pipeline: Pipeline | None, driver: Sensor | None,
+                     extra: dict[str, Any]) -> None:
+    """Close the ``--record`` file with the run's counters; its line goes into the summary."""
+    if pipeline is not None:
+        recorder.final_stats["pipeline"] = json.dumps(pipeline.stats.as_dict())
+    if driver is not None:
+        recorder.final_stats["sensor"] = json.dumps(driver.stats(), default=str)
+    stats = recorder.close()
+    extra["recording"] = stats.line()
 
 
 def _start_sim_robots(profile: Profile, stats: Path) -> Subprocess:
