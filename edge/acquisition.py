@@ -41,7 +41,14 @@ class Acquired:
 
 
 class Acquisition(Protocol):
-    """The pipeline's view of a sensor's sink. ``next`` blocks at most ``timeout_s``."""
+    """The pipeline's view of a sensor's sink. ``next`` blocks at most ``timeout_s`` (None:
+    until an input comes).
+
+    A source may also have ``interrupt()``, after which ``next`` returns None at once, also a
+    ``next`` blocked then (``RingWindows`` has it); the pipeline then waits in ``next``
+    without a timeout and calls it on stop. Without one, the pipeline passes its ``poll_s``
+    as the timeout.
+    """
 
     reset_after_ns: int
     skipped: int
@@ -50,7 +57,7 @@ class Acquisition(Protocol):
         """Forget the position: the next input is the newest one available."""
         ...
 
-    def next(self, timeout_s: float) -> Acquired | None:
+    def next(self, timeout_s: float | None) -> Acquired | None:
         """The next input, or None if none arrived (or one was refused) within ``timeout_s``."""
         ...
 
@@ -78,13 +85,20 @@ class RingWindows:
         self.reset_after_ns = reset_after_ns
         self.skipped = 0
         self._next_end = window
+        self._interrupted = False
 
     def begin(self) -> None:
         self._next_end = max(self.window, self.ring.head)
 
-    def next(self, timeout_s: float) -> Acquired | None:
+    def interrupt(self) -> None:
+        """From now on ``next`` returns None at once, also one blocked now in another thread
+        (the pipeline is stopping). Final: make a new ``RingWindows`` to read again."""
+        self._interrupted = True
+        self.ring.wake()
+
+    def next(self, timeout_s: float | None) -> Acquired | None:
         ring, w, s = self.ring, self.window, self.stride
-        if not ring.wait_for(self._next_end - 1, timeout_s=timeout_s):
+        if not ring.wait_for(self._next_end - 1, timeout_s, lambda: self._interrupted):
             return None
         behind = ring.head - self._next_end
         if behind >= s:

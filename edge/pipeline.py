@@ -56,7 +56,11 @@ class CommandSink(Protocol):
 
 
 class DropOldestQueue(Generic[T]):
-    """A bounded FIFO whose ``put`` never blocks: when full it drops (and counts) the oldest."""
+    """A bounded FIFO whose ``put`` never blocks: when full it drops (and counts) the oldest.
+
+    ``get`` waits on a condition the next ``put`` signals, so a consumer wakes only when there
+    is an item (or ``close`` is called), never on a timer.
+    """
 
     def __init__(self, maxsize: int) -> None:
         if maxsize < 1:
@@ -64,6 +68,7 @@ class DropOldestQueue(Generic[T]):
         self._items: deque[T] = deque()
         self._maxsize = maxsize
         self._cond = threading.Condition(threading.Lock())
+        self._closed = False
         self.dropped = 0
 
     def put(self, item: T) -> bool:
@@ -77,12 +82,21 @@ class DropOldestQueue(Generic[T]):
             self._cond.notify()
             return not dropped
 
-    def get(self, timeout_s: float) -> T | None:
-        """The oldest item, waiting at most ``timeout_s`` seconds; None if none came."""
+    def get(self, timeout_s: float | None) -> T | None:
+        """The oldest item, waiting at most ``timeout_s`` seconds (None: until an item comes or
+        the queue is closed); None if none came, or at once when closed and empty."""
         with self._cond:
-            if not self._cond.wait_for(lambda: bool(self._items), timeout=timeout_s):
+            if not self._cond.wait_for(lambda: bool(self._items) or self._closed,
+                                       timeout=timeout_s):
                 return None
-            return self._items.popleft()
+            return self._items.popleft() if self._items else None
+
+    def close(self) -> None:
+        """Wake every ``get`` waiting now or later: they return the items left, then None.
+        For stopping a consumer that waits without a timeout; ``put`` still works."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
 
     def __len__(self) -> int:
         with self._cond:
@@ -135,7 +149,10 @@ class Pipeline:
 
     ``source`` is where inputs come from (``edge.acquisition.RingWindows`` for EMG,
     ``LatestFrames`` for a camera); its ``reset_after_ns`` is the silence after which the
-    decision layer starts afresh. ``on_decision`` (optional) is called from the
+    decision layer starts afresh. Each stage blocks until it has work: the acquisition in
+    the source's wait (woken by ``interrupt()`` on stop when the source has one, else it
+    looks at the stop flag every ``poll_s``), the others on their input queue, which ``stop``
+    closes. ``on_decision`` (optional) is called from the
     transmission thread after each ``sink.send``; ``on_refused(decision, error)`` when the sink
     refused a command. ``clock`` is injectable for tests (default ``time.monotonic_ns``).
     """
@@ -205,6 +222,7 @@ class Pipeline:
         most about ``join_timeout_s`` per thread.
         """
         self._acq_stop.set()
+        self._interrupt_source()
         alive: list[str] = []
         acq = self._threads[0] if self._threads else None
         if acq is not None:
@@ -212,12 +230,12 @@ class Pipeline:
         if drain and acq is not None and not acq.is_alive():
             self.queues["recognition"].put(_END)
         else:
-            self._stop.set()
+            self._halt()
         for t in self._threads:
             t.join(self.join_timeout_s)
             if t.is_alive():
                 alive.append(t.name)
-        self._stop.set()
+        self._halt()
         self.stats.dropped = {k: q.dropped for k, q in self.queues.items()}
         return alive
 
@@ -232,7 +250,19 @@ class Pipeline:
             if self.failure is None:
                 self.failure = exc
             self._acq_stop.set()
-            self._stop.set()
+            self._interrupt_source()
+            self._halt()
+
+    def _interrupt_source(self) -> None:
+        interrupt = getattr(self.source, "interrupt", None)
+        if interrupt is not None:
+            interrupt()
+
+    def _halt(self) -> None:
+        """Every stage ends now: set the flag, then wake the stages blocked on a queue."""
+        self._stop.set()
+        for q in self.queues.values():
+            q.close()
 
     # ---- stages -------------------------------------------------------------------------
 
@@ -240,8 +270,10 @@ class Pipeline:
         src = self.source
         out = self.queues["recognition"]
         src.begin()  # start with the newest data, not a backlog
+        # A source that can be interrupted waits for its data alone; stop() wakes it.
+        timeout_s = None if hasattr(src, "interrupt") else self.poll_s
         while not self._acq_stop.is_set():
-            got = src.next(self.poll_s)
+            got = src.next(timeout_s)
             self.stats.skipped_windows = src.skipped
             if got is None:
                 continue
@@ -251,7 +283,8 @@ class Pipeline:
             self.stats.windows += 1
 
     def _next(self, name: str) -> _Item | _End | None:
-        return self.queues[name].get(self.poll_s)
+        # No timeout: a put or stop()'s close wakes it, nothing else.
+        return self.queues[name].get(None)
 
     def _recognition(self) -> None:
         out = self.queues["decision"]

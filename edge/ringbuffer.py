@@ -9,11 +9,16 @@ Sample indices grow monotonically from 0 and never wrap, so a reader can say
 from __future__ import annotations
 
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from edge.errors import ConfigError, DataOverwrittenError
+
+# ``_wake_at`` when nobody waits: no write reaches it.
+_NOBODY = 2**62
 
 
 @dataclass(frozen=True)
@@ -38,7 +43,8 @@ class SampleRing:
     """Ring of ``capacity`` samples of ``channels`` values of ``dtype``.
 
     ``write`` never blocks on readers. Readers copy under a short lock; ``wait_for``
-    blocks on a condition variable until a sample index exists or the timeout passes.
+    blocks on a condition variable until a sample index exists, the timeout passes or
+    its reader cancels it (``wake``: how a stopping reader leaves without polling).
     """
 
     def __init__(
@@ -58,6 +64,8 @@ class SampleRing:
         self._max_gaps = max_gaps
         self._lost_total = 0
         self._cond = threading.Condition(threading.Lock())
+        # The smallest sample index a reader waits for (_NOBODY: none).
+        self._wake_at = _NOBODY
 
     @property
     def head(self) -> int:
@@ -75,8 +83,12 @@ class SampleRing:
         return self._lost_total
 
     def write(self, samples: np.ndarray, t_ns: np.ndarray | int) -> int:
-        """Append ``samples`` ((k, C) or (C,)) stamped ``t_ns``; return the first index written."""
-        block = np.asarray(samples)
+        """Append ``samples`` ((k, C) or (C,)) stamped ``t_ns``; return the first index written.
+
+        ``t_ns`` is one stamp for every row or one per row. Never blocks on readers; wakes
+        a ``wait_for`` only once the sample it waits for is written.
+        """
+        block = samples if type(samples) is np.ndarray else np.asarray(samples)
         if block.ndim == 1:
             block = block.reshape(1, -1)
         if block.ndim != 2 or block.shape[1] != self.channels:
@@ -84,10 +96,19 @@ class SampleRing:
                 f"ring holds {self.channels} channels; got samples of shape {block.shape}"
             )
         k = block.shape[0]
-        times = np.broadcast_to(np.asarray(t_ns, dtype=np.int64), (k,))
+        # A scalar stamp is assigned by numpy's own broadcast into the slice; an array of
+        # stamps must have one per row. (np.broadcast_to here was the largest cost of a
+        # two-sample notification.)
+        times: np.ndarray | int = t_ns if type(t_ns) is np.ndarray else (
+            int(t_ns) if np.ndim(t_ns) == 0 else np.asarray(t_ns, dtype=np.int64))
+        if isinstance(times, np.ndarray) and times.shape != (k,):
+            raise ValueError(f"got {k} samples but stamps of shape {times.shape}; give one"
+                             " stamp or one per sample")
         if k > self.capacity:  # only the newest `capacity` rows can be kept
             skip = k - self.capacity
-            block, times = block[skip:], times[skip:]
+            block = block[skip:]
+            if isinstance(times, np.ndarray):
+                times = times[skip:]
         else:
             skip = 0
         with self._cond:
@@ -101,11 +122,19 @@ class SampleRing:
             else:
                 split = self.capacity - start
                 self._data[start:] = block[:split]
-                self._t[start:] = times[:split]
                 self._data[: n - split] = block[split:]
-                self._t[: n - split] = times[split:]
+                if isinstance(times, np.ndarray):
+                    self._t[start:] = times[:split]
+                    self._t[: n - split] = times[split:]
+                else:
+                    self._t[start:] = times
+                    self._t[: n - split] = times
             self._head = first + k
-            self._cond.notify_all()
+            if self._head > self._wake_at:
+                # Someone waits for an index now written: wake them. Below it, a waiter
+                # would only wake to find its sample missing and wait again.
+                self._wake_at = _NOBODY
+                self._cond.notify_all()
         return first
 
     def mark_gap(self, lost: int, t_ns: int) -> None:
@@ -147,13 +176,35 @@ class SampleRing:
                 )
             return self._copy(start, n)
 
-    def wait_for(self, index: int, timeout_s: float | None) -> bool:
-        """Block until sample ``index`` exists (``head > index``) or ``timeout_s`` passes.
+    def wait_for(self, index: int, timeout_s: float | None,
+                 cancelled: Callable[[], bool] | None = None) -> bool:
+        """Block until sample ``index`` exists (``head > index``), ``timeout_s`` passes or
+        ``cancelled()`` is true after a ``wake``; returns whether the sample exists.
 
-        Returns whether it exists. Blocks at most ``timeout_s`` seconds (forever for None).
+        Blocks at most ``timeout_s`` seconds (None: until the sample, or a cancel). The
+        writer wakes a waiter only once its sample is written, not on every write.
+        ``cancelled`` is called under the ring's lock, so a flag set before ``wake`` is
+        never missed: that is how a reader being stopped leaves a wait without a timeout.
         """
         with self._cond:
-            return self._cond.wait_for(lambda: self._head > index, timeout=timeout_s)
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while self._head <= index and not (cancelled is not None and cancelled()):
+                self._wake_at = min(self._wake_at, index)
+                if deadline is None:
+                    self._cond.wait()
+                else:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+            return self._head > index
+
+    def wake(self) -> None:
+        """Make every ``wait_for`` look at its ``cancelled`` again now (the others go on
+        waiting). Holds the ring's lock only briefly."""
+        with self._cond:
+            self._wake_at = _NOBODY
+            self._cond.notify_all()
 
     def _copy(self, start: int, n: int) -> Window:
         pos = start % self.capacity

@@ -178,6 +178,30 @@ def test_drop_oldest_queue() -> None:
     assert q.get(0.01) is None
 
 
+def test_drop_oldest_queue_close_wakes_a_waiting_get() -> None:
+    q: DropOldestQueue[int] = DropOldestQueue(2)
+    got: list[int | None] = []
+    t = threading.Thread(target=lambda: got.append(q.get(None)))  # no timeout at all
+    t.start()
+    q.close()
+    t.join(WAIT_S)
+    assert not t.is_alive() and got == [None]
+    q.put(5)  # what is left after a close is still handed out, then None at once
+    assert q.get(None) == 5 and q.get(None) is None
+
+
+@pytest.mark.parametrize("drain", [True, False])
+def test_stages_blocked_in_their_waits_end_on_stop(drain: bool) -> None:
+    """No stage polls: with a poll period of an hour, only stop's wake-ups can end them."""
+    p, ring, sink = make(poll_s=3600.0, join_timeout_s=WAIT_S)
+    p.start()
+    feed(p, ring, script(("neutral", W / 200)))  # one window through every stage
+    wait_until(lambda: len(sink.decisions) == 1, "the first decision")
+    # acquisition now waits in the ring for the next window; the others on empty queues
+    assert p.stop(drain=drain) == []
+    assert not p.running and p.failure is None
+
+
 def test_stop_is_bounded_and_names_a_stuck_thread() -> None:
     gate = threading.Event()
     p, ring, _ = make(recogniser=LabelRecogniser(gate=gate), join_timeout_s=0.05)

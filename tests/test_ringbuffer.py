@@ -106,3 +106,36 @@ def test_writes_allocate_nothing_that_stays_and_a_held_window_costs_nothing() ->
         tracemalloc.stop()
     assert after - before < 4096, f"memory grew by {after - before} bytes over 40 000 samples"
     assert held.data.shape == (52, 8) and ring.head == 500 * 2 + 40_000
+
+
+def test_one_stamp_or_one_per_sample_and_a_wrong_count_is_named() -> None:
+    ring = SampleRing(capacity=4, channels=1)
+    ring.write(np.zeros((3, 1), np.int16), 7)  # one stamp for every row
+    ring.write(np.zeros((3, 1), np.int16), np.array([1, 2, 3]))  # wraps the ring
+    ring.write(np.zeros((1, 1), np.int16), np.int64(9))
+    assert ring.latest(4).t_ns.tolist() == [1, 2, 3, 9]
+    assert ring.latest(7).t_ns.tolist() == [1, 2, 3, 9]  # only 4 held
+    with pytest.raises(ValueError, match=r"2 samples but stamps of shape \(3,\)"):
+        ring.write(np.zeros((2, 1), np.int16), np.arange(3))
+
+
+def test_a_wait_without_timeout_ends_when_its_reader_cancels_it() -> None:
+    """``wake`` ends the cancelled wait only; another reader's wait goes on until its data."""
+    ring = SampleRing(capacity=16, channels=1)
+    cancel = threading.Event()
+    results: dict[str, bool] = {}
+    cancelled = threading.Thread(target=lambda: results.__setitem__(
+        "cancelled", ring.wait_for(3, None, cancel.is_set)))
+    plain = threading.Thread(target=lambda: results.__setitem__(
+        "plain", ring.wait_for(3, None)))
+    cancelled.start()
+    plain.start()
+    ring.write(np.zeros((2, 1), np.int16), 0)  # not yet the sample either waits for
+    cancel.set()
+    ring.wake()
+    cancelled.join(10)
+    assert not cancelled.is_alive() and results == {"cancelled": False}
+    assert plain.is_alive()  # woken by the same wake, it found its sample missing
+    ring.write(np.zeros((2, 1), np.int16), 0)
+    plain.join(10)
+    assert results == {"cancelled": False, "plain": True}

@@ -23,7 +23,7 @@ def open_myo(config: MyoSensorConfig, *, transport: Transport, ring: SampleRing)
     from drivers.myo.driver import MyoDriver
 
     return MyoDriver(
-        transport, emg_mode=config.mode, emg_ring=ring,
+        transport, emg_mode=config.mode, emg_ring=ring, imu=config.imu,
         connect_timeout_s=config.connect_timeout_s,
         stall_timeout_s=config.stall_ms / 1000.0, reconnect=True,
     )

@@ -3,7 +3,7 @@
 Fields (all optional): ``kind`` myo, ``source`` sim|ble, ``mode`` raw|filtered|smoothed,
 ``replay`` (simulator script), ``data_subdir`` (where the script's recordings lie under
 ``edge-run --data ROOT``), ``address``, ``name``, ``connect_timeout_s``, ``stall_ms``,
-``silence_reset_ms``. With ``source = "ble"`` a non-empty ``address`` or ``name`` picks the
+``silence_reset_ms``, ``imu``. With ``source = "ble"`` a non-empty ``address`` or ``name`` picks the
 armband; with ``source = "sim"`` they are what the simulated armband advertises, and the
 driver connects to it by them, exactly as to a real one.
 """
@@ -36,6 +36,10 @@ class MyoSensorConfig:
     # the decision layer forgets the votes from before. One 52-sample window at 200 Hz: a gap
     # longer than the window leaves no sample in common between the windows either side.
     silence_reset_ms: int = 260
+    # The armband's IMU stream (50 Hz, into the driver's own ring). The runtime's models read
+    # EMG only, so it is off: on would add a third to the notifications the BLE loop handles
+    # (150/s instead of 100/s) and to the armband's radio use, for data nobody reads.
+    imu: bool = False
 
     def __post_init__(self) -> None:
         require("sensor.connect_timeout_s", self.connect_timeout_s > 0, self.connect_timeout_s,
