@@ -2,6 +2,7 @@
 
     edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--duration S]
              [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet] [--cores 0,1]
+             [--startup-trace FILE.json]
 
 The sensor is any kind in the sensor registry (``[sensor] kind``): the Myo armband (``myo``,
 with ``--source``) or a camera (``camera``, ``drivers.camera``: picamera2, V4L2 or a replay of
@@ -9,7 +10,8 @@ images; ``--replay`` replaces its script, ``--data`` the script's root, and the 
 non-looping replay ends). The model is any kind in the model-kind registry that sensor feeds.
 
 It prints one line per decision (time, gesture, confidence, command, latency) and a summary at
-the end (counts, drops, latency percentiles). ``--events`` writes one JSON object per decision.
+the end (counts, drops, latency percentiles, where start-up went: ``app.startup``). ``--events``
+writes one JSON object per decision; ``--startup-trace`` the start-up phases' stamps.
 A profile with a ``[sentences]`` section spells sign sentences from the decisions
 (``edge.sentences``): one line and one record (``"type": "sentence"``) per sentence, also on
 the events topic; only the stop gestures and the sentences' own actions command the robots.
@@ -52,6 +54,7 @@ from app.launch import (
 from app.profile import Profile, check_model_fits_sensor, load_profile
 from app.report import Reporter
 from app.signals import Interrupted, signals_raise
+from app.startup import StartupTrace
 from drivers.ros import distro as ros_distro
 from drivers.ros.config import node_config
 from drivers.ros.supervisor import CommandOutcome
@@ -257,6 +260,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="do not start or talk to robots (decisions are only printed)")
     ap.add_argument("--quiet", action="store_true", help="print only decisions with a command")
     ap.add_argument("--cores", type=parse_cores, help="pin to these CPU cores, e.g. 0,1")
+    ap.add_argument("--startup-trace", type=Path,
+                    help="at the first decision, write where start-up went here (JSON)")
     # For edge-profile: run another variant / thread count than the profile's (VARIANT:THREADS);
     # forced, so an unfit int8 is measured too (the profiler's recommendation skips it).
     ap.add_argument("--model-override", help=argparse.SUPPRESS)
@@ -290,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    trace = StartupTrace()
+    trace.mark("imports")  # interpreter start and this module's imports
     if args.cores:
         pin_to_cores(args.cores)  # first: ORT's and DDS's threads inherit the affinity
     profile = load_profile(args.profile)
@@ -319,7 +326,9 @@ def _run(args: argparse.Namespace) -> int:
     if missing:
         raise NotReadyError(missing, profile.path)
     distro = ros_distro.detect().name if needs.robots else None
+    trace.mark("preflight")
     model = load_model(profile)
+    trace.mark("model")
     decision_cfg = profile.decision_config(model.labels)
     # While spelling, a sign's own command never leaves the pipeline (a stop does).
     mapper = profile.mapper(stops_only=profile.signs_only)
@@ -375,16 +384,12 @@ def _run(args: argparse.Namespace) -> int:
                     robot_stats = args.sim_robot_stats or Path(tmpdir) / "robots.json"
                     robots_sim = _start_sim_robots(profile, robot_stats)
                     helpers.append(robots_sim)
-                served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
-                transport_args = {"hci": served.replace("tcp-server:", "tcp-client:", 1)}
                 backend = "bumble"
 
-            sink: Any
-            if not use_robots:
-                sink = NullSink()
-            else:
-                if robots_sim is not None:
-                    robots_sim.wait_line("READY", ROBOTS_READY_TIMEOUT_S)
+            # The simulators start while this process loads rclpy and starts its node (both
+            # take a second or more of CPU); the sensor starts last, once the pipeline runs,
+            # so the first window is the stream's first.
+            if use_robots:
                 try:
                     from drivers.ros.node import EdgeRosNode
                 except ImportError as exc:
@@ -392,7 +397,18 @@ def _run(args: argparse.Namespace) -> int:
                                       " extra or run with --no-robots") from None
                 node = EdgeRosNode(node_config(profile.robots, profile.topics))
                 node.start()
+                trace.mark("ros_node_started")
+            if sim is not None:
+                served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
+                trace.mark("armband_sim_ready")
+                transport_args = {"hci": served.replace("tcp-server:", "tcp-client:", 1)}
+            sink: Any = NullSink()
+            if node is not None:
+                if robots_sim is not None:
+                    robots_sim.wait_line("READY", ROBOTS_READY_TIMEOUT_S)
+                    trace.mark("robots_sim_ready")
                 node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
+                trace.mark("robots_discovered")
                 sink = RosSink(node, profile.arm.step_limits())
 
             acquisition: Acquisition
@@ -416,11 +432,12 @@ def _run(args: argparse.Namespace) -> int:
             driver.add_state_listener(reporter.on_sensor_state)
             if sentences is not None:
                 sink = sentence_out = sentence_sink(sink, sentences, profile, reporter, node)
+            on_decision = _first_decision_traced(reporter, trace, args.startup_trace)
             pipeline = Pipeline(
                 acquisition, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
                 queue_depth=profile.pipeline.queue_depth,
                 join_timeout_s=profile.pipeline.join_timeout_s,
-                on_decision=reporter.on_decision, on_refused=reporter.on_refused,
+                on_decision=on_decision, on_refused=reporter.on_refused,
             )
             pipeline.start()
             try:
@@ -428,6 +445,7 @@ def _run(args: argparse.Namespace) -> int:
             except GestureEdgeError:
                 driver_stopped = True  # a failed start has stopped the driver already
                 raise
+            trace.mark("sensor_streaming")
             try:
                 status = _supervise(args, pipeline, driver, node, sim, model.description,
                                     reporter, distro)
@@ -465,7 +483,8 @@ def _run(args: argparse.Namespace) -> int:
             if isinstance(failure, GestureEdgeError):
                 raise failure
             raise ModelError(f"the pipeline failed: {type(failure).__name__}: {failure}")
-        extra: dict[str, Any] = {"model": model.description}
+        extra: dict[str, Any] = {"model": model.description,
+                                 "start-up": trace.describe("first_decision")}
         if driver is not None and armband:
             s = driver.stats()
             extra["sensor"] = (f"{s.get('samples', 0)} samples, lost notifications "
@@ -485,6 +504,23 @@ def _run(args: argparse.Namespace) -> int:
         sys.stdout.write(reporter.summary(pipeline.stats.as_dict(), extra))
         sys.stdout.flush()
     return status
+
+
+def _first_decision_traced(reporter: Reporter, trace: StartupTrace, out: Path | None) -> Any:
+    """``reporter.on_decision``, and at the first decision: mark it in ``trace`` and, with
+    ``--startup-trace``, write the trace there (the transmission thread calls it)."""
+    first = True
+
+    def on_decision(decision: Decision) -> None:
+        nonlocal first
+        if first:
+            first = False
+            trace.mark("first_decision")
+            if out is not None:
+                trace.write(out)
+        reporter.on_decision(decision)
+
+    return on_decision
 
 
 def _start_sim_robots(profile: Profile, stats: Path) -> Subprocess:
