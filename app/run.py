@@ -384,29 +384,29 @@ def _run(args: argparse.Namespace) -> int:
                     robot_stats = args.sim_robot_stats or Path(tmpdir) / "robots.json"
                     robots_sim = _start_sim_robots(profile, robot_stats)
                     helpers.append(robots_sim)
+                served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
+                trace.mark("armband_sim_ready")
+                transport_args = {"hci": served.replace("tcp-server:", "tcp-client:", 1)}
                 backend = "bumble"
 
-            # The simulators start while this process loads rclpy and starts its node (both
-            # take a second or more of CPU); the sensor starts last, once the pipeline runs,
-            # so the first window is the stream's first.
-            if use_robots:
+            sink: Any
+            if not use_robots:
+                sink = NullSink()
+            else:
+                if robots_sim is not None:
+                    robots_sim.wait_line("READY", ROBOTS_READY_TIMEOUT_S)
+                    trace.mark("robots_sim_ready")
                 try:
                     from drivers.ros.node import EdgeRosNode
                 except ImportError as exc:
                     raise DeviceError(f"the ROS 2 node cannot load ({exc}); install the ros"
                                       " extra or run with --no-robots") from None
+                # Started once the robots are up, not before them: a node that is already
+                # there when they start can take until Fast DDS's next periodic announcement
+                # (about 3 s) to discover them; started after, it finds them in tens of ms.
                 node = EdgeRosNode(node_config(profile.robots, profile.topics))
                 node.start()
                 trace.mark("ros_node_started")
-            if sim is not None:
-                served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
-                trace.mark("armband_sim_ready")
-                transport_args = {"hci": served.replace("tcp-server:", "tcp-client:", 1)}
-            sink: Any = NullSink()
-            if node is not None:
-                if robots_sim is not None:
-                    robots_sim.wait_line("READY", ROBOTS_READY_TIMEOUT_S)
-                    trace.mark("robots_sim_ready")
                 node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
                 trace.mark("robots_discovered")
                 sink = RosSink(node, profile.arm.step_limits())
