@@ -53,6 +53,12 @@ SAMPLE_NS = 5 * _MS  # 200 Hz
 # One connection attempt may take the connect timeout (scan plus link) and then discovery,
 # reads and subscriptions, each an ATT round trip of milliseconds; more than this is a hang.
 SETUP_MARGIN_S = 15.0
+# The stall watchdog: how often it looks while a link is being set up, and its shortest sleep
+# (a stall is reported this much after the silence exceeds stall_timeout_s, at most). Once
+# data streams it sleeps until the silence could first exceed the limit: a poll every 50 ms
+# cost 0.4 % of a core on the idle loop (20 asyncio wake-ups a second).
+WATCHDOG_POLL_S = 0.05
+WATCHDOG_MIN_S = 0.005
 # Closing the transport when run() ends: a healthy link closes in ~100 ms and a dead one is
 # abandoned by the backend within 2 s; stop() (5 s by default) must not wait for more.
 CLOSE_TIMEOUT_S = 3.0
@@ -472,10 +478,27 @@ class MyoDriver(Sensor):
         self._configured_ns = time.monotonic_ns()
         logger.debug("setup: modes set at %.3f s", time.monotonic() - started)
 
+    def _watchdog_delay_s(self) -> float:
+        """How long the watchdog may sleep: until the silence could first exceed the limit
+        that applies now, so a streaming link wakes it about once per ``stall_timeout_s``,
+        not every ``WATCHDOG_POLL_S``. At most ``stall_timeout_s`` (a link that resumes is
+        watched again within that), at least ``WATCHDOG_MIN_S``."""
+        if not self._configured or self._configured_ns == 0:
+            return WATCHDOG_POLL_S  # connecting: nothing to time yet
+        if self._state == "stalled":
+            if self.stall_reconnect_s is None:
+                return self.stall_timeout_s
+            limit_s = self.stall_reconnect_s
+        else:
+            limit_s = self.stall_timeout_s
+        since = max(self._last_arrival_ns, self._configured_ns)
+        due_s = limit_s - (time.monotonic_ns() - since) / 1e9 + WATCHDOG_MIN_S
+        return min(max(due_s, WATCHDOG_MIN_S), self.stall_timeout_s)
+
     async def _watchdog(self) -> None:
         """Turn silence into ``stalled``, and long silence into a reconnect."""
         while True:
-            await asyncio.sleep(0.05)
+            await asyncio.sleep(self._watchdog_delay_s())
             if not self._configured or self._configured_ns == 0:
                 continue
             # silence since the last data, or since the modes were set if none came yet
