@@ -401,9 +401,10 @@ def _run(args: argparse.Namespace) -> int:
                 except ImportError as exc:
                     raise DeviceError(f"the ROS 2 node cannot load ({exc}); install the ros"
                                       " extra or run with --no-robots") from None
-                # Started once the robots are up, not before them: a node that is already
-                # there when they start can take until Fast DDS's next periodic announcement
-                # (about 3 s) to discover them; started after, it finds them in tens of ms.
+                # Started once the robots are up, as before: started earlier, to overlap
+                # rclpy's start with the simulators', it saved nothing - discovery took until
+                # Fast DDS's periodic announcement (~3 s) in 3 of 5 runs, as it does in about
+                # half the runs either way (profiles/reports/dev-2core-cpu.md, start-up).
                 node = EdgeRosNode(node_config(profile.robots, profile.topics))
                 node.start()
                 trace.mark("ros_node_started")
