@@ -2,7 +2,7 @@
 
     edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--loop]
              [--duration S] [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet]
-             [--cores 0,1] [--view [PORT]] [--record FILE.mcap]
+             [--cores 0,1] [--view [PORT]] [--record FILE.mcap] [--startup-trace FILE.json]
 
 The sensor is any kind in the sensor registry (``[sensor] kind``): the Myo armband (``myo``,
 with ``--source``) or a camera (``camera``, ``drivers.camera``: picamera2, V4L2 or a replay of
@@ -10,7 +10,8 @@ images; ``--replay`` replaces its script, ``--data`` the script's root, and the 
 non-looping replay ends). The model is any kind in the model-kind registry that sensor feeds.
 
 It prints one line per decision (time, gesture, confidence, command, latency) and a summary at
-the end (counts, drops, latency percentiles). ``--events`` writes one JSON object per decision.
+the end (counts, drops, latency percentiles, where start-up went: ``app.startup``). ``--events``
+writes one JSON object per decision; ``--startup-trace`` the start-up phases' stamps.
 A profile with a ``[sentences]`` section spells sign sentences from the decisions
 (``edge.sentences``): one line and one record (``"type": "sentence"``) per sentence, also on
 the events topic; only the stop gestures and the sentences' own actions command the robots.
@@ -63,6 +64,7 @@ from app.report import Reporter
 from app.signals import Interrupted, signals_raise
 from app.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
 from app.view import LiveView, RerunLogger, ViewSink, start_view, stop_view
+from app.startup import StartupTrace
 from drivers.ros import distro as ros_distro
 from drivers.ros.config import node_config
 from drivers.ros.supervisor import CommandOutcome
@@ -297,6 +299,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--record", type=Path, metavar="FILE.mcap",
                     help="record the sensor stream, decisions and ROS messages to this MCAP"
                          " file (docs/recording.md; needs the record extra)")
+    ap.add_argument("--startup-trace", type=Path,
+                    help="at the first decision, write where start-up went here (JSON)")
     # For edge-profile: run another variant / thread count than the profile's (VARIANT:THREADS);
     # forced, so an unfit int8 is measured too (the profiler's recommendation skips it).
     ap.add_argument("--model-override", help=argparse.SUPPRESS)
@@ -330,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    trace = StartupTrace()
+    trace.mark("imports")  # interpreter start and this module's imports
     if args.cores:
         pin_to_cores(args.cores)  # first: ORT's and DDS's threads inherit the affinity
     profile = load_profile(args.profile)
@@ -366,7 +372,9 @@ def _run(args: argparse.Namespace) -> int:
     distro = ros_distro.detect().name if needs.robots else None
     if args.record is not None:
         _check_record(args.record)  # before any helper starts, like the profile and model
+    trace.mark("preflight")
     model = load_model(profile)
+    trace.mark("model")
     decision_cfg = profile.decision_config(model.labels)
     check_decision = getattr(model.classifier, "check_decision", None)
     if callable(check_decision):
@@ -428,6 +436,7 @@ def _run(args: argparse.Namespace) -> int:
                     robots_sim = _start_sim_robots(profile, robot_stats)
                     helpers.append(robots_sim)
                 served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
+                trace.mark("armband_sim_ready")
                 transport_args = {"hci": served.replace("tcp-server:", "tcp-client:", 1)}
                 backend = "bumble"
 
@@ -437,14 +446,21 @@ def _run(args: argparse.Namespace) -> int:
             else:
                 if robots_sim is not None:
                     robots_sim.wait_line("READY", ROBOTS_READY_TIMEOUT_S)
+                    trace.mark("robots_sim_ready")
                 try:
                     from drivers.ros.node import EdgeRosNode
                 except ImportError as exc:
                     raise DeviceError(f"the ROS 2 node cannot load ({exc}); install the ros"
                                       " extra or run with --no-robots") from None
+                # Started once the robots are up, as before: started earlier, to overlap
+                # rclpy's start with the simulators', it saved nothing - discovery took until
+                # Fast DDS's periodic announcement (~3 s) in 3 of 5 runs, as it does in about
+                # half the runs either way (profiles/reports/dev-2core-cpu.md, start-up).
                 node = EdgeRosNode(node_config(profile.robots, profile.topics))
                 node.start()
+                trace.mark("ros_node_started")
                 node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
+                trace.mark("robots_discovered")
                 sink = RosSink(node, profile.arm.step_limits())
 
             acquisition: Acquisition
@@ -477,11 +493,12 @@ def _run(args: argparse.Namespace) -> int:
                 sink = sentence_out = sentence_sink(sink, sentences, profile, reporter, node)
             if recorder is not None:
                 sink = BesideSinks(sink, [recorder])
+            on_decision = _first_decision_traced(reporter, trace, args.startup_trace)
             pipeline = Pipeline(
                 acquisition, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
                 queue_depth=profile.pipeline.queue_depth,
                 join_timeout_s=profile.pipeline.join_timeout_s,
-                on_decision=reporter.on_decision, on_refused=reporter.on_refused,
+                on_decision=on_decision, on_refused=reporter.on_refused,
             )
             pipeline.start()
             try:
@@ -489,6 +506,7 @@ def _run(args: argparse.Namespace) -> int:
             except GestureEdgeError:
                 driver_stopped = True  # a failed start has stopped the driver already
                 raise
+            trace.mark("sensor_streaming")
             try:
                 status = _supervise(args, pipeline, driver, node, sim, model.description,
                                     reporter, distro)
@@ -535,6 +553,7 @@ def _run(args: argparse.Namespace) -> int:
                 raise failure
             raise ModelError(f"the pipeline failed: {type(failure).__name__}: {failure}")
         extra["model"] = model.description
+        extra["start-up"] = trace.describe("first_decision")
         run_summary = getattr(model.classifier, "run_summary", None)
         if callable(run_summary):  # a recogniser that says what ran (the fusion's members)
             extra["recogniser"] = run_summary()
@@ -612,6 +631,23 @@ def _close_recording(recorder: Any, pipeline: Pipeline | None, driver: Sensor | 
         recorder.final_stats["sensor"] = json.dumps(driver.stats(), default=str)
     stats = recorder.close()
     extra["recording"] = stats.line()
+
+
+def _first_decision_traced(reporter: Reporter, trace: StartupTrace, out: Path | None) -> Any:
+    """``reporter.on_decision``, and at the first decision: mark it in ``trace`` and, with
+    ``--startup-trace``, write the trace there (the transmission thread calls it)."""
+    first = True
+
+    def on_decision(decision: Decision) -> None:
+        nonlocal first
+        if first:
+            first = False
+            trace.mark("first_decision")
+            if out is not None:
+                trace.write(out)
+        reporter.on_decision(decision)
+
+    return on_decision
 
 
 def _start_sim_robots(profile: Profile, stats: Path) -> Subprocess:
