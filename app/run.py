@@ -62,9 +62,9 @@ from app.launch import (
 from app.profile import Profile, check_model_fits_sensor, load_profile
 from app.report import Reporter
 from app.signals import Interrupted, signals_raise
+from app.startup import StartupTrace
 from app.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
 from app.view import LiveView, RerunLogger, ViewSink, start_view, stop_view
-from app.startup import StartupTrace
 from drivers.ros import distro as ros_distro
 from drivers.ros.config import node_config
 from drivers.ros.supervisor import CommandOutcome
