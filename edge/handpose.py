@@ -12,10 +12,14 @@ Distance to the camera, two sources:
 - **depth image** (a RealSense-style depth map aligned to the colour frame, metres): the
   median of the valid depths in a small window at each palm landmark, then each landmark is
   back-projected through the pinhole model with the intrinsics;
-- **palm width** otherwise: the apparent distance ``w`` in pixels between the index and the
-  little-finger base (``z`` included where given, so a tilted palm is not taken for a far one)
-  against the user's real palm width ``W`` (metres): ``Z = fx * W / w``. The relative ``z`` of
-  every landmark then places it in depth: ``Z_i = Z + (z_i - z_palm) * Z / fx``.
+- **palm width** otherwise: the user's real palm width ``W`` (metres, index to little finger
+  base) against its apparent width. MediaPipe's relative ``z`` is read as
+  ``z_i = (Z_i - Z_wrist) * fx / Z_wrist``, so every landmark is ``Z_wrist * (1 + a_i)`` along
+  its pixel's ray with ``a_i = (z_i - z_wrist) / fx``, and the palm's width is ``Z_wrist``
+  times a width ``w / fx`` known from the image: ``Z_wrist = fx * W / w``. Exact under that
+  reading of ``z`` for any tilt and position in the image (a tilted palm is not taken for a far
+  one); without ``z`` the landmarks are taken at one depth, which is right only for a palm
+  facing the camera (a tilted one looks narrower, so farther, and its tilt is lost).
 
 Error of the palm-width estimate (first order, worst case): from ``Z = f W / w``,
 ``dZ / Z = dW / W + dw / w (+ df / f)``. The relative depth error is the relative error of the
@@ -181,14 +185,15 @@ def landmarks_3d(
     lm = np.asarray(landmarks, dtype=np.float64)
     if lm.ndim != 2 or lm.shape[0] != 21 or lm.shape[1] not in (2, 3):
         raise ValueError(f"need 21 landmarks of (x, y[, z]) pixels, got shape {lm.shape}")
-    rel_z = lm[:, 2] if lm.shape[1] == 3 else np.zeros(21)
+    # Depth factors from the relative z: Z_i = Z_wrist * (1 + a_i), a_i = (z_i - z_wrist) / fx.
+    a = (lm[:, 2] - lm[WRIST, 2]) / intrinsics.fx if lm.shape[1] == 3 else np.zeros(21)
     uv = lm[:, :2]
-    # The palm's width in x-scaled pixels (v rescaled by fx / fy), with the relative depth.
-    d = lm[INDEX_MCP] - lm[PINKY_MCP]
-    width_px = float(
-        np.sqrt(d[0] ** 2 + (d[1] * intrinsics.fx / intrinsics.fy) ** 2
-                + (d[2] ** 2 if lm.shape[1] == 3 else 0.0))
+    rays = intrinsics.back_project(uv, np.ones(21))
+    # Every landmark is Z_wrist * (1 + a_i) * ray_i, so the palm's width is Z_wrist times this.
+    unit_width = float(
+        np.linalg.norm((1 + a[INDEX_MCP]) * rays[INDEX_MCP] - (1 + a[PINKY_MCP]) * rays[PINKY_MCP])
     )
+    width_px = unit_width * intrinsics.fx
     if depth_m is not None:
         if depth_m.shape[:2] != (intrinsics.height, intrinsics.width):
             raise ValueError(
@@ -197,12 +202,9 @@ def landmarks_3d(
             )
         z = _depth_at(depth_m, uv)
         if np.isfinite(z[[WRIST, INDEX_MCP, PINKY_MCP]]).all():
-            # Landmarks without a depth of their own (fingertips off the map) take the palm's
-            # depth plus their relative z.
-            palm_z = float(np.nanmedian(z[list(PALM_LANDMARKS)]))
-            palm_rel = float(np.mean(rel_z[list(PALM_LANDMARKS)]))
-            guess = palm_z + (rel_z - palm_rel) * palm_z / intrinsics.fx
-            z = np.where(np.isfinite(z), z, guess)
+            # Landmarks without a depth of their own (fingertips off the map) take the
+            # wrist's depth and their relative z.
+            z = np.where(np.isfinite(z), z, z[WRIST] * (1 + a))
             return intrinsics.back_project(uv, z), "depth", width_px
     if width_px < MIN_PALM_WIDTH_PX:
         raise ValueError(
@@ -211,11 +213,8 @@ def landmarks_3d(
         )
     if not palm_width_m > 0:
         raise ValueError(f"palm_width_m must be > 0, got {palm_width_m}; measure the user's")
-    # Depth of the width's midpoint; every landmark offset by its relative z.
-    mid_z = palm_width_m * intrinsics.fx / width_px
-    mid_rel = (rel_z[INDEX_MCP] + rel_z[PINKY_MCP]) / 2.0
-    z = mid_z + (rel_z - mid_rel) * mid_z / intrinsics.fx
-    return intrinsics.back_project(uv, z), "palm-width", width_px
+    wrist_z = palm_width_m / unit_width
+    return rays * (wrist_z * (1 + a))[:, None], "palm-width", width_px
 
 
 def hand_pose(
