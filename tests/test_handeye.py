@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pytest
 
+from app.calibrate_camera import calibrate_folder, parse_board
 from edge.errors import ConfigError, DatasetError
 from edge.handeye import (
     CALIBRATION_FILE,
@@ -74,6 +75,17 @@ def test_recovers_camera_to_base_within_2mm_and_half_a_degree(calibrated) -> Non
     assert np.linalg.norm(flange_T_board[:3, 3] - FLANGE_T_BOARD[:3, 3]) < 0.002
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_recovery_holds_for_other_view_sets(tmp_path: Path, seed: int) -> None:
+    write_views(tmp_path, make_views(20, seed=seed), seed=seed)
+    doc = calibrate_folder(tmp_path, BOARD)
+    base_T_cam = np.array(doc["base_T_camera"])
+    error_mm = np.linalg.norm(base_T_cam[:3, 3] - BASE_T_CAM[:3, 3]) * 1000
+    error_deg = rotation_angle_deg(base_T_cam[:3, :3].T @ BASE_T_CAM[:3, :3])
+    print(f"seed {seed}: camera-to-base error {error_mm:.2f} mm, {error_deg:.3f} deg")
+    assert error_mm < 2.0 and error_deg < 0.5
+
+
 def test_report_has_a_line_per_view_with_small_residuals(calibrated) -> None:
     path, done = calibrated
     assert "wrote" in done.stdout and str(path) in done.stdout
@@ -103,6 +115,12 @@ def test_board_not_found_names_the_image(tmp_path: Path) -> None:
     done = run_cli(folder, "--profile", tmp_path / "p.toml", "--square-mm", SQUARE_MM)
     assert done.returncode == 2
     assert "view02.png" in done.stderr and "--skip-unfound" in done.stderr
+    # Asked to, it calibrates on the other five and says which one it left out.
+    done = run_cli(folder, "--profile", tmp_path / "p.toml", "--square-mm", SQUARE_MM,
+                   "--skip-unfound")
+    assert done.returncode == 0, done.stderr
+    assert "skipped (board not found): ['view02.png']" in done.stdout
+    assert json.loads((tmp_path / CALIBRATION_FILE).read_text())["skipped"] == ["view02.png"]
     # A board larger than the one shown is found in no image, and the error says so.
     done = run_cli(folder, "--profile", tmp_path / "p.toml", "--board", "11x6",
                    "--square-mm", SQUARE_MM)
@@ -159,8 +177,6 @@ def test_symmetric_board_is_refused() -> None:
     with pytest.raises(ConfigError, match="half turn"):
         Chessboard(8, 6, 0.03)
     with pytest.raises(ConfigError, match="COLSxROWS"):
-        from app.calibrate_camera import parse_board
-
         parse_board("9by6", 30.0)
 
 
