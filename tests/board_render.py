@@ -47,6 +47,8 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 #: The camera 0.55 m from the middle of the arm's work space, looking down at it.
 TARGET = np.array([0.28, 0.05, 0.22])
+#: A UR3 elbow-up pose with the tool over the table, the branch views are taken in.
+HOME = (0.0, -1.57, 1.57, -1.57, -1.57, 0.0)
 BASE_T_CAM = look_at(np.array([0.05, -0.42, 0.42]), TARGET)
 
 
@@ -139,7 +141,8 @@ def make_views(n: int, seed: int = 0, max_tilt_deg: float = 50.0,
         # The camera must see the printed side: the board's z (into the card) away from it.
         if cam_T_board[2, 2] < 0.3:
             continue
-        q = solutions[0]
+        # The branch a real arm would be in: nearest an elbow-up pose over the table.
+        q = min(solutions, key=lambda s: sum(abs(a - b) for a, b in zip(s, HOME, strict=True)))
         # What the calibration gets is the forward kinematics of these joints.
         cam_T_board = invert(BASE_T_CAM) @ forward(q) @ FLANGE_T_BOARD
         views.append(View(f"view{len(views):02d}.png", q, cam_T_board))
