@@ -14,9 +14,9 @@ The flange poses come from the joint states through ``edge.kinematics.forward``;
 ``cv2.calibrateCamera`` on the same views, board poses by PnP, then ``cv2.calibrateHandEye``
 (Tsai-Lenz) on the inverted flange poses (``edge.handeye``). Writes ``camera-calibration.json``
 beside the profile (``--out`` elsewhere) and prints the residual report (``--json``: the whole
-document). Blocks for about a second per 10 views. Exit 0, or 2 with a message saying what to fix
-(an unreadable image, the board not found in an image, fewer than 5 views, motions that rotate
-about one axis only).
+document). Blocks for about 0.05 s per view (detection). Exit 0, or 2 with a message saying
+what to fix (an unreadable image, the board not found in an image, fewer than 5 views, motions
+that rotate about one axis only).
 """
 
 from __future__ import annotations

@@ -14,8 +14,8 @@ The residuals say how well the views agree: with ``base_T_cam`` found, each view
 ``flange_T_board``; their spread (mm, deg) around the mean, and the board corners re-projected
 through the whole chain (base -> camera -> image) against where they were detected (px).
 
-Blocks on OpenCV: detection is ~10-50 ms per 640x480 image, ``calibrateCamera`` about a second
-for 20 views; all on the calling thread.
+Blocks on OpenCV, on the calling thread: detection about 35 ms per 640x480 image here,
+``calibrateCamera`` and the hand-eye solution tens of milliseconds for 20 views.
 """
 
 from __future__ import annotations

@@ -185,3 +185,10 @@ def test_load_calibration_names_a_bad_file(tmp_path: Path) -> None:
     bad.write_text(json.dumps({"format": 1, "camera_matrix": [[1, 0]]}))
     with pytest.raises(ConfigError, match=str(bad)):
         load_calibration(bad)
+
+
+def test_load_calibration_refuses_another_format(tmp_path: Path) -> None:
+    other = tmp_path / CALIBRATION_FILE
+    other.write_text(json.dumps({"format": 2}))
+    with pytest.raises(ConfigError, match="format 2, expected 1"):
+        load_calibration(other)

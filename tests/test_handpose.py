@@ -177,3 +177,11 @@ def test_palm_seen_edge_on_or_too_small_is_refused() -> None:
         hand_pose(far, CAMERA)
     with pytest.raises(ValueError, match="21 landmarks"):
         hand_pose(np.zeros((20, 2)), CAMERA)
+
+
+def test_intrinsics_scale_with_the_frame() -> None:
+    half = CAMERA.scaled(320, 240)
+    assert (half.fx, half.fy, half.cx, half.cy) == (300.0, 299.0, 160.0, 120.0)
+    # A pixel seen at half size back-projects to the same ray.
+    ray = CAMERA.back_project(np.array([[400.0, 100.0]]), np.ones(1))
+    assert np.allclose(half.back_project(np.array([[200.0, 50.0]]), np.ones(1)), ray)
