@@ -67,14 +67,17 @@ def write_data_root(tmp_path: Path) -> Path:
     return tmp_path / "data"
 
 
-def write_script(tmp_path: Path) -> Path:
+def write_script(tmp_path: Path, script: list[tuple[str, float]] | None = None,
+                 filename: str = "camera-script.toml") -> Path:
+    """A camera replay script of ``script``'s (label, seconds) segments (default ``SCRIPT``),
+    each the held-out photo of its count or the view with no hand."""
     photos = demo_photos()
     lines = ['root = "unused: edge-run --data replaces it"', f"fps = {FPS}"]
-    for label, seconds in SCRIPT:
+    for label, seconds in SCRIPT if script is None else script:
         name = "no_hand.png" if label == NO_HAND else Path(photos[label]).name
         lines += ["[[segment]]", f'file = "images/{name}"', f"seconds = {seconds}",
                   f'label = "{label}"']
-    path = tmp_path / "camera-script.toml"
+    path = tmp_path / filename
     path.write_text("\n".join(lines) + "\n")
     return path
 

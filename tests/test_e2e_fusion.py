@@ -21,10 +21,10 @@ import tomllib
 from test_e2e_camera import (
     FPS,
     NO_HAND,
-    demo_photos,
     replay_start_ns,
     subscribe_odometry,
     write_data_root,
+    write_script,
 )
 from test_e2e_run import edge_run, ros_probe
 
@@ -37,18 +37,6 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 # (label, seconds): no hand, one finger (forward), three (turn left), a fist (stop).
 SCRIPT = [(NO_HAND, 1.5), ("1", 2.5), ("3", 2.0), ("0", 1.5)]
 MEMBER_RE = re.compile(r"(\w+) ([\w-]+) \(weight ([\d.]+)\): (\d+) outputs, (\d+) agree")
-
-
-def write_script(tmp_path: Path) -> Path:
-    photos = demo_photos()
-    lines = ['root = "unused: edge-run --data replaces it"', f"fps = {FPS}"]
-    for label, seconds in SCRIPT:
-        name = "no_hand.png" if label == NO_HAND else Path(photos[label]).name
-        lines += ["[[segment]]", f'file = "images/{name}"', f"seconds = {seconds}",
-                  f'label = "{label}"']
-    path = tmp_path / "fusion-script.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def recogniser_line(stdout: str) -> tuple[int, int, list[tuple[str, str, float, int, int]]]:
@@ -67,9 +55,10 @@ def test_fused_recogniser_drives_the_base(tmp_path: Path) -> None:
     manifest = json.loads((FUSION / "manifest.json").read_text())
     data_root = write_data_root(tmp_path)
     odom: list[tuple[int, float, float]] = []
+    script = write_script(tmp_path, SCRIPT, "fusion-script.toml")
     with ros_probe("e2e_fusion_odom_probe", lambda node: subscribe_odometry(node, odom)):
-        proc, records, robots = edge_run(tmp_path, PROFILE, "--replay",
-                                         str(write_script(tmp_path)), "--data", str(data_root))
+        proc, records, robots = edge_run(tmp_path, PROFILE, "--replay", str(script),
+                                         "--data", str(data_root))
     assert "model hand-fusion/int8" in proc.stdout
     assert robots["violations"] == 0
 
