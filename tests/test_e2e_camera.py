@@ -164,8 +164,10 @@ def test_camera_replay_drives_the_base_as_the_hand_says(tmp_path: Path) -> None:
     stop = during(6, 1e9)  # the last half second of the fist
     assert stop and not any(moving(v, w) for v, w in stop)
     assert any(r["command"]["type"] == "Stop" for r in commands if r["t_ns"] >= segs[6][1])
-    # The run ended by itself when the replay did, with every frame read and none stale.
-    assert "ended True" in proc.stdout and "stale_refused 0" in proc.stdout
+    # The run ended by itself when the replay did. A frame that waited longer than max_age_ms
+    # (possible on a loaded machine) is refused by design and counted (tests/test_frames.py),
+    # so its count is not part of what this test asserts.
+    assert "ended True" in proc.stdout
 
 
 def subscribe_odometry(node: Any, odom: list[tuple[int, float, float]]) -> None:

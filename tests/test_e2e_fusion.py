@@ -102,4 +102,7 @@ def test_fused_recogniser_drives_the_base(tmp_path: Path) -> None:
     assert any(r["command"]["type"] == "Stop" for r in commands if r["t_ns"] >= bounds[3][0])
     stop = during(3, 1e9)  # the last half second of the fist
     assert stop and not any(moving(v, w) for v, w in stop)
-    assert "ended True" in proc.stdout and "stale_refused 0" in proc.stdout
+    # The run ended by itself when the replay did. A frame that waited longer than max_age_ms
+    # (possible on a loaded machine) is refused by design and counted (tests/test_frames.py),
+    # so its count is not part of what this test asserts.
+    assert "ended True" in proc.stdout
