@@ -2,7 +2,9 @@
 evaluate on held-out people and write the manifest and report.
 
 ``make export`` runs ``edge-export --data ../shared/data``, which finds the Myo dataset
-under it and regenerates the release models in ``models/emg-raw/``. ``--quick`` trains
+under it and regenerates the release models in ``models/emg-raw/``; ``--mode smoothed`` exports the
+50 Hz smoothed-mode model into ``models/emg-smoothed/`` instead, from windows derived from the
+same raw recordings by the simulated armband's envelope. ``--quick`` trains
 briefly on large strides, for tests. The run is deterministic: fixed seeds, fixed thread
 count, epoch-based early stopping; the manifest holds no timing, so two runs on the same
 data and library versions write the same model files and manifest (the report adds timings).
@@ -22,7 +24,7 @@ import numpy as np
 from edge.errors import ConfigError, GestureEdgeError
 from edge.inference import Classifier
 from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation, network_input
-from export.data import Dataset, load_dataset, split_persons, windows_of
+from export.data import Dataset, in_mode, load_dataset, split_persons, windows_of
 from export.evaluate import evaluate_cross_subject, evaluate_orientations, evaluate_per_user
 from export.metrics import summary
 from export.model import CRNNEnsemble
@@ -30,19 +32,37 @@ from export.package import INT8_MAX_LOSS_POINTS, write_models
 from export.report import write_report
 from export.train import TrainConfig, train_baseline, train_crnn
 
-DEFAULT_OUT = Path("models/emg-raw")
+#: The armband modes a model is exported for (``--mode``) and where each one's models go.
+DEFAULT_OUTS = {"raw": Path("models/emg-raw"), "smoothed": Path("models/emg-smoothed")}
 #: What ``--pipeline`` exports; every one but emg hands the rest of the arguments to its module.
 PIPELINES = ("emg", "hands", "crops", "mhi")
 MYO_SUBDIR = Path("myo-armband-dataset/PreTrainingDataset")
 #: Training takes every 10th sample's window: neighbouring windows at stride 5 overlap by 90 %
 #: and add time, not information. Evaluation always uses the manifest's stride.
 TRAIN_STRIDE = 10
+#: The same for the 50 Hz smoothed stream: every 2nd window (40 ms apart, 25 windows a second
+#: of recording, about the raw mode's 20).
+TRAIN_STRIDES = {"raw": TRAIN_STRIDE, "smoothed": 2}
 #: Chosen on the validation people, then by leave-persons-out cross-validation inside the
 #: non-test people (``python -m export.cv``); never on the test people.
 FULL_TRAINING = TrainConfig()
 #: Short, but the same kind of model (a two-member ensemble with the Hudgins skip), so the
 #: tests' quick round trip goes through every path the release export takes.
 QUICK_TRAINING = TrainConfig(epochs=2, patience=1, members=2)
+#: The smoothed-mode model: one CRNN of the same family with the log-MAV/log-WL skip and no
+#: Hudgins skip (zero crossings of a rectified envelope are always zero; the slope-sign
+#: changes did not help in cross-validation either, see ``SMOOTHED_CV``). Chosen by
+#: leave-persons-out cross-validation inside the 16 non-test persons
+#: (``python -m export.cv --mode smoothed``).
+SMOOTHED_TRAINING = TrainConfig(members=1, hudgins_skip=False)
+#: The training configuration of each mode, full and ``--quick``.
+TRAININGS = {"raw": (FULL_TRAINING, QUICK_TRAINING),
+             "smoothed": (SMOOTHED_TRAINING, TrainConfig(**{
+                 **SMOOTHED_TRAINING.to_dict(), "epochs": 2, "patience": 1}))}
+#: Preprocessing of each mode: the smoothed mode's 1 s windows are min-max normalised (the
+#: seed of issue 11: 50 samples x 8 channels over 1 s, min-max) with training-set constants.
+PREPROCESSING = {"raw": PreprocessConfig.for_mode("raw"),
+                 "smoothed": PreprocessConfig.for_mode("smoothed", normalisation="minmax")}
 
 
 def resolve_root(data: Path) -> Path:
@@ -75,21 +95,29 @@ def latency_us(clf: Classifier, window: np.ndarray, n: int = 1000, warmup: int =
 
 def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str] | None = None,
                seed: int = 0, per_user: bool = True, refit: bool | None = None,
-               log: Any = print) -> dict[str, Any]:
-    """The whole export; returns the final manifest dict. Prints progress."""
+               log: Any = print, mode: str = "raw") -> dict[str, Any]:
+    """The whole export for the armband's ``mode`` (raw or smoothed); returns the final
+    manifest dict. Prints progress. Smoothed-mode data is derived from the raw recordings
+    (``export.data.in_mode``)."""
     t_start = time.monotonic()
+    if mode not in PREPROCESSING:
+        raise ConfigError(f"mode {mode!r} is not one of {sorted(PREPROCESSING)}")
     root = resolve_root(data)
-    ds: Dataset = load_dataset(root, persons=persons)
+    ds: Dataset = in_mode(load_dataset(root, persons=persons), mode)
     n_test, n_val = split_sizes(len(ds.persons))
     train_p, val_p, test_p = split_persons(ds.persons, n_test, n_val, seed)
     log(f"data: {root} ({len(ds.persons)} persons, {len(ds.recordings)} recordings, classes "
         f"{list(ds.classes)})")
     log(f"split (seed {seed}): train {train_p}\n  validation {val_p}\n  test {test_p}")
     refit = (not quick) if refit is None else refit
-    tcfg = QUICK_TRAINING if quick else FULL_TRAINING
+    tcfg = TRAININGS[mode][1 if quick else 0]
     tcfg = TrainConfig(**{**tcfg.to_dict(), "seed": seed})
-    train_stride = TRAIN_STRIDE * (2 if quick else 1)
-    pre0 = PreprocessConfig.for_mode("raw")
+    train_stride = TRAIN_STRIDES[mode] * (2 if quick else 1)
+    pre0 = PREPROCESSING[mode]
+    if mode != "raw":
+        log(f"{mode} mode: training and test windows derived from the raw recordings with "
+            f"the simulated armband's envelope (drivers.myo.envelope); no real {mode} "
+            f"recordings exist")
     xtr, ytr, _ = windows_of(ds.select(train_p), pre0, stride=train_stride)
     xva, yva, _ = windows_of(ds.select(val_p), pre0, stride=train_stride)
     pre = fit_normalisation(xtr, pre0)
@@ -143,6 +171,9 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
                 "train": counts(train_p), "validation": counts(val_p), "test": counts(test_p),
                 "fitted_windows": int(len(ntr)), "validation_windows": int(len(nva))},
             "train_stride": train_stride, "seed": seed, "quick": quick,
+            "signal": "raw recordings" if mode == "raw" else
+            f"{mode} stream derived from the raw recordings by drivers.myo.envelope "
+            f"(the simulated armband's envelope; no real {mode} recordings)",
             "threads": tcfg.threads, "config": tcfg.to_dict(),
             "history": {k: v for k, v in history.items() if k not in ("seconds", "epochs")},
             "int8_calibration_windows": int(len(calib)),
@@ -151,7 +182,8 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
     log("exporting fp32, int8 (static QDQ, per-channel, reduce_range), baseline")
     folder = write_models(out, model, baseline, pre, ds.classes, calib,
                           created_by="edge-export", extra=extra)
-    folder.manifest["created_from"] = "edge-export" + (" --quick" if quick else "")
+    flags = ("" if mode == "raw" else f" --mode {mode}") + (" --quick" if quick else "")
+    folder.manifest["created_from"] = "edge-export" + flags
     folder.finish()
     log(f"evaluating cross-subject on test persons {test_p}")
     cross = evaluate_cross_subject(out, ds, test_p)
@@ -183,7 +215,8 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
     }
     folder.finish()
     orient = None
-    if per_user:
+    # The orientation sweep is the raw model's (issue 11 section 1); not run for other modes.
+    if per_user and mode == "raw":
         log("evaluating cross-subject with the test persons worn in other orientations")
         orient = evaluate_orientations(out, ds, test_p)
         for label, res in orient.items():
@@ -198,7 +231,7 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
     seconds = time.monotonic() - t_start
     folder.manifest["training"]["seconds_train"] = t_train
     folder.manifest["training"]["seconds_total"] = seconds
-    command = "edge-export --data " + str(data) + (" --quick" if quick else "")
+    command = "edge-export --data " + str(data) + flags
     write_report(out, folder.manifest, cross, pu, lat, command, orient)
     # Timings go to the report only: the manifest stays byte-identical between runs.
     del folder.manifest["training"]["seconds_train"], folder.manifest["training"]["seconds_total"]
@@ -234,8 +267,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--data", required=True, type=Path,
                     help="shared data folder (holding myo-armband-dataset/) or a root laid out "
                          "as <person>/<session>/classe_<i>.dat")
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT,
-                    help=f"output folder (default {DEFAULT_OUT})")
+    ap.add_argument("--mode", choices=list(PREPROCESSING), default="raw",
+                    help="the armband mode the model is for: raw (200 Hz EMG, default) or "
+                         "smoothed (the 50 Hz envelope, derived from the raw recordings with "
+                         "the simulated armband's filter, drivers.myo.envelope)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help=f"output folder (default {DEFAULT_OUTS['raw']}, or "
+                         f"{DEFAULT_OUTS['smoothed']} with --mode smoothed)")
     ap.add_argument("--quick", action="store_true", help="short training, for tests")
     ap.add_argument("--persons", help="comma-separated persons to use (default: all)")
     ap.add_argument("--seed", type=int, default=0)
@@ -247,9 +285,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "instead of refitting on training + validation people")
     args = ap.parse_args(argv)
     try:
-        run_export(args.data, args.out, quick=args.quick,
+        run_export(args.data, args.out or DEFAULT_OUTS[args.mode], quick=args.quick,
                    persons=args.persons.split(",") if args.persons else None, seed=args.seed,
-                   per_user=not args.no_per_user, refit=False if args.no_refit else None)
+                   per_user=not args.no_per_user, refit=False if args.no_refit else None,
+                   mode=args.mode)
     except GestureEdgeError as exc:
         print(f"edge-export: {exc}", file=sys.stderr)
         return 2

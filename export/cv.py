@@ -3,7 +3,8 @@
 ``python -m export.cv --data ../shared/data`` splits the persons exactly as ``edge-export``
 (seed 0), sets the test persons aside untouched, and cuts the remaining training +
 validation persons into ``--folds`` person-disjoint folds. For every candidate configuration
-and fold it trains on the other folds for ``--epochs`` epochs (training stride 10) and scores
+and fold it trains on the other folds for ``--epochs`` epochs (training stride 10; ``--mode
+smoothed``: the smoothed-mode model's candidates, stride 2) and scores
 the held-out fold's persons after every epoch (fp32, torch, windows at ``--eval-stride``).
 The figure of merit is the mean over folds of the per-person mean accuracy, averaged over
 epochs 2..E (epoch-to-epoch swings of cross-subject accuracy are several points); for a
@@ -21,9 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.preprocess import PreprocessConfig, feature_input, fit_normalisation, network_input
-from export.cli import FULL_TRAINING, TRAIN_STRIDE, resolve_root, split_sizes
-from export.data import load_dataset, split_persons, windows_of
+from edge.preprocess import feature_input, fit_normalisation, network_input
+from export.cli import (
+    FULL_TRAINING,
+    PREPROCESSING,
+    SMOOTHED_TRAINING,
+    TRAIN_STRIDES,
+    resolve_root,
+    split_sizes,
+)
+from export.data import Dataset, in_mode, load_dataset, split_persons, windows_of
 from export.train import TrainConfig, predict_torch, train_baseline, train_crnn
 
 #: What the candidates override: the configuration of the time of these comparisons (a
@@ -57,6 +65,19 @@ _ANNEALED: dict[str, dict[str, object]] = {
     "anneal6+hudgins x3": {"epochs": 6, "hudgins_skip": True, "members": 3},
 }
 CANDIDATES.update(_ANNEALED)
+#: ``--mode smoothed``: the 50 Hz smoothed-mode model, candidates as overrides of
+#: ``SMOOTHED_TRAINING`` (one CRNN, log-MAV/log-WL skip, no Hudgins skip), every one annealed
+#: over 6 epochs (its last epoch is the figure of merit).
+SMOOTHED_CANDIDATES: dict[str, dict[str, object]] = {
+    "small": {"epochs": 6},
+    "small+hudgins": {"epochs": 6, "hudgins_skip": True},
+    "small x3": {"epochs": 6, "members": 3},
+}
+#: Per mode: the base configuration, its candidates and the held-out windows' stride.
+MODES: dict[str, tuple[dict[str, object], dict[str, dict[str, object]], int]] = {
+    "raw": (BASE, CANDIDATES, 10),
+    "smoothed": (SMOOTHED_TRAINING.to_dict(), SMOOTHED_CANDIDATES, 2),
+}
 
 
 def folds_of(persons: list[str], k: int, seed: int) -> list[list[str]]:
@@ -69,27 +90,36 @@ def main() -> None:
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--folds", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=3)
-    ap.add_argument("--eval-stride", type=int, default=10)
+    ap.add_argument("--eval-stride", type=int, default=None,
+                    help="stride of the held-out windows (default 10 raw, 2 smoothed samples)")
+    ap.add_argument("--mode", choices=list(MODES), default="raw",
+                    help="raw (default) or smoothed: the smoothed-mode model's candidates, on "
+                         "windows derived from the raw recordings (export.data.in_mode)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train-seed", type=int, default=None,
                     help="seed of training only (default --seed); the split stays that of --seed")
     ap.add_argument("--only", help="comma-separated candidate names")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    base, candidates, eval_stride = MODES[args.mode]
+    if args.eval_stride is not None:
+        eval_stride = args.eval_stride
     ds = load_dataset(resolve_root(args.data))
     n_test, n_val = split_sizes(len(ds.persons))
     train_p, val_p, test_p = split_persons(ds.persons, n_test, n_val, args.seed)
     pool = sorted(train_p + val_p)
+    ds = in_mode(Dataset(ds.root, ds.classes, ds.select(pool)), args.mode)
     folds = folds_of(pool, args.folds, args.seed)
     print(f"test persons set aside (never loaded into a window): {test_p}")
     print(f"folds: {folds}", flush=True)
-    pre0 = PreprocessConfig.for_mode("raw")
-    names = args.only.split(",") if args.only else list(CANDIDATES)
+    pre0 = PREPROCESSING[args.mode]
+    train_stride = TRAIN_STRIDES[args.mode]
+    names = args.only.split(",") if args.only else list(candidates)
     results: dict[str, object] = {}
     for name in names:
-        over = CANDIDATES[name]
+        over = candidates[name]
         seed0 = args.seed if args.train_seed is None else args.train_seed
-        cfg = TrainConfig(**{**BASE, **over, "seed": seed0})  # type: ignore[arg-type]
+        cfg = TrainConfig(**{**base, **over, "seed": seed0})  # type: ignore[arg-type]
         annealed = "epochs" in over
         members = cfg.members
         epochs = cfg.epochs if annealed else args.epochs
@@ -97,13 +127,13 @@ def main() -> None:
         t0 = time.monotonic()
         for fold in folds:
             fit_p = [p for p in pool if p not in fold]
-            xtr, ytr, _ = windows_of(ds.select(fit_p), pre0, stride=TRAIN_STRIDE)
+            xtr, ytr, _ = windows_of(ds.select(fit_p), pre0, stride=train_stride)
             pre = fit_normalisation(xtr, pre0)
             ntr = network_input(xtr, pre)
             lda = train_baseline(feature_input(xtr, pre), ytr)
             held = []
             for p in fold:
-                x, y, _ = windows_of(ds.select([p]), pre0, stride=args.eval_stride)
+                x, y, _ = windows_of(ds.select([p]), pre0, stride=eval_stride)
                 held.append((network_input(x, pre), y,
                              lda.predict_proba(feature_input(x, pre).astype(np.float64))))
             curve: list[list[float]] = []
@@ -140,7 +170,7 @@ def main() -> None:
         final = float(np.mean([np.mean(f) for f in finals]))
         merit = final if annealed else float(np.mean(per_epoch[1:]))
         lda_merit = float(np.mean([np.mean(f) for f in with_lda]))
-        results[name] = {"config": CANDIDATES[name], "per_epoch": per_epoch, "merit": merit,
+        results[name] = {"config": candidates[name], "per_epoch": per_epoch, "merit": merit,
                          "with_lda": lda_merit, "folds": folds, "curves": curves,
                          "final_per_person": finals}
         print(f"{name:12s} per-epoch {[round(100 * a, 1) for a in per_epoch]}  "

@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from drivers.myo.envelope import smoothed_stream
 from drivers.myo.recordings import read_recording, recording_index
 from edge.errors import DatasetError
 from edge.preprocess import PreprocessConfig, sliding_windows
@@ -34,7 +35,8 @@ CLASSES_FILE = "classes.json"
 
 @dataclass(frozen=True)
 class Recording:
-    """One recorded gesture: ``data`` is ``(n, channels)`` int16."""
+    """One recorded gesture: ``data`` is ``(n, channels)`` int16 (raw EMG), or uint16 once
+    ``in_mode`` has turned it into the smoothed-mode stream."""
 
     person: str
     session: str
@@ -167,6 +169,26 @@ def load_dataset(root: str | Path, classes: Sequence[str] | None = None,
                            f"found {sorted(found_s)}")
     recordings.sort(key=lambda r: (r.person, r.session, r.index))
     return Dataset(root=root, classes=names, recordings=recordings)
+
+
+#: What the armband streams in each mode the models are trained for, from a raw recording.
+#: ``smoothed``: the 50 Hz envelope of ``drivers.myo.envelope``, the function the simulated
+#: armband streams with (no real smoothed-mode recordings exist for this project).
+MODE_SIGNALS = {"raw": None, "smoothed": smoothed_stream}
+
+
+def in_mode(ds: Dataset, mode: str) -> Dataset:
+    """``ds`` as the armband would have streamed it in ``mode``: the recordings themselves for
+    ``raw``, their smoothed-mode stream (uint16, 50 Hz) for ``smoothed``. A ``DatasetError``
+    names an unknown mode. Blocks for about 3 us per raw sample (2 s for the shared set)."""
+    if mode not in MODE_SIGNALS:
+        raise DatasetError(f"mode {mode!r}: recordings can be turned into {sorted(MODE_SIGNALS)}"
+                           f" only")
+    derive = MODE_SIGNALS[mode]
+    if derive is None:
+        return ds
+    return Dataset(root=ds.root, classes=ds.classes,
+                   recordings=[replace(r, data=derive(r.data)) for r in ds.recordings])
 
 
 def windows_of(recordings: Sequence[Recording], cfg: PreprocessConfig,

@@ -44,7 +44,7 @@ from edge.manifest import Manifest, load_manifest
 from edge.orientation import Orientation, OrientationDetector, detect
 from edge.preprocess import sliding_windows
 from export.calibrate import METHODS, CalibrationConfig, calibrate
-from export.data import Dataset, Recording, load_dataset, windows_of
+from export.data import Dataset, Recording, in_mode, load_dataset, windows_of
 from export.metrics import merge_scores, scores, trial_scores
 from export.train import Log
 
@@ -414,7 +414,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                          " (see `edge-eval --pipeline sentences --help`)")
     ap.add_argument("--model", required=True, help="model folder or its manifest.json")
     ap.add_argument("--dataset", required=True, type=Path,
-                    help="root laid out as <person>/<session>/classe_<i>.dat")
+                    help="root laid out as <person>/<session>/classe_<i>.dat of raw EMG (a "
+                         "smoothed-mode model is scored on their smoothed stream, derived with "
+                         "the simulated armband's envelope)")
     ap.add_argument("--protocol", required=True, choices=["per-user", "cross-subject"])
     ap.add_argument("--calibration-session", help="per-user: session to calibrate on")
     ap.add_argument("--orientation", choices=list(ORIENTATIONS), default="as-worn",
@@ -441,8 +443,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         manifest = load_manifest(args.model)
         classes = manifest.classes if args.protocol == "cross-subject" else None
-        ds = load_dataset(args.dataset, classes=classes,
-                          channels=manifest.preprocessing.channels)
+        # A model of the smoothed mode is scored on the raw recordings' smoothed-mode stream,
+        # derived as the armband simulator derives it (export.data.in_mode).
+        ds = in_mode(load_dataset(args.dataset, classes=classes,
+                                  channels=manifest.preprocessing.channels),
+                     manifest.preprocessing.mode)
         persons = eval_persons(manifest, ds, args.persons.split(",") if args.persons else None,
                                args.include_training_persons, log)
         log(f"{args.protocol}: {len(persons)} person(s) of {ds.root}")

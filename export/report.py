@@ -130,6 +130,23 @@ def _members(tr: dict[str, Any]) -> str:
             f"trained on the {where}" if n > 1 else f"one network trained on the {where}")
 
 
+#: "How the choices were made" of the smoothed-mode model (``edge-export --mode smoothed``):
+#: its own leave-persons-out cross-validation, ``python -m export.cv --mode smoothed``.
+SMOOTHED_CHOICES = [
+    "- The smoothed-mode model is the raw model's CRNN family sized down to one network "
+    "(no seed ensemble) without the in-graph Hudgins features, on 50 x 8 windows (1 s at "
+    "50 Hz) min-max normalised with training-set constants (the seed of issue 11).",
+    "- Chosen by leave-persons-out cross-validation inside the 16 non-test persons (the test "
+    "persons are never loaded), 3 person-disjoint folds, 6 epochs annealed to zero, fp32 "
+    "scored on the held-out fold's persons: `python -m export.cv --data ../shared/data "
+    "--mode smoothed`. Results: {cv}.",
+    "- Nothing else was tuned for this mode: the remaining settings are the raw model's "
+    "(`FULL_TRAINING`). The test figures above were read once, after that choice.",
+]
+#: Filled in from the cross-validation run (see SMOOTHED_CHOICES).
+SMOOTHED_CV = "not yet run"
+
+
 def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
                  per_user: dict[str, Any] | None, latency: dict[str, Any],
                  command: str, orientation: dict[str, Any] | None = None) -> Path:
@@ -140,11 +157,19 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
     pre = manifest["preprocessing"]
     m = manifest["models"]
     gate = m["int8"]["gate"]
+    raw = pre["mode"] == "raw"
     lines = [
-        "# EMG gesture models: export report", "",
+        "# EMG gesture models: export report" + ("" if raw else f" ({pre['mode']} mode)"), "",
         f"Produced by `{command}` (deterministic: same data and versions give the same files).",
         "",
         "## Data and protocol", "",
+        *([] if raw else [
+            f"- **No real {pre['mode']}-mode recordings exist here.** Every window, training "
+            "and test, is derived from the raw 200 Hz recordings with the simulated armband's "
+            "envelope (`drivers.myo.envelope`: rectified, 4 Hz first-order low-pass, every 4th "
+            "sample, in hundredths of an int8 count), the same function the simulator streams "
+            "with. How close that is to a real armband's on-board envelope is unmeasured: "
+            "the figures below hold for the simulated stream."]),
         f"- Root: `{tr['root_name']}`, {len(tr['persons']['train'])} training, "
         f"{len(tr['persons']['validation'])} validation and {len(tr['persons']['test'])} "
         "test persons (person-wise split, seed "
@@ -157,8 +182,10 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
            "persons for that many epochs" if tr.get("refit_on_validation") else ""),
         f"- Test persons (every figure below): {', '.join(tr['persons']['test'])}",
         f"- Windows: {pre['window']} samples every {pre['stride']} at "
-        f"{pre['sample_rate_hz']:.0f} Hz ({pre['mode']} mode); high-pass "
-        f"{pre['highpass_hz']} Hz (first order, causal, per window); normalisation "
+        f"{pre['sample_rate_hz']:.0f} Hz ({pre['mode']} mode); "
+        + (f"high-pass {pre['highpass_hz']} Hz (first order, causal, per window)"
+           if pre["highpass_hz"] else "no high-pass (an envelope's level is the signal)")
+        + f"; normalisation "
         f"{pre['normalisation']} with training-set constants. Training windows were taken every "
         f"{tr['train_stride']} samples; all figures use every window at stride {pre['stride']}.",
         f"- CRNN training: {tr['history']['epochs_run']} epochs on the training persons "
@@ -187,8 +214,12 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
         ]
     if orientation is not None:
         lines += _orientation_section(orientation, len(tr["persons"]["test"]))
-    lines += _targets(cross, per_user, manifest)
-    lines += [
+    if not raw:
+        lines += ["## How the choices were made", "",
+                  *[c.format(cv=SMOOTHED_CV) for c in SMOOTHED_CHOICES], ""]
+    else:
+        lines += _targets(cross, per_user, manifest)
+    lines += [] if not raw else [
         "## How the choices were made", "",
         "- Hyper-parameters (GRU width 32 instead of 64, learning rate, weight decay, "
         "dropout, noise and gain augmentation, training stride, high-pass on/off) were "
@@ -245,8 +276,10 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
         "quantised GRU, so the GRU computes in fp32; its weight matrices are stored as int8 "
         "(per gate row) behind a DequantizeLinear, convolutions and the embedding layer are "
         "static QDQ int8; the output layers' weights are stored as int8 (per class) the same "
-        "way and compute in fp32, as do softmax, the in-graph Hudgins features and the "
-        "ensemble's averaging.", "",
+        "way and compute in fp32, as do softmax, the in-graph "
+        + ("Hudgins" if tr["config"].get("hudgins_skip") else "log-MAV/log-WL") + " features"
+        + (" and the ensemble's averaging." if tr["config"].get("members", 1) > 1 else "."),
+        "",
         "## Latency (this build machine, batch 1, onnxruntime, 1 thread, spinning off)", "",
         "| variant | p50 (us) | p90 (us) | p99 (us) |", "|---|---:|---:|---:|",
         *[f"| {v} | {latency[v]['p50_us']:.0f} | {latency[v]['p90_us']:.0f} | "

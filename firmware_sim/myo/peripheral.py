@@ -19,7 +19,7 @@ EMG0..3 in turn, smoothed mode sends an FV value every second tick, IMU mode eve
 The signal timeline starts with the first ``set_mode`` and keeps running while no central is
 connected (samples of an outage are lost, as with a real armband); a new link starts with
 streaming off until the central sets the modes again. Smoothed values are the raw signal
-rectified and low-passed (see :class:`firmware_sim.myo.sources.SmoothedEmg`); filtered values
+rectified and low-passed (see :mod:`drivers.myo.envelope`); filtered values
 are high-passed at 2 Hz (:class:`firmware_sim.myo.sources.FilteredEmg`).
 
 GATT behaviour: each characteristic's ATT permissions follow its declared properties, and the

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.myo.envelope import SmoothedEnvelope, smoothed_stream
 from drivers.myo.protocol import EMG_CHANNELS, EMG_RATE_HZ
 from drivers.myo.recordings import read_recording
 from edge.errors import ConfigError, DatasetError
@@ -208,41 +209,15 @@ class FilteredEmg:
         return out
 
 
-class SmoothedEmg:
-    """The "smoothed" mode (about 50 Hz, ``<8H B`` on 0x0104), derived from the raw signal.
-
-    How: each 200 Hz raw sample is rectified (|x|) and fed to a first-order low-pass
-    y[n] = y[n-1] + alpha * (|x[n]| - y[n-1]) with alpha = 1 - exp(-2*pi*fc/200), fc = 4 Hz
-    (an envelope with a time constant of about 40 ms). Every 4th sample (the last of each group
-    of four) the envelope is output, scaled by ``SCALE`` = 100 (hundredths of an int8 count,
-    so 127 -> 12700) and rounded, as uint16. Stateful across calls.
-    """
-
-    CUTOFF_HZ = 4.0
-    SCALE = 100.0
-    DECIMATION = 4
-
-    def __init__(self) -> None:
-        self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.CUTOFF_HZ / RATE_HZ)
-        self._y = np.zeros(CHANNELS)
-        self._phase = 0
-
-    def __call__(self, block: np.ndarray) -> list[np.ndarray]:
-        """Feed raw samples; return the 50 Hz values completed by them (uint16 rows)."""
-        out: list[np.ndarray] = []
-        for x in np.abs(block.astype(np.float64)):
-            self._y = self._y + self._alpha * (x - self._y)
-            self._phase += 1
-            if self._phase == self.DECIMATION:
-                self._phase = 0
-                out.append(np.clip(np.rint(self._y * self.SCALE), 0, 65535).astype(np.uint16))
-        return out
+#: The "smoothed" mode (about 50 Hz, ``<8H B`` on 0x0104): rectified, low-passed (4 Hz) and
+#: decimated raw signal. It lives in ``drivers.myo.envelope`` because training derives its
+#: smoothed-mode data with the same function (``edge-export --mode smoothed``).
+SmoothedEmg = SmoothedEnvelope
 
 
 def smooth_reference(raw: np.ndarray) -> np.ndarray:
     """The whole smoothed stream of ``raw`` at once (what a test compares a recording with)."""
-    rows = SmoothedEmg()(raw)
-    return np.array(rows, dtype=np.uint16).reshape(-1, CHANNELS)
+    return smoothed_stream(raw)
 
 
 class StillImu:
