@@ -9,7 +9,7 @@ PROFILE ?= profiles/dev-2core.toml
 STAMP   := $(VENV)/.installed
 EXTRAS  := edge,ros,ros-build,ble,export,view,record,dev
 
-.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-hands profile profile-camera lint clean-venv
+.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-smoothed export-hands profile profile-camera lint clean-venv
 
 venv: $(STAMP)
 
@@ -59,6 +59,10 @@ test: $(STAMP)
 
 export: $(STAMP)
 	$(BIN)/edge-export --data $(DATA)
+
+# The 50 Hz smoothed-mode model (models/emg-smoothed/), from the same raw recordings.
+export-smoothed: $(STAMP)
+	$(BIN)/edge-export --mode smoothed --data $(DATA)
 
 # MediaPipe's hand networks to ONNX (models/hands/), in a conversion-only venv that holds
 # tensorflow; the default venv never does. Then the hand classifiers in the default venv.

@@ -49,11 +49,12 @@ FULL_TRAINING = TrainConfig()
 #: Short, but the same kind of model (a two-member ensemble with the Hudgins skip), so the
 #: tests' quick round trip goes through every path the release export takes.
 QUICK_TRAINING = TrainConfig(epochs=2, patience=1, members=2)
-#: The smoothed-mode model: one CRNN of the same family with the log-MAV/log-WL skip and no
-#: Hudgins skip (zero crossings of a rectified envelope are always zero; the slope-sign
-#: changes did not help in cross-validation either, see ``SMOOTHED_CV``). Chosen by
-#: leave-persons-out cross-validation inside the 16 non-test persons
-#: (``python -m export.cv --mode smoothed``).
+#: The smoothed-mode model: one CRNN of the same family (no seed ensemble) with the
+#: log-MAV/log-WL skip and no Hudgins skip. Leave-persons-out cross-validation inside the 16
+#: non-test persons (``python -m export.cv --data ../shared/data --mode smoothed``): 81.9 %
+#: without the Hudgins skip, 82.1 % with it, a difference far inside the seed-to-seed noise
+#: (about 1.5 points; per fold 78.2/84.5/82.9 against 75.6/85.3/85.5), so the smaller network
+#: (a rectified envelope has no zero crossings for the skip to count anyway).
 SMOOTHED_TRAINING = TrainConfig(members=1, hudgins_skip=False)
 #: The training configuration of each mode, full and ``--quick``.
 TRAININGS = {"raw": (FULL_TRAINING, QUICK_TRAINING),

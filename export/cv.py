@@ -71,7 +71,6 @@ CANDIDATES.update(_ANNEALED)
 SMOOTHED_CANDIDATES: dict[str, dict[str, object]] = {
     "small": {"epochs": 6},
     "small+hudgins": {"epochs": 6, "hudgins_skip": True},
-    "small x3": {"epochs": 6, "members": 3},
 }
 #: Per mode: the base configuration, its candidates and the held-out windows' stride.
 MODES: dict[str, tuple[dict[str, object], dict[str, dict[str, object]], int]] = {

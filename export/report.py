@@ -137,14 +137,18 @@ SMOOTHED_CHOICES = [
     "(no seed ensemble) without the in-graph Hudgins features, on 50 x 8 windows (1 s at "
     "50 Hz) min-max normalised with training-set constants (the seed of issue 11).",
     "- Chosen by leave-persons-out cross-validation inside the 16 non-test persons (the test "
-    "persons are never loaded), 3 person-disjoint folds, 6 epochs annealed to zero, fp32 "
-    "scored on the held-out fold's persons: `python -m export.cv --data ../shared/data "
-    "--mode smoothed`. Results: {cv}.",
+    "persons are never loaded), 3 person-disjoint folds, 6 epochs annealed to zero (training "
+    "stride 2), fp32 scored on the held-out fold's persons (stride 2), figure = mean over "
+    "folds of the per-person mean accuracy of the last epoch: `python -m export.cv --data "
+    "../shared/data --mode smoothed`. Two candidates, given the time: {cv}.",
     "- Nothing else was tuned for this mode: the remaining settings are the raw model's "
     "(`FULL_TRAINING`). The test figures above were read once, after that choice.",
 ]
 #: Filled in from the cross-validation run (see SMOOTHED_CHOICES).
-SMOOTHED_CV = "not yet run"
+SMOOTHED_CV = ("one CRNN without the Hudgins skip (shipped) 81.9 % (78.2, 84.5, 82.9 on the "
+               "three folds), with the Hudgins skip 82.1 % (75.6, 85.3, 85.5): a tie inside "
+               "the seed-to-seed noise of about 1.5 points, so the smaller network was kept. "
+               "Averaging with the LDA baseline: 82.9 and 83.0 %")
 
 
 def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],

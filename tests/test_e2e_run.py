@@ -104,9 +104,10 @@ def subscribe_odometry(node: Any, samples: list[tuple[int, float]]) -> None:
     )
 
 
-def make_profile(tmp_path: Path, manifest: Path, variant: str = "int8") -> Path:
-    """dev-2core.toml with its model and replay pointed at absolute paths."""
-    text = (REPO / "profiles" / "dev-2core.toml").read_text()
+def make_profile(tmp_path: Path, manifest: Path, variant: str = "int8",
+                 base: str = "dev-2core.toml") -> Path:
+    """The profile ``base`` (dev-2core.toml) with its model and replay at absolute paths."""
+    text = (REPO / "profiles" / base).read_text()
     lines = []
     for line in text.splitlines():
         if line.startswith("manifest = "):
