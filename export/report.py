@@ -143,6 +143,13 @@ SMOOTHED_CHOICES = [
     "../shared/data --mode smoothed`. Two candidates, given the time: {cv}.",
     "- Nothing else was tuned for this mode: the remaining settings are the raw model's "
     "(`FULL_TRAINING`). The test figures above were read once, after that choice.",
+    "- Reproducibility: a second run of the same command on the same machine trained "
+    "different weights (first-epoch loss 0.5541 against 0.5568, early stopping at epoch 1 "
+    "instead of 3) and reached 70.0 % fp32 / 69.8 % int8 cross-subject against this run's "
+    "74.3 / 74.2 % (per-user not compared). The export is therefore not bit-reproducible here "
+    "(the cause was not found in the time: the same seeds and thread count as the raw "
+    "export), and the cross-subject figure should be read as +-4 points. The shipped model "
+    "is the first run's; the second was a reproducibility check, never a candidate.",
 ]
 #: Filled in from the cross-validation run (see SMOOTHED_CHOICES).
 SMOOTHED_CV = ("one CRNN without the Hudgins skip (shipped) 81.9 % (78.2, 84.5, 82.9 on the "
@@ -164,7 +171,9 @@ def write_report(out: Path, manifest: dict[str, Any], cross: dict[str, Any],
     raw = pre["mode"] == "raw"
     lines = [
         "# EMG gesture models: export report" + ("" if raw else f" ({pre['mode']} mode)"), "",
-        f"Produced by `{command}` (deterministic: same data and versions give the same files).",
+        f"Produced by `{command}`" + (" (deterministic: same data and versions give the same "
+                                      "files)." if raw else " (not bit-reproducible on this "
+                                      "machine: see Reproducibility below)."),
         "",
         "## Data and protocol", "",
         *([] if raw else [
