@@ -45,9 +45,9 @@ class Acquisition(Protocol):
     until an input comes).
 
     A source may also have ``interrupt()``, after which ``next`` returns None at once, also a
-    ``next`` blocked then (``RingWindows`` has it); the pipeline then waits in ``next``
-    without a timeout and calls it on stop. Without one, the pipeline passes its ``poll_s``
-    as the timeout.
+    ``next`` blocked then (``RingWindows`` and ``LatestFrames`` have it); the pipeline then
+    waits in ``next`` without a timeout and calls it on stop. Without one, the pipeline
+    passes its ``poll_s`` as the timeout.
     """
 
     reset_after_ns: int
@@ -132,13 +132,21 @@ class LatestFrames:
         self.skipped = 0  # frames refused as stale
         self.last_stale: str | None = None
         self._lost_seen = 0
+        self._interrupted = False
 
     def begin(self) -> None:
         self._lost_seen = self.slot.lost_upstream
 
-    def next(self, timeout_s: float) -> Acquired | None:
+    def interrupt(self) -> None:
+        """From now on ``next`` returns None at once, also one blocked now in another thread
+        (the pipeline is stopping). Final: make a new ``LatestFrames`` to read again."""
+        self._interrupted = True
+        self.slot.wake()
+
+    def next(self, timeout_s: float | None) -> Acquired | None:
         try:
-            frame = self.slot.read(timeout_s, self.max_age_ms)
+            frame = self.slot.read(timeout_s, self.max_age_ms,
+                                   cancelled=lambda: self._interrupted)
         except StaleDataError as exc:
             self.skipped += 1
             self.last_stale = str(exc)

@@ -71,24 +71,40 @@ class LatestFrame:
         for listener in self.listeners:
             listener(frame)
 
+    def wake(self) -> None:
+        """Make every blocked ``read`` look at its ``cancelled`` again now (a reader without
+        one, or not cancelled, goes on waiting). Holds the slot's lock only briefly."""
+        with self._cond:
+            self._cond.notify_all()
+
     def newest(self) -> Frame | None:
         """The newest frame, seen or not, without waiting."""
         with self._cond:
             return self._frame
 
-    def read(self, timeout_s: float, max_age_ms: float | None = None,
-             now_ns: int | None = None, clock: Callable[[], int] | None = None) -> Frame | None:
+    def read(self, timeout_s: float | None, max_age_ms: float | None = None,
+             now_ns: int | None = None, clock: Callable[[], int] | None = None,
+             cancelled: Callable[[], bool] | None = None) -> Frame | None:
         """The newest frame not read before, waiting up to ``timeout_s``; None if none came.
+
+        Blocks until a frame is ``put`` (the writer's notify wakes it, nothing polls), at most
+        ``timeout_s`` seconds (None: no limit), or until ``cancelled()`` is true after a
+        ``wake`` (then None). ``cancelled`` is called under the slot's lock, so a flag set
+        before ``wake`` is never missed: that is how a reader being stopped leaves a wait
+        without a timeout.
 
         Raises ``StaleDataError`` (the frame is still marked read) when that frame is older
         than ``max_age_ms`` by the monotonic clock, so a frozen camera is never mistaken for a
         still scene. The age is taken at ``now_ns`` if given, else by ``clock()`` (default
         ``time.monotonic_ns``) once the frame is in hand, after any wait.
         """
+        def unseen() -> bool:
+            return self._frame is not None and self._frame.index > self._taken_index
+
         with self._cond:
-            if not self._cond.wait_for(
-                    lambda: self._frame is not None and self._frame.index > self._taken_index,
-                    timeout=timeout_s):
+            self._cond.wait_for(lambda: unseen() or (cancelled is not None and cancelled()),
+                                timeout=timeout_s)
+            if not unseen() or (cancelled is not None and cancelled()):
                 return None
             frame = self._frame
             assert frame is not None

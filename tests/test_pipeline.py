@@ -8,10 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from edge.acquisition import RingWindows
+from edge.acquisition import LatestFrames, RingWindows
 from edge.commands import GripperCommand, JointJog
 from edge.decision import Decision, DecisionConfig, DecisionLayer
 from edge.errors import ModelError, SafetyError
+from edge.frames import Frame, LatestFrame
 from edge.mapping import DEFAULT_MAPS, SHARED7_LABELS, DriveLimits, GestureMapper
 from edge.pipeline import STAGES, DropOldestQueue, Pipeline, RecordingSink
 from edge.ringbuffer import SampleRing
@@ -271,3 +272,37 @@ def test_a_sensor_silence_resets_the_decision_history() -> None:
     assert p.stats.decision_resets == 1
     assert sink.decisions[-1].command is None and sink.decisions[-1].reason.startswith(
         ("no majority", "counting"))
+
+
+class FrameLabelRecogniser:
+    """Reads the class index from the frame's first pixel; confident one-hot output."""
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        p = np.full(len(SHARED7_LABELS), 0.01)
+        p[int(image[0, 0, 0])] = 1.0 - 0.01 * (len(SHARED7_LABELS) - 1)
+        return p
+
+
+@pytest.mark.parametrize("drain", [True, False])
+def test_camera_stages_wake_on_a_frame_and_end_on_stop(drain: bool) -> None:
+    """A camera source polls nothing either: with a poll period of an hour, only the slot's
+    put wakes the acquisition thread, and only stop's interrupt ends its wait."""
+    slot = LatestFrame()
+    cfg = DecisionConfig(labels=SHARED7_LABELS, rest=("neutral",), vote_window=1,
+                         ci_counter=False, repeat_s=0.0, refractory_s=0.0)
+    sink = RecordingSink()
+    p = Pipeline(
+        LatestFrames(slot, max_age_ms=1e12, reset_after_ns=RESET_AFTER_NS),
+        FrameLabelRecogniser(), DecisionLayer(cfg),  # type: ignore[arg-type]
+        GestureMapper(DEFAULT_MAPS["shared7"], DriveLimits()), sink,  # type: ignore[arg-type]
+        poll_s=3600.0, join_timeout_s=WAIT_S,
+    )
+    p.start()
+    image = np.zeros((4, 4, 3), np.uint8)
+    for index in range(2):
+        now = time.monotonic_ns()
+        slot.put(Frame(image, index, now, now))
+        wait_until(lambda n=index + 1: len(sink.decisions) == n, f"decision {index + 1}")
+    # acquisition now waits in the slot for the next frame; the others on empty queues
+    assert p.stop(drain=drain) == []
+    assert not p.running and p.failure is None
