@@ -67,6 +67,7 @@ from app.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
 from app.view import LiveView, RerunLogger, ViewSink, start_view, stop_view
 from drivers.ros import distro as ros_distro
 from drivers.ros.config import node_config
+from drivers.ros.discovery import discovery_profile_env
 from drivers.ros.supervisor import CommandOutcome
 from edge.acquisition import Acquisition, LatestFrames, RingWindows
 from edge.commands import CartesianStep, Command
@@ -394,6 +395,7 @@ def _run(args: argparse.Namespace) -> int:
     recorder: Any = None
     robot_stats: Path | None = None
     view: Any = None
+    discovery = ""
     driver_stopped = False
     status = 0
     with tempfile.TemporaryDirectory(prefix="edge-run-") as tmpdir, contextlib.ExitStack() as st:
@@ -406,6 +408,9 @@ def _run(args: argparse.Namespace) -> int:
             sim: Subprocess | None = None
             robots_sim: Subprocess | None = None
             use_robots = not args.no_robots and bool(profile.robots.targets)
+            if use_robots:
+                # Before any participant exists (the simulators inherit the environment).
+                discovery = st.enter_context(discovery_profile_env(Path(tmpdir)))
             transport_args: dict[str, Any] = {}
             backend = "bleak"
             if not armband:
@@ -568,6 +573,7 @@ def _run(args: argparse.Namespace) -> int:
             extra["sensor"] = ", ".join(f"{k} {s.get(k)}" for k in FRAME_DIAGNOSTICS)
         if node is not None:
             extra["ros"] = ros_distro.describe()
+            extra["ros discovery"] = discovery
             extra["robots"] = node.counts()
         if robot_stats is not None:
             extra["simulated robots"] = describe_sim_robots(robot_stats)
