@@ -18,7 +18,6 @@ from drivers.camera import (
     CameraSensor,
     ColorOrder,
     RawFrame,
-    make_camera_sensor,
 )
 from drivers.camera.replay import ReplayBackend, load_script
 from edge.errors import DeviceError, DeviceNotFoundError, DeviceTimeoutError, StaleDataError
@@ -41,7 +40,9 @@ def image_script(tmp_path: Path, seconds: float, fps: float) -> Path:
 
 
 def test_camera_kind_is_registered():
-    assert sensor_factory("camera") is make_camera_sensor
+    # The registered factory is a lazy stand-in (OpenCV loads with the first camera built).
+    sensor = sensor_factory("camera")(config(), backend=ScriptedBackend([]))
+    assert type(sensor) is CameraSensor and sensor.kind == "camera"
 
 
 def test_frames_are_resized_and_converted_once_in_the_reader():

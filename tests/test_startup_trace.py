@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -62,3 +64,24 @@ def test_this_process_started_before_now_on_the_monotonic_clock(tmp_path: Path) 
     assert got is not None
     assert abs(got - (250 * CLOCK_TICK_NS - suspended)) < 1_000_000  # read a moment apart
     assert process_start_ns(tmp_path / "missing") is None
+
+
+def test_an_emg_run_loads_no_camera_stack_and_the_camera_kind_still_resolves() -> None:
+    """Start-up cost: edge-run with the EMG profile imports neither OpenCV nor the hand or
+    view stacks (a fresh interpreter, as edge-run starts); naming the camera sensor does."""
+    code = (
+        "import json, sys\n"
+        "from pathlib import Path\n"
+        "import app.run\n"
+        "from app.profile import load_profile\n"
+        "app.run.load_model(load_profile(Path('profiles/dev-2core.toml')))\n"
+        "emg = sorted(m for m in ('cv2', 'mediapipe', 'rerun', 'mcap') if m in sys.modules)\n"
+        "import drivers.camera\n"
+        "kind_ok = drivers.camera.CameraSensor.kind == drivers.camera.KIND\n"
+        "print(json.dumps({'emg': emg, 'kind_ok': kind_ok, 'cv2': 'cv2' in sys.modules}))\n"
+    )
+    repo = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(repo)})
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout.splitlines()[-1]) == {"emg": [], "kind_ok": True, "cv2": True}
