@@ -440,30 +440,31 @@ def _run(args: argparse.Namespace) -> int:
                     robot_stats = args.sim_robot_stats or Path(tmpdir) / "robots.json"
                     robots_sim = _start_sim_robots(profile, robot_stats)
                     helpers.append(robots_sim)
+
+            sink: Any
+            if use_robots:
+                try:
+                    from drivers.ros.node import EdgeRosNode
+                except ImportError as exc:
+                    raise DeviceError(f"the ROS 2 node cannot load ({exc}); install the ros"
+                                      " extra or run with --no-robots") from None
+                # Started while the simulators start, so rclpy's start overlaps theirs: with
+                # the discovery profile's short announcements the node finds the robots
+                # whenever they come up (profiles/reports/dev-2core-startup.md).
+                node = EdgeRosNode(node_config(profile.robots, profile.topics))
+                node.start()
+                trace.mark("ros_node_started")
+            if sim is not None:
                 served = sim.wait_line("READY", SIM_READY_TIMEOUT_S)
                 trace.mark("armband_sim_ready")
                 transport_args = {"hci": served.replace("tcp-server:", "tcp-client:", 1)}
                 backend = "bumble"
-
-            sink: Any
             if not use_robots:
                 sink = NullSink()
             else:
                 if robots_sim is not None:
                     robots_sim.wait_line("READY", ROBOTS_READY_TIMEOUT_S)
                     trace.mark("robots_sim_ready")
-                try:
-                    from drivers.ros.node import EdgeRosNode
-                except ImportError as exc:
-                    raise DeviceError(f"the ROS 2 node cannot load ({exc}); install the ros"
-                                      " extra or run with --no-robots") from None
-                # Started once the robots are up, as before: started earlier, to overlap
-                # rclpy's start with the simulators', it saved nothing - discovery took until
-                # Fast DDS's periodic announcement (~3 s) in 3 of 5 runs, as it does in about
-                # half the runs either way (profiles/reports/dev-2core-cpu.md, start-up).
-                node = EdgeRosNode(node_config(profile.robots, profile.topics))
-                node.start()
-                trace.mark("ros_node_started")
                 node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
                 trace.mark("robots_discovered")
                 sink = RosSink(node, profile.arm.step_limits())
