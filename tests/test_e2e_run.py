@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import subprocess
 import sys
 import threading
@@ -27,6 +28,7 @@ import pytest
 import tomllib
 from fake_models import write_centroid_folder
 
+from drivers.ros.discovery import PROFILE_VARIABLES
 from firmware_sim.robots.ur3 import HOME
 
 REPO = Path(__file__).resolve().parents[1]
@@ -215,6 +217,10 @@ def centroid_manifest(tmp_path_factory: pytest.TempPathFactory, myo_root: Path) 
 
 def check_demo_outcome(records: list[dict], robots: dict, stdout: str) -> None:
     assert "summary" in stdout and "p99" in stdout
+    # edge-run's discovery profile for its node and simulators, unless the environment
+    # brings a Fast DDS profile of its own (drivers.ros.discovery).
+    theirs = any(os.environ.get(name) for name in PROFILE_VARIABLES)
+    assert ("your Fast DDS profile" if theirs else "announcements every 0.25 s") in stdout
     for r in records:
         assert {"t_ns", "gesture", "confidence", "command", "latency_ms"} <= set(r)
     commands = [r for r in records if r["command"] is not None]
