@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import os
 import random
+import tempfile
 from pathlib import Path
 
 import pytest
+
+from drivers.ros.discovery import PROFILE_FILE_NAME, PROFILE_VARIABLES, profile_xml, users_profile
 
 REPO = Path(__file__).resolve().parents[1]
 # The shared data is read in place; GESTURE_EDGE_DATA points elsewhere.
@@ -17,6 +20,20 @@ DATA = Path(os.environ.get("GESTURE_EDGE_DATA", REPO.parent / "shared" / "data")
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 100)))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+
+# This process's own participants (the tests' probes) announce themselves as often as those
+# edge-run starts (drivers.ros.discovery). A probe made before the robots start is otherwise
+# found by them only at its next periodic announcement, up to 3 s later, and misses what the
+# robots publish meanwhile. Fast DDS reads the file once, at this process's first participant,
+# so it is set here, at import. A Fast DDS profile of the user's is kept.
+if users_profile(os.environ, Path.cwd()) is None:
+    HARNESS_DDS_PROFILE = Path(tempfile.mkdtemp(prefix="gesture-edge-tests-")) / PROFILE_FILE_NAME
+    HARNESS_DDS_PROFILE.write_text(profile_xml(), encoding="utf-8")
+    for _name in PROFILE_VARIABLES:
+        os.environ[_name] = str(HARNESS_DDS_PROFILE)
+    # Children started through tests/test_e2e_run.child_env() do not inherit it, so that
+    # edge-run writes and reports its own profile, as it does for a user.
+    os.environ["GESTURE_EDGE_TEST_DDS_PROFILE"] = str(HARNESS_DDS_PROFILE)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

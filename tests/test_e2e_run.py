@@ -124,13 +124,25 @@ def make_profile(tmp_path: Path, manifest: Path, variant: str = "int8",
     return path
 
 
+def child_env() -> dict[str, str]:
+    """This process's environment without the test harness's own Fast DDS profile
+    (tests/conftest.py), so a child edge-run writes and reports its own, as for a user; a
+    profile the user set stays."""
+    env = dict(os.environ)
+    harness = env.pop("GESTURE_EDGE_TEST_DDS_PROFILE", None)
+    for name in PROFILE_VARIABLES:
+        if harness is not None and env.get(name) == harness:
+            del env[name]
+    return env
+
+
 def edge_run(tmp_path: Path, profile: Path, *extra: str) -> tuple[subprocess.CompletedProcess[str],
                                                                   list[dict], dict]:
     events, stats = tmp_path / "events.jsonl", tmp_path / "robots.json"
     argv = [sys.executable, "-m", "app.run", "--profile", str(profile), "--quiet",
             "--events", str(events), "--sim-robot-stats", str(stats), *extra]
     with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                          cwd=REPO) as p:
+                          cwd=REPO, env=child_env()) as p:
         try:
             out, err = p.communicate(timeout=150)
         except subprocess.TimeoutExpired:
@@ -161,7 +173,7 @@ def edge_run_until(tmp_path: Path, profile: Path, done: Callable[[str], bool], *
     err_log = (tmp_path / "stderr.txt").open("w")
     out: list[str] = []
     with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_log, text=True,
-                          cwd=REPO) as p:
+                          cwd=REPO, env=child_env()) as p:
         def pump() -> None:
             assert p.stdout is not None
             for line in p.stdout:
@@ -220,7 +232,7 @@ def check_demo_outcome(records: list[dict], robots: dict, stdout: str) -> None:
     assert "summary" in stdout and "p99" in stdout
     # edge-run's discovery profile for its node and simulators, unless the environment
     # brings a Fast DDS profile of its own (drivers.ros.discovery).
-    theirs = any(os.environ.get(name) for name in PROFILE_VARIABLES)
+    theirs = any(child_env().get(name) for name in PROFILE_VARIABLES)
     assert ("your Fast DDS profile" if theirs else "announcements every 0.25 s") in stdout
     for r in records:
         assert {"t_ns", "gesture", "confidence", "command", "latency_ms"} <= set(r)
@@ -368,7 +380,8 @@ def test_sigterm_stops_the_driving_base_before_edge_run_exits(
         argv = [sys.executable, "-m", "app.run", "--profile", str(profile), "--quiet",
                 "--sim-robot-stats", str(stats)]
         err_log = (tmp_path / "stderr.txt").open("w")
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_log, text=True, cwd=REPO)
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_log, text=True, cwd=REPO,
+                                env=child_env())
         try:
             assert proc.stdout is not None
             out: list[str] = []

@@ -69,8 +69,11 @@ def wait_until(cond: object, what: str) -> None:
 
 
 def feed(p: Pipeline, ring: SampleRing, labels: list[int], *, lockstep: bool = True,
-         real_time: bool = False) -> None:
-    """Write one sample per label, a stride at a time; in lockstep, wait for each window."""
+         real_time: bool = False, until: str = "decisions") -> None:
+    """Write one sample per label, a stride at a time; in lockstep, wait until each window has
+    been decided (``until="decisions"``: not only cut, since a decision thread that a loaded
+    machine wakes late must not find two windows queued, or the drop-oldest queue drops one),
+    or only cut (``until="windows"``, for a recogniser that is held on purpose)."""
     for start in range(0, len(labels), S):
         chunk = labels[start:start + S]
         data = np.array([[g, 0] for g in chunk], dtype=np.int16)
@@ -81,7 +84,7 @@ def feed(p: Pipeline, ring: SampleRing, labels: list[int], *, lockstep: bool = T
         ring.write(data, t)
         if lockstep and ring.head >= W:
             expected = (ring.head - W) // S + 1
-            wait_until(lambda e=expected: p.stats.windows >= e, f"window {expected}")
+            wait_until(lambda e=expected: getattr(p.stats, until) >= e, f"{until} {expected}")
 
 
 def script(*segments: tuple[str, float]) -> list[int]:
@@ -131,7 +134,7 @@ def test_back_pressure_drops_oldest_and_never_blocks_acquisition() -> None:
     p, ring, sink = make(recogniser=LabelRecogniser(gate=gate), queue_depth=2)
     p.start()
     # The recogniser is stuck; acquisition must still take every window as it arrives.
-    feed(p, ring, script(("neutral", 1.0)))
+    feed(p, ring, script(("neutral", 1.0)), until="windows")
     assert p.stats.windows == (ring.head - W) // S + 1
     gate.set()
     p.stop()
@@ -207,7 +210,7 @@ def test_stop_is_bounded_and_names_a_stuck_thread() -> None:
     gate = threading.Event()
     p, ring, _ = make(recogniser=LabelRecogniser(gate=gate), join_timeout_s=0.05)
     p.start()
-    feed(p, ring, script(("neutral", W / 200)))  # exactly one window
+    feed(p, ring, script(("neutral", W / 200)), until="windows")  # exactly one window
     wait_until(lambda: len(p.queues["recognition"]) == 0, "the recogniser to take a window")
     try:
         alive = p.stop(drain=False)
