@@ -62,10 +62,15 @@ def test_edge_run_view_in_headless_chromium(tmp_path: Path, shared_data: Path) -
         [sys.executable, "-m", "app.run", "--profile", "profiles/dev-2core.toml",
          "--data", str(shared_data), "--view", str(port), "--quiet", "--sim-myo-arg=--loop"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # Each pipe has its own reader for the whole run: communicate() would read stdout too, and
+    # whatever it took (the summary printed at SIGINT) would never reach ``out``.
     out: list[str] = []
-    reader = threading.Thread(target=lambda: out.extend(iter(proc.stdout.readline, "")),
-                              daemon=True)
-    reader.start()
+    errs: list[str] = []
+    readers = [threading.Thread(target=lambda f=f, sink=sink: sink.extend(iter(f.readline, "")),
+                                daemon=True)
+               for f, sink in ((proc.stdout, out), (proc.stderr, errs))]
+    for reader in readers:
+        reader.start()
     try:
         url = wait_for(lambda: next((line.split()[1] for line in list(out)
                                      if line.startswith("view: ")), None),
@@ -86,12 +91,14 @@ def test_edge_run_view_in_headless_chromium(tmp_path: Path, shared_data: Path) -
                             "the view to change as new data arrives")
             requests = browser.log.urls()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
-    reader.join(10)
+    for reader in readers:
+        reader.join(10)
+    err = "".join(errs)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     for folder in (tmp_path, ARTIFACTS):
         (folder / "view.png").write_bytes(shot)
