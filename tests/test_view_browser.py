@@ -98,6 +98,8 @@ def test_edge_run_view_in_headless_chromium(tmp_path: Path, shared_data: Path) -
             proc.wait(10)
     for reader in readers:
         reader.join(10)
+    proc.stdout.close()
+    proc.stderr.close()
     err = "".join(errs)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     for folder in (tmp_path, ARTIFACTS):
