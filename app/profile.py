@@ -19,7 +19,7 @@ Schema (every table and field optional unless marked; see ``profiles/*.toml`` fo
   camera's fields (``backend``, ``replay``, ``width``, ``max_age_ms``, ...,
   ``[sensor.faults]``) with ``connect_timeout_s`` and ``silence_reset_ms``)
 - ``[model]`` ``manifest`` (required), ``variant`` int8|fp32|baseline, ``force``,
-  ``intra_threads``, ``spinning``
+  ``intra_threads``, ``spinning``, ``orientation`` as-worn|auto (EMG)
 - ``[pipeline]`` ``stride``, ``queue_depth``, ``ring_s``, ``join_timeout_s``
 - ``[decision]`` ``labels``, ``threshold``, ``vote_window``, ``ci_counter``, ``ci_alpha``,
   ``ci_max``, ``rest``, ``stop_threshold``, ``repeat_s``, ``refractory_s``, ``min_hold_s``,
@@ -91,6 +91,11 @@ class ModelConfig:
     # 1 thread, or 2 without spinning: spinning threads burn a core between 5 ms sensor ticks.
     intra_threads: int = 1
     spinning: bool = False
+    # EMG models: "auto" finds how the armband is worn (rotation, direction) from the
+    # wearer's first minute of activity and undoes it before the model, again after every
+    # reconnection (edge.orientation.PatternDetector; docs/orientation.md); "as-worn" takes
+    # the channels as they come.
+    orientation: Literal["as-worn", "auto"] = "as-worn"
 
     def __post_init__(self) -> None:
         _require("model.intra_threads", 1 <= self.intra_threads <= 64, self.intra_threads,

@@ -70,6 +70,20 @@ class Reporter:
             self.out.write(f"{(now - self.t0_ns) / 1e9:8.3f} s  sensor link {old} -> {new}"
                            f" (t_ns {now})\n")
 
+    def on_orientation(self, info: dict[str, Any]) -> None:
+        """A line and an ``--events`` record (``type`` "orientation") when the armband
+        orientation detector decides, changes its mind or settles (the pipeline's thread)."""
+        now = time.monotonic_ns()
+        label = info["orientation"]["label"]
+        state = "settled" if info["settled"] else "decided"
+        with self.lock:
+            self.out.write(f"{(now - self.t0_ns) / 1e9:8.3f} s  armband orientation {label}"
+                           f" ({state} after {info['active_windows']} active windows,"
+                           f" {info['changes']} changes)\n")
+            if self.events is not None:
+                self.events.write(json.dumps({"type": "orientation", "t_ns": now, **info})
+                                  + "\n")
+
     def on_refused(self, decision: Decision, error: SafetyError) -> None:
         with self.lock:
             self.refused[id(decision)] = str(error)

@@ -45,6 +45,7 @@ import os
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import IO, Any
 
@@ -84,7 +85,7 @@ from edge.frames import LatestFrame
 from edge.kinematics import StepLimits, cartesian_step_target
 from edge.pipeline import NullSink, Pipeline
 from edge.ringbuffer import SampleRing
-from edge.sensor import Sensor, sensor_factory
+from edge.sensor import Sensor, SensorState, sensor_factory
 from edge.sentences import SentenceEvent, SentenceLayer, SentenceSink, Speaker
 
 # How long the simulator may take to print READY (it imports bumble and opens a socket).
@@ -262,12 +263,35 @@ def load_model(profile: Profile) -> ModelInfo:
     reset = getattr(clf, "reset", None)
     if callable(reset):
         reset()  # a stateful recogniser (the MHI) must not remember the probe
+    if m.orientation == "auto":
+        clf = oriented(clf, path)
     if p.shape != (len(labels),):
         raise ModelError(
             f"{path} ({m.variant}): the model outputs shape {p.shape} but the manifest names"
             f" {len(labels)} classes {list(labels)}; re-export the model"
         )
     return ModelInfo(clf, labels, window, f"{path.parent.name}/{m.variant}")
+
+
+def oriented(clf: Any, path: Path) -> Any:
+    """``clf`` behind the armband-orientation detector (``model.orientation = "auto"``);
+    ``ConfigError`` for a model that is not EMG or whose manifest has no template."""
+    from edge.orientation import OrientedRecogniser, PatternDetector, template_of
+
+    kind = clf.manifest.model_kind.name
+    if kind != "emg":
+        raise ConfigError(f"model.orientation = \"auto\" is for armband (EMG) models; {path} is"
+                          f" a {kind!r} model: remove model.orientation or set it to"
+                          f" \"as-worn\"")
+    template = template_of(clf.manifest.raw, str(path))
+    if template is None:
+        raise ConfigError(f"model.orientation = \"auto\": {path} has no orientation template;"
+                          f" add it with `python -m export.orientation_sweep --model"
+                          f" {path.parent} --data DATA --fit-template` or re-export the model")
+    if template.channels != clf.channels:
+        raise ConfigError(f"{path}: the orientation template has {template.channels} channels,"
+                          f" the model {clf.channels}; re-export the model")
+    return OrientedRecogniser(clf, PatternDetector(template))
 
 
 # ---- main ----------------------------------------------------------------------------------
@@ -492,6 +516,10 @@ def _run(args: argparse.Namespace) -> int:
             if node is not None:
                 driver.add_state_listener(lambda old, new: node.set_sensor_link(new))
             driver.add_state_listener(reporter.on_sensor_state)
+            detector = getattr(model.classifier, "detector", None)
+            if detector is not None:  # model.orientation = "auto"
+                detector.on_change = reporter.on_orientation
+                driver.add_state_listener(partial(_recheck_orientation, model.classifier))
             if args.view is not None:
                 view = _start_view(args.view, profile, model, ring, driver, node, t0)
                 sink = ViewSink(sink, view[0])
@@ -691,6 +719,26 @@ def _shutdown(steps: list[tuple[str, Any]]) -> None:
                   file=sys.stderr)
 
 
+def _recheck_orientation(recogniser: Any, old: SensorState, new: SensorState) -> None:
+    """The armband link is back (it may have been taken off and put on another way): the
+    orientation detector starts over at its next window."""
+    if new == SensorState.STREAMING and old in (SensorState.CONNECTING,
+                                                SensorState.DISCONNECTED):
+        recogniser.reset_orientation()   # a no-op before the first active window
+
+
+def orientation_status(pipeline: Pipeline) -> dict[str, Any]:
+    """The armband orientation detector's state for the diagnostics (none without one)."""
+    detector = getattr(pipeline.recogniser, "detector", None)
+    if detector is None:
+        return {}
+    d = detector.diagnostics()
+    return {"orientation": d["orientation"]["label"], "orientation_decided": d["decided"],
+            "orientation_settled": d["settled"], "orientation_active_windows":
+            d["active_windows"], "orientation_changes": d["changes"],
+            "orientation_resets": d["resets"]}
+
+
 def _supervise(args: argparse.Namespace, pipeline: Pipeline, driver: Sensor, node: Any,
                sim: Subprocess | None, model: str, reporter: Reporter,
                distro: str | None = None) -> int:
@@ -724,7 +772,7 @@ def _supervise(args: argparse.Namespace, pipeline: Pipeline, driver: Sensor, nod
                 drops={k: q.dropped for k, q in pipeline.queues.items()},
                 latency_ms=reporter.recent_latency_ms(), model=model,
                 extra={"decisions": stats.decisions, "commands": stats.commands,
-                       "ros_distro": distro or "unknown"},
+                       "ros_distro": distro or "unknown", **orientation_status(pipeline)},
                 sensor={k: link.get(k) for k in keys},
             )
         time.sleep(0.05)

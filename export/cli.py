@@ -28,6 +28,7 @@ from export.data import Dataset, in_mode, load_dataset, split_persons, windows_o
 from export.evaluate import evaluate_cross_subject, evaluate_orientations, evaluate_per_user
 from export.metrics import summary
 from export.model import CRNNEnsemble
+from export.orientation_fit import fit_template
 from export.package import INT8_MAX_LOSS_POINTS, write_models
 from export.report import write_report
 from export.train import TrainConfig, train_baseline, train_crnn
@@ -180,6 +181,9 @@ def run_export(data: Path, out: Path, quick: bool = False, persons: Sequence[str
             "int8_calibration_windows": int(len(calib)),
         },
     }
+    # The armband-orientation template (model.orientation = "auto"): the fitted people's
+    # mean channel pattern per gesture, no model output (edge.orientation.ChannelTemplate).
+    extra["orientation"] = fit_template(ds, fit_p, pre).to_dict()
     log("exporting fp32, int8 (static QDQ, per-channel, reduce_range), baseline")
     folder = write_models(out, model, baseline, pre, ds.classes, calib,
                           created_by="edge-export", extra=extra)

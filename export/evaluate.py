@@ -5,12 +5,17 @@ Protocols
 ``cross-subject``
     The model as shipped, tested on every session of every person under the root.
     ``--orientation as-worn`` (default) uses the channels as recorded. Otherwise the
-    armband's orientation of each person is first found without labels, by the variant
-    being scored, and undone before the model; the detected orientation per person is
-    reported. ``auto`` lets ``edge.orientation.detect`` vote on all of the person's windows
-    (every fourth: what a detector knows after a session of use); ``stream`` uses the
-    runtime's streaming detector with its defaults, fed the windows in recorded order (it
-    decides after 20 s of activity, so it sees fewer gestures and errs more).
+    armband's orientation of each person is first found without labels and undone before
+    the model; the detected orientation per person is reported. ``auto`` scores all of the
+    person's windows (every fourth: what a detector knows after a session of use) by the
+    channel pattern of the manifest's template (``edge.orientation.detect_pattern``);
+    ``stream`` feeds them in recorded order to the runtime's ``PatternDetector`` (first
+    decision after 20 s of activity, revised until 60 s; every window is scored with the
+    orientation the detector held when it arrived, as the runtime would);
+    ``confidence`` is the older criterion, the model's own confidence
+    (``edge.orientation.detect``, by the variant being scored). ``--worn LABEL`` first
+    wears every recording in a constructed orientation (``rot+2``, ``reversed rot+3``...):
+    the shared people all wore the armband alike.
 ``per-user``
     For each person, adapt the model with ``edge-calibrate``'s method on calibration data,
     then test on the rest: with several sessions, calibrate on ``--calibration-session``
@@ -30,7 +35,7 @@ import argparse
 import json
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -41,7 +46,14 @@ from edge.decision import DecisionConfig, DecisionLayer
 from edge.errors import ConfigError, DatasetError, GestureEdgeError
 from edge.inference import Classifier
 from edge.manifest import Manifest, load_manifest
-from edge.orientation import Orientation, OrientationDetector, detect
+from edge.orientation import (
+    ChannelTemplate,
+    Orientation,
+    PatternDetector,
+    detect,
+    detect_pattern,
+    template_of,
+)
 from edge.preprocess import sliding_windows
 from export.calibrate import METHODS, CalibrationConfig, calibrate
 from export.data import Dataset, Recording, in_mode, load_dataset, windows_of
@@ -49,7 +61,7 @@ from export.metrics import merge_scores, scores, trial_scores
 from export.train import Log
 
 VARIANTS = ("fp32", "int8", "baseline")
-ORIENTATIONS = ("as-worn", "auto", "stream")
+ORIENTATIONS = ("as-worn", "auto", "stream", "confidence")
 #: ``--orientation auto`` votes on every ``AUTO_EVERY``-th window of the person (neighbouring
 #: windows overlap by 90 %; a quarter of them carries the same information at a quarter of
 #: the 16-fold cost).
@@ -61,39 +73,77 @@ PIPELINES = ("emg", "windows", "landmarks", "photos", "mhi", "sentences")
 
 
 def predict_recordings(clf: Classifier, recordings: Sequence[Recording], batch: int = 4096,
-                       orientation: Orientation | None = None
+                       orientation: Orientation | Sequence[Orientation] | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Predicted and true labels, person and recording id of every window (at the
-    manifest's stride), after undoing ``orientation`` when given."""
+    manifest's stride), after undoing ``orientation`` when given (one for all windows, or
+    one per window: what a streaming detector held when each arrived)."""
     x, y, ids = windows_of(recordings, clf.preprocessing)
-    if orientation is not None:
+    if isinstance(orientation, Orientation):
         x = orientation.apply(x)
+    elif orientation is not None:
+        x = apply_each(x, orientation)
     preds = [clf.predict_batch(x[i:i + batch]).argmax(1) for i in range(0, len(x), batch)]
     pred = np.concatenate(preds) if preds else np.empty(0, np.int64)
     persons = np.array([recordings[i].person for i in ids])
     return pred, y, persons, ids
 
 
+def apply_each(x: np.ndarray, orientations: Sequence[Orientation]) -> np.ndarray:
+    """Window ``i`` of ``x`` turned back by ``orientations[i]``."""
+    if len(orientations) != len(x):
+        raise ValueError(f"{len(orientations)} orientations for {len(x)} windows")
+    out = np.empty_like(x)
+    for o in set(orientations):
+        sel = np.fromiter((q == o for q in orientations), bool, len(x))
+        out[sel] = o.apply(x[sel])
+    return out
+
+
+def stream_orientations(template: ChannelTemplate, x: np.ndarray
+                        ) -> tuple[list[Orientation], dict[str, Any]]:
+    """Feed ``x`` in order to a ``PatternDetector`` with its defaults: the orientation it
+    applied to each window (the one held when the window arrived, as the runtime applies
+    it), and its diagnostics at the end."""
+    det = PatternDetector(template)
+    held = []
+    for w in x:
+        det.observe(w)
+        held.append(det.orientation)
+    info = det.diagnostics()
+    info["scores"] = det.scores()
+    return held, info
+
+
 def detect_orientation(clf: Classifier, recordings: Sequence[Recording], mode: str = "auto"
-                       ) -> tuple[Orientation, dict[str, Any]]:
+                       ) -> tuple[Orientation | list[Orientation], dict[str, Any]]:
     """The orientation found on ``recordings`` with no labels, and how it was found.
 
-    ``auto``: ``edge.orientation.detect`` on every ``AUTO_EVERY``-th window. ``stream``: the
-    windows go to an ``OrientationDetector`` one by one at the manifest's stride, as the
-    runtime's would; if it never decides (too little activity) the result is as-worn."""
+    ``auto``: ``detect_pattern`` on every ``AUTO_EVERY``-th window. ``stream``: the windows
+    go to a ``PatternDetector`` one by one at the manifest's stride, as the runtime's would;
+    the result is then one orientation per window (``info["orientation"]`` is the last).
+    ``confidence``: ``edge.orientation.detect`` (the model's confidence) on every
+    ``AUTO_EVERY``-th window. A ``ConfigError`` when the pattern criterion is asked of a
+    model whose manifest has no template."""
     x, _, _ = windows_of(recordings, clf.preprocessing)
-    if mode == "auto":
+    if mode == "confidence":
         found, table = detect(clf.predict_batch, x[::AUTO_EVERY], clf.channels)
         return found, {"orientation": found.to_dict(), "decided": bool(table),
-                       "scores": table, "windows": len(x[::AUTO_EVERY])}
-    det = OrientationDetector(clf.predict_batch, clf.channels)
-    used = 0
-    while used < len(x) and not det.decided:
-        det.observe(x[used])
-        used += 1
-    info = det.diagnostics()
-    info["stream_windows"] = used
-    return det.orientation, info
+                       "scores": table, "windows": len(x[::AUTO_EVERY]), "method": mode}
+    template = template_of(clf.manifest.raw, str(clf.manifest.path))
+    if template is None:
+        raise ConfigError(f"{clf.manifest.path}: no orientation template in the manifest; "
+                          f"add one with `python -m export.orientation_sweep --model "
+                          f"{clf.manifest.folder} --data DATA --fit-template`, or use "
+                          f"--orientation confidence")
+    if mode == "auto":
+        found, table = detect_pattern(template, x[::AUTO_EVERY])
+        return found, {"orientation": found.to_dict(), "decided": bool(table),
+                       "scores": table, "windows": len(x[::AUTO_EVERY]),
+                       "method": "channel-pattern"}
+    held, info = stream_orientations(template, x)
+    info["stream_windows"] = len(x)
+    return held, info
 
 
 def training_persons(manifest: Manifest) -> set[str]:
@@ -158,15 +208,21 @@ def evaluate_cross_subject(model: str | Path, ds: Dataset, persons: Sequence[str
     check_classes(manifest, ds)
     out: dict[str, dict[str, Any]] = {}
     preds: dict[str, np.ndarray] = {}
+    # The pattern criterion uses no model output: found once, used for every variant.
+    shared: dict[str, tuple[Any, dict[str, Any]]] = {}
     for v in variants:
         clf = Classifier.from_manifest(model, v, threads=threads, force=True)
         found: dict[str, Any] = {}
         parts = []
         for person in persons:
             recs = ds.select([person])
-            turn = None
-            if orientation != "as-worn":
+            turn: Any = None
+            if orientation == "confidence":
                 turn, found[person] = detect_orientation(clf, recs, orientation)
+            elif orientation != "as-worn":
+                if person not in shared:
+                    shared[person] = detect_orientation(clf, recs, orientation)
+                turn, found[person] = shared[person]
             parts.append(predict_recordings(clf, recs, orientation=turn))
         pred, y, pers = (np.concatenate([p[i] for p in parts]) for i in range(3))
         # Recording ids restart at 0 for each person; make them unique across persons.
@@ -188,7 +244,8 @@ REST_LEAD_S = 2.0
 
 
 def onset_timing(clf: Classifier, ds: Dataset, persons: Sequence[str],
-                 decision: DecisionConfig | None = None) -> dict[str, Any]:
+                 decision: DecisionConfig | None = None,
+                 orientations: Mapping[str, Orientation] | None = None) -> dict[str, Any]:
     """Time from a gesture's onset to its first correct command, on replayed recordings.
 
     For every gesture recording (not the rest class, class 0) of every person: the last
@@ -215,6 +272,8 @@ def onset_timing(clf: Classifier, ds: Dataset, persons: Sequence[str],
             stream = np.concatenate([rest[(rec.session, rec.cycle)].data[-lead:], rec.data])
             onset = len(stream) - len(rec.data)
             windows = sliding_windows(stream, pre.window, pre.stride)
+            if orientations is not None and person in orientations:
+                windows = orientations[person].apply(windows)
             probs = clf.predict_batch(windows)
             layer.reset()
             first: str | None = None
@@ -422,8 +481,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--orientation", choices=list(ORIENTATIONS), default="as-worn",
                     help="cross-subject: as-worn uses the channels as recorded; auto finds "
                          "each person's armband orientation from their unlabelled windows "
-                         "and undoes it; stream does so with the runtime's streaming "
-                         "detector (default %(default)s)")
+                         "(the channel pattern of the manifest's template) and undoes it; "
+                         "stream does so with the runtime's streaming detector, window by "
+                         "window; confidence uses the model's confidence instead (default "
+                         "%(default)s)")
+    ap.add_argument("--worn", default="as-worn",
+                    help="cross-subject: first wear every recording in this constructed "
+                         "orientation (as-worn, rot+K, reversed, reversed rot+K; default "
+                         "%(default)s): the recordings' channels are permuted as a wearer "
+                         "in that orientation would record them")
     ap.add_argument("--calibration-cycles", default="0,1",
                     help="per-user on single-session persons: cycles to calibrate on "
                          "(default 0,1; the rest are tested)")
@@ -448,19 +514,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         ds = in_mode(load_dataset(args.dataset, classes=classes,
                                   channels=manifest.preprocessing.channels),
                      manifest.preprocessing.mode)
+        worn = Orientation.from_label(args.worn, manifest.preprocessing.channels)
+        if not worn.is_identity:
+            ds = worn_dataset(ds, worn)
         persons = eval_persons(manifest, ds, args.persons.split(",") if args.persons else None,
                                args.include_training_persons, log)
         log(f"{args.protocol}: {len(persons)} person(s) of {ds.root}")
         if args.protocol == "cross-subject":
             result: dict[str, Any] = evaluate_cross_subject(
                 args.model, ds, persons, threads=args.threads, orientation=args.orientation)
-            result["protocols"] = {p: f"model as shipped, all sessions, orientation "
-                                      f"{args.orientation}" for p in persons}
+            result["protocols"] = {p: f"model as shipped, all sessions, worn {args.worn}, "
+                                      f"orientation {args.orientation}" for p in persons}
+            result["worn"] = worn.to_dict()
             if args.timing:
                 for v in VARIANTS:
                     clf = Classifier.from_manifest(args.model, v, threads=args.threads,
                                                    force=True)
-                    result[v]["onset_to_command"] = onset_timing(clf, ds, persons)
+                    # With a detector, each person's (last) detected orientation is undone.
+                    found = result[v].get("orientation")
+                    turn = None if found is None else {
+                        p: Orientation(f["orientation"]["rotation"],
+                                       f["orientation"]["reversed"], clf.channels)
+                        for p, f in found.items()}
+                    result[v]["onset_to_command"] = onset_timing(clf, ds, persons,
+                                                                 orientations=turn)
         else:
             result = evaluate_per_user(args.model, ds, persons, args.calibration_session,
                                        _parse_cycles(args.calibration_cycles), log=log,

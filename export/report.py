@@ -61,23 +61,27 @@ def _orientation_section(orient: dict[str, Any], n_persons: int) -> list[str]:
         "## Armband orientation (test persons worn in constructed orientations)", "",
         "Every test person's recordings with the channels permuted as a wearer in that "
         "orientation would record them; `as-worn` feeds them to the model as they are, "
-        "`auto` lets the label-free detector (`edge.orientation.detect`) vote on all of the "
-        "person's unlabelled windows, `stream` is the runtime's streaming detector "
-        "(`OrientationDetector`, defaults, fed the windows in recorded order); both undo "
-        "what they found. `found` counts the persons whose orientation was detected. Command: "
-        "`edge-eval --model models/emg-raw --dataset DIR --protocol cross-subject "
-        "--orientation as-worn|auto|stream` (here through "
+        "`auto` finds the orientation without labels by the channel pattern of the "
+        "manifest's template over all of the person's windows (`edge.orientation."
+        "detect_pattern`), `stream` with the runtime's streaming detector (`PatternDetector`, "
+        "defaults, fed the windows in recorded order; each window scored under the "
+        "orientation it held then), `confidence` by the model's own confidence (the older "
+        "criterion, `edge.orientation.detect`); each undoes what it found. `found` counts the "
+        "persons whose orientation was detected (fp32). Command: `edge-eval --model "
+        "models/emg-raw --dataset DIR --protocol cross-subject --orientation "
+        "as-worn|auto|stream|confidence --worn LABEL` (here through "
         "`export.evaluate.evaluate_orientations`).",
-        "", "| worn | fp32 as-worn | fp32 auto | fp32 stream | int8 as-worn | int8 auto | "
-        "found auto, stream (fp32) |", "|---|---:|---:|---:|---:|---:|---|"]
+        "", "| worn | fp32 as-worn | fp32 auto | fp32 stream | fp32 confidence | int8 as-worn "
+        "| int8 auto | found auto, stream, confidence |", "|---|---:|---:|---:|---:|---:|---:|---|"]
     auto_means = []
     for label, res in orient.items():
-        a, u, st = res["as-worn"], res["auto"], res["stream"]
+        a, u, st, c = res["as-worn"], res["auto"], res["stream"], res["confidence"]
         auto_means.append(u["fp32"]["mean"])
+        found = ", ".join(f"{res['found'][m]['fp32']}/{n_persons}"
+                          for m in ("auto", "stream", "confidence"))
         lines.append(f"| {label} | {a['fp32']['mean'] * 100:.1f} | {u['fp32']['mean'] * 100:.1f}"
-                     f" | {st['fp32']['mean'] * 100:.1f} | {a['int8']['mean'] * 100:.1f} | "
-                     f"{u['int8']['mean'] * 100:.1f} | {res['found']['auto']['fp32']}/"
-                     f"{n_persons}, {res['found']['stream']['fp32']}/{n_persons} |")
+                     f" | {st['fp32']['mean'] * 100:.1f} | {c['fp32']['mean'] * 100:.1f} | "
+                     f"{a['int8']['mean'] * 100:.1f} | {u['int8']['mean'] * 100:.1f} | {found} |")
     lines += ["", f"Mean over these orientations, fp32 auto: {np.mean(auto_means) * 100:.1f} %.",
               ""]
     return lines

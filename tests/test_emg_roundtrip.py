@@ -20,6 +20,7 @@ import torch
 from edge.errors import ModelError
 from edge.inference import Classifier, sha256_file
 from edge.manifest import load_manifest
+from edge.orientation import template_of
 from edge.preprocess import PreprocessConfig, network_input
 from export import calibrate as calibrate_cli
 from export import evaluate as evaluate_cli
@@ -58,6 +59,10 @@ def test_export_writes_files_and_manifest(exported: Path) -> None:
     assert not set(tr["persons"]["train"]) & set(tr["persons"]["test"])
     assert m.entry("int8").size_bytes < m.entry("fp32").size_bytes
     assert "onnxruntime" in m.raw["versions"]
+    # The orientation template (model.orientation = "auto") comes from the training people.
+    template = template_of(m.raw)
+    assert template is not None and template.channels == 8
+    assert set(template.fitted_on) and not set(template.fitted_on) & set(tr["persons"]["test"])
     # The batch dimension is symbolic in the ONNX files themselves.
     for v in ("fp32", "int8"):
         shape = onnx_input_shape(exported / m.entry(v).file)

@@ -157,11 +157,17 @@ def test_edge_eval_auto_orientation_reports_and_undoes_it(
             assert auto[v]["per_person"][person] == pytest.approx(
                 m.entry(v).accuracy["cross_subject"]["per_person"][person], abs=1e-3)
         assert 0.0 <= auto[v]["per_trial"]["mean"] <= 1.0
-        # The streaming detector reports what it decided, and its figure is the model's
-        # under that orientation.
-        for person in worn:
+        # The streaming detector reports what it decided after its first minute of
+        # activity, when it froze, and finds the same orientation.
+        for person, o in worn.items():
             found = results["stream"][v]["orientation"][person]
-            assert found["decided"] is True and found["scored_windows"] == 40
+            assert found["decided"] is True and found["settled"] is True
+            assert found["active_windows"] == found["last"]
+            assert found["orientation"]["label"] == o.label()
+            # The first 20 s of activity go to the model as worn: a little below auto.
+            assert (auto[v]["per_person"][person] - 0.15
+                    < results["stream"][v]["per_person"][person]
+                    <= auto[v]["per_person"][person] + 1e-9)
     assert "orientation" not in worn_res["fp32"]
 
 
@@ -197,12 +203,13 @@ def test_report_section_compares_orientation_modes(myo_root: Path) -> None:
     res = evaluate_orientations(RELEASE, small, ["Female2"], worn=((0, False), (3, True)))
     assert set(res) == {"as-worn", "reversed rot+3"}
     turned = res["reversed rot+3"]
-    for mode in ("auto", "stream"):     # one cycle only: found or not, counted truthfully
+    for mode in ("auto", "stream", "confidence"):   # one cycle: found or not, counted truly
         label = turned[mode]["fp32"]["orientation"]["Female2"]["orientation"]["label"]
         assert turned["found"][mode]["fp32"] == int(label == "reversed rot+3")
     assert turned["as-worn"]["fp32"]["mean"] < res["as-worn"]["as-worn"]["fp32"]["mean"] - 0.3
     text = "\n".join(_orientation_section(res, 1))
-    assert "| reversed rot+3 |" in text and "found auto, stream" in text
+    assert "| reversed rot+3 |" in text and "found auto, stream, confidence" in text
+    assert "detect_pattern" in text
 
 
 @needs_release
