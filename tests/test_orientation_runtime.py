@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fake_models import write_model_folder
+from test_orientation import RELEASE, REPO, needs_release
 from test_run_cli import assert_clean_error, run_cli
 
 from app.report import Reporter
@@ -29,10 +30,6 @@ from edge.orientation import (
 )
 from export.data import load_dataset, windows_of
 
-REPO = Path(__file__).resolve().parents[1]
-RELEASE = REPO / "models" / "emg-raw"
-needs_release = pytest.mark.skipif(not (RELEASE / "manifest.json").is_file(),
-                                   reason="no exported model in models/emg-raw")
 PERSON = "Female2"
 
 
