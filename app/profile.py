@@ -19,7 +19,8 @@ Schema (every table and field optional unless marked; see ``profiles/*.toml`` fo
   camera's fields (``backend``, ``replay``, ``width``, ``max_age_ms``, ...,
   ``[sensor.faults]``) with ``connect_timeout_s`` and ``silence_reset_ms``)
 - ``[model]`` ``manifest`` (required), ``variant`` int8|fp32|baseline, ``force``,
-  ``intra_threads``, ``spinning``, ``orientation`` as-worn|auto (EMG)
+  ``intra_threads``, ``spinning``, ``orientation`` as-worn|auto (EMG), ``adaptation``
+  none|model|gain|channel|channel-half and ``adaptation_s`` (EMG)
 - ``[pipeline]`` ``stride``, ``queue_depth``, ``ring_s``, ``join_timeout_s``
 - ``[decision]`` ``labels``, ``threshold``, ``vote_window``, ``ci_counter``, ``ci_alpha``,
   ``ci_max``, ``rest``, ``stop_threshold``, ``repeat_s``, ``refractory_s``, ``min_hold_s``,
@@ -96,10 +97,18 @@ class ModelConfig:
     # reconnection (edge.orientation.PatternDetector; docs/orientation.md); "as-worn" takes
     # the channels as they come.
     orientation: Literal["as-worn", "auto"] = "as-worn"
+    # EMG models: re-estimate the input normalisation on the wearer's first
+    # ``adaptation_s`` seconds (no labels; edge.adaptation, docs/adaptation.md), again after
+    # every reconnection and orientation change. "model" takes the method the model's
+    # manifest records (chosen by cross-validation, export.adapt_cv); "none" never adapts.
+    adaptation: Literal["none", "model", "gain", "channel", "channel-half"] = "none"
+    adaptation_s: float = 60.0
 
     def __post_init__(self) -> None:
         _require("model.intra_threads", 1 <= self.intra_threads <= 64, self.intra_threads,
                  "an integer 1..64 (at most the device's cores)")
+        _require("model.adaptation_s", 1.0 <= self.adaptation_s <= 3600.0, self.adaptation_s,
+                 "seconds in 1..3600")
 
 
 @dataclass(frozen=True)

@@ -84,6 +84,18 @@ class Reporter:
                 self.events.write(json.dumps({"type": "orientation", "t_ns": now, **info})
                                   + "\n")
 
+    def on_adaptation(self, info: dict[str, Any]) -> None:
+        """A line and an ``--events`` record (``type`` "adaptation") when the unlabelled
+        adaptation has re-estimated the normalisation (the pipeline's thread)."""
+        now = time.monotonic_ns()
+        with self.lock:
+            self.out.write(f"{(now - self.t0_ns) / 1e9:8.3f} s  adaptation {info['method']}:"
+                           f" normalisation re-estimated on {info['collected_s']:.1f} s of the"
+                           f" wearer's stream\n")
+            if self.events is not None:
+                self.events.write(json.dumps({"type": "adaptation", "t_ns": now, **info})
+                                  + "\n")
+
     def on_refused(self, decision: Decision, error: SafetyError) -> None:
         with self.lock:
             self.refused[id(decision)] = str(error)

@@ -263,6 +263,8 @@ def load_model(profile: Profile) -> ModelInfo:
     reset = getattr(clf, "reset", None)
     if callable(reset):
         reset()  # a stateful recogniser (the MHI) must not remember the probe
+    if m.adaptation != "none":
+        clf = adapting(clf, path, m.adaptation, m.adaptation_s)
     if m.orientation == "auto":
         clf = oriented(clf, path)
     if p.shape != (len(labels),):
@@ -292,6 +294,29 @@ def oriented(clf: Any, path: Path) -> Any:
         raise ConfigError(f"{path}: the orientation template has {template.channels} channels,"
                           f" the model {clf.channels}; re-export the model")
     return OrientedRecogniser(clf, PatternDetector(template))
+
+
+def adapting(clf: Any, path: Path, method: str, seconds: float) -> Any:
+    """``clf`` with its normalisation re-estimated on the wearer's first ``seconds``
+    (``model.adaptation``; ``"model"``: the method the manifest records); ``ConfigError``
+    for a model that is not EMG, or ``"model"`` with no recorded choice."""
+    from edge.adaptation import AdaptedRecogniser, NormalisationAdapter, manifest_choice
+
+    kind = clf.manifest.model_kind.name
+    if kind != "emg":
+        raise ConfigError(f"model.adaptation = {method!r} is for armband (EMG) models; {path} "
+                          f"is a {kind!r} model: remove model.adaptation or set it to \"none\"")
+    if method == "model":
+        choice = manifest_choice(clf.manifest.raw)
+        if choice is None:
+            raise ConfigError(f"model.adaptation = \"model\": {path} records no adaptation "
+                              f"choice; run `python -m export.adapt_cv --data DATA --manifest "
+                              f"{path.parent}` or name a method (gain, channel, channel-half)")
+        method = str(choice["method"])
+    from edge.orientation import template_of
+
+    return AdaptedRecogniser(clf, NormalisationAdapter(
+        clf.preprocessing, method, seconds, template=template_of(clf.manifest.raw, str(path))))
 
 
 # ---- main ----------------------------------------------------------------------------------
@@ -519,7 +544,11 @@ def _run(args: argparse.Namespace) -> int:
             detector = getattr(model.classifier, "detector", None)
             if detector is not None:  # model.orientation = "auto"
                 detector.on_change = reporter.on_orientation
-                driver.add_state_listener(partial(_recheck_orientation, model.classifier))
+            adapter = getattr(model.classifier, "adapter", None)
+            if adapter is not None:  # model.adaptation
+                adapter.on_adapted = reporter.on_adaptation
+            if detector is not None or adapter is not None:
+                driver.add_state_listener(partial(_recheck_wearer, model.classifier))
             if args.view is not None:
                 view = _start_view(args.view, profile, model, ring, driver, node, t0)
                 sink = ViewSink(sink, view[0])
@@ -719,12 +748,16 @@ def _shutdown(steps: list[tuple[str, Any]]) -> None:
                   file=sys.stderr)
 
 
-def _recheck_orientation(recogniser: Any, old: SensorState, new: SensorState) -> None:
-    """The armband link is back (it may have been taken off and put on another way): the
-    orientation detector starts over at its next window."""
+def _recheck_wearer(recogniser: Any, old: SensorState, new: SensorState) -> None:
+    """The armband link is back (it may have been taken off and put on another way, or by
+    someone else): the orientation detector and the adaptation start over at their next
+    window."""
     if new == SensorState.STREAMING and old in (SensorState.CONNECTING,
                                                 SensorState.DISCONNECTED):
-        recogniser.reset_orientation()   # a no-op before the first active window
+        for name in ("reset_orientation", "reset_adaptation"):
+            reset = getattr(recogniser, name, None)
+            if callable(reset):
+                reset()   # the detector's is a no-op before the first active window
 
 
 def orientation_status(pipeline: Pipeline) -> dict[str, Any]:
@@ -737,6 +770,16 @@ def orientation_status(pipeline: Pipeline) -> dict[str, Any]:
             "orientation_settled": d["settled"], "orientation_active_windows":
             d["active_windows"], "orientation_changes": d["changes"],
             "orientation_resets": d["resets"]}
+
+
+def adaptation_status(pipeline: Pipeline) -> dict[str, Any]:
+    """The unlabelled adaptation's state for the diagnostics (none without one)."""
+    adapter = getattr(pipeline.recogniser, "adapter", None)
+    if adapter is None:
+        return {}
+    d = adapter.diagnostics()
+    return {"adaptation": d["method"], "adaptation_done": d["adapted"],
+            "adaptation_collected_s": d["collected_s"], "adaptation_restarts": d["resets"]}
 
 
 def _supervise(args: argparse.Namespace, pipeline: Pipeline, driver: Sensor, node: Any,
@@ -772,7 +815,8 @@ def _supervise(args: argparse.Namespace, pipeline: Pipeline, driver: Sensor, nod
                 drops={k: q.dropped for k, q in pipeline.queues.items()},
                 latency_ms=reporter.recent_latency_ms(), model=model,
                 extra={"decisions": stats.decisions, "commands": stats.commands,
-                       "ros_distro": distro or "unknown", **orientation_status(pipeline)},
+                       "ros_distro": distro or "unknown", **orientation_status(pipeline),
+                       **adaptation_status(pipeline)},
                 sensor={k: link.get(k) for k in keys},
             )
         time.sleep(0.05)

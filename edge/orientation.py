@@ -587,15 +587,23 @@ class OrientedRecogniser:
 
     Every window goes to ``detector.observe`` first, then the model gets it turned back by
     ``detector.orientation``. Attributes of the wrapped recogniser (``classes``, ``window``,
-    ``channels``, ``manifest``...) are passed through. ``reset`` on a reconnection."""
+    ``channels``, ``manifest``...) are passed through. ``reset`` on a reconnection. When the
+    applied orientation changes, an adaptation behind it (``edge.adaptation``) starts over."""
 
     def __init__(self, inner: _Predicts, detector: PatternDetector) -> None:
         self.inner = inner
         self.detector = detector
 
     def predict(self, window: np.ndarray) -> np.ndarray:
+        before = self.detector.orientation
         self.detector.observe(window)
-        return self.inner.predict(self.detector.orientation.apply(window))
+        turn = self.detector.orientation
+        if turn != before:
+            # What an adaptation behind us collected was in the old channel order.
+            restart = getattr(self.inner, "reset_adaptation", None)
+            if callable(restart):
+                restart()
+        return self.inner.predict(turn.apply(window))
 
     def reset_orientation(self) -> None:
         """The armband reconnected (it may have been taken off): detect again. Safe from any
@@ -608,8 +616,10 @@ class OrientedRecogniser:
         state = ("settled" if d.settled else "decided" if d.decided
                  else f"not decided ({d.diagnostics()['active_windows']} of {d.first} active "
                       f"windows)")
-        return (f"orientation {d.orientation.label()} ({PATTERN_METHOD}, {state}, "
+        text = (f"orientation {d.orientation.label()} ({PATTERN_METHOD}, {state}, "
                 f"{d.changes} changes, {d.resets} re-checks after a reconnection)")
+        inner = getattr(self.inner, "run_summary", None)
+        return f"{text}; {inner()}" if callable(inner) else text
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)

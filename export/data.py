@@ -224,3 +224,18 @@ def split_persons(persons: Sequence[str], n_test: int, n_val: int,
     val = sorted(shuffled[n_test:n_test + n_val])
     train = sorted(shuffled[n_test + n_val:])
     return train, val, test
+
+
+def stream_order(recordings: Sequence[Recording]) -> list[Recording]:
+    """A person's recordings in the order they were made: session, cycle, gesture."""
+    return sorted(recordings, key=lambda r: (r.session, r.cycle, r.index))
+
+
+def first_seconds(recordings: Sequence[Recording], cfg: PreprocessConfig, seconds: float
+                  ) -> np.ndarray:
+    """Non-overlapping raw windows ``(k, W, C)`` of the first ``seconds`` of a person's
+    stream (their ``recordings`` in the order they were made): what the runtime's
+    ``edge.adaptation.NormalisationAdapter`` keeps, which hops 50 samples instead of 52."""
+    need = max(1, int(round(seconds * cfg.sample_rate_hz / cfg.window)))
+    x, _, _ = windows_of(stream_order(recordings), cfg, stride=cfg.window)
+    return x[:need]

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from edge.adaptation import ADAPT_METHODS, DEFAULT_SECONDS, adapted, check_method, manifest_choice
 from edge.decision import DecisionConfig, DecisionLayer
 from edge.errors import ConfigError, DatasetError, GestureEdgeError
 from edge.inference import Classifier
@@ -56,7 +57,7 @@ from edge.orientation import (
 )
 from edge.preprocess import sliding_windows
 from export.calibrate import METHODS, CalibrationConfig, calibrate
-from export.data import Dataset, Recording, in_mode, load_dataset, windows_of
+from export.data import Dataset, Recording, first_seconds, in_mode, load_dataset, windows_of
 from export.metrics import merge_scores, scores, trial_scores
 from export.train import Log
 
@@ -197,13 +198,19 @@ def check_classes(manifest: Manifest, ds: Dataset) -> None:
 
 def evaluate_cross_subject(model: str | Path, ds: Dataset, persons: Sequence[str],
                            variants: Sequence[str] = VARIANTS, threads: int = 2,
-                           orientation: str = "as-worn") -> dict[str, dict[str, Any]]:
+                           orientation: str = "as-worn", adaptation: str = "none",
+                           adapt_seconds: float = DEFAULT_SECONDS) -> dict[str, dict[str, Any]]:
     """Scores of every variant on ``persons`` of ``ds``, all their sessions.
 
     ``orientation`` is one of ``ORIENTATIONS`` (see the module's protocols); unless
-    ``as-worn``, every variant's result has ``orientation``: per person, what was found."""
+    ``as-worn``, every variant's result has ``orientation``: per person, what was found.
+    ``adaptation`` (``edge.adaptation.ADAPT_METHODS``; ``model``: the manifest's choice)
+    re-estimates each person's normalisation on the first ``adapt_seconds`` of their stream
+    (recorded order, channels turned back as found, no labels) and scores every window of
+    theirs with it; each variant's result then has ``adaptation``."""
     if orientation not in ORIENTATIONS:
         raise ConfigError(f"orientation: {orientation!r} is not one of {list(ORIENTATIONS)}")
+    adaptation = resolve_adaptation(load_manifest(model), adaptation)
     manifest = load_manifest(model)
     check_classes(manifest, ds)
     out: dict[str, dict[str, Any]] = {}
@@ -223,7 +230,16 @@ def evaluate_cross_subject(model: str | Path, ds: Dataset, persons: Sequence[str
                 if person not in shared:
                     shared[person] = detect_orientation(clf, recs, orientation)
                 turn, found[person] = shared[person]
-            parts.append(predict_recordings(clf, recs, orientation=turn))
+            base = clf.preprocessing
+            if adaptation != "none":
+                head = first_seconds(recs, base, adapt_seconds)
+                last = turn if turn is None or isinstance(turn, Orientation) else turn[-1]
+                clf.preprocessing = adapted(base, head if last is None else last.apply(head),
+                                            adaptation, template_of(manifest.raw))
+            try:
+                parts.append(predict_recordings(clf, recs, orientation=turn))
+            finally:
+                clf.preprocessing = base
         pred, y, pers = (np.concatenate([p[i] for p in parts]) for i in range(3))
         # Recording ids restart at 0 for each person; make them unique across persons.
         ids = np.concatenate([p[3] + len(ds.recordings) * n for n, p in enumerate(parts)])
@@ -233,9 +249,23 @@ def evaluate_cross_subject(model: str | Path, ds: Dataset, persons: Sequence[str
         out[v]["fit"] = clf.entry.fit
         if orientation != "as-worn":
             out[v]["orientation"] = found
+        if adaptation != "none":
+            out[v]["adaptation"] = {"method": adaptation, "seconds": adapt_seconds}
     if "fp32" in preds and "int8" in preds:
         out["int8"]["agreement_with_fp32"] = float((preds["fp32"] == preds["int8"]).mean())
     return out
+
+
+def resolve_adaptation(manifest: Manifest, adaptation: str) -> str:
+    """``adaptation`` checked; ``model`` becomes the method the manifest records."""
+    if adaptation == "model":
+        choice = manifest_choice(manifest.raw)
+        if choice is None:
+            raise ConfigError(f"{manifest.path}: --adaptation model, but the manifest records "
+                              f"no adaptation choice; run `python -m export.adapt_cv --data "
+                              f"DATA --manifest {manifest.folder}` or name a method")
+        adaptation = str(choice["method"])
+    return check_method(adaptation, "--adaptation")
 
 
 #: Seconds of the person's rest recording replayed before each gesture for ``onset_timing``:
@@ -490,6 +520,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "orientation (as-worn, rot+K, reversed, reversed rot+K; default "
                          "%(default)s): the recordings' channels are permuted as a wearer "
                          "in that orientation would record them")
+    ap.add_argument("--adaptation", choices=["model", *ADAPT_METHODS], default="none",
+                    help="cross-subject: re-estimate each person's input normalisation on "
+                         "the first --adapt-seconds of their stream, no labels (gain, channel,"
+                         " channel-half; model: the choice the manifest records; default "
+                         "%(default)s)")
+    ap.add_argument("--adapt-seconds", type=float, default=DEFAULT_SECONDS,
+                    help="cross-subject: seconds of each person's stream to adapt on "
+                         "(default %(default)g)")
     ap.add_argument("--calibration-cycles", default="0,1",
                     help="per-user on single-session persons: cycles to calibrate on "
                          "(default 0,1; the rest are tested)")
@@ -508,6 +546,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     log: Log = (lambda s: print(s, file=sys.stderr)) if args.json else print
     try:
         manifest = load_manifest(args.model)
+        resolve_adaptation(manifest, args.adaptation)   # before the data: a clean error
         classes = manifest.classes if args.protocol == "cross-subject" else None
         # A model of the smoothed mode is scored on the raw recordings' smoothed-mode stream,
         # derived as the armband simulator derives it (export.data.in_mode).
@@ -522,9 +561,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         log(f"{args.protocol}: {len(persons)} person(s) of {ds.root}")
         if args.protocol == "cross-subject":
             result: dict[str, Any] = evaluate_cross_subject(
-                args.model, ds, persons, threads=args.threads, orientation=args.orientation)
+                args.model, ds, persons, threads=args.threads, orientation=args.orientation,
+                adaptation=args.adaptation, adapt_seconds=args.adapt_seconds)
+            adapt = ("" if args.adaptation == "none" else
+                     f", adaptation {result['fp32']['adaptation']['method']} on the first "
+                     f"{args.adapt_seconds:g} s")
             result["protocols"] = {p: f"model as shipped, all sessions, worn {args.worn}, "
-                                      f"orientation {args.orientation}" for p in persons}
+                                      f"orientation {args.orientation}{adapt}" for p in persons}
             result["worn"] = worn.to_dict()
             if args.timing:
                 for v in VARIANTS:
