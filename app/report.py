@@ -76,25 +76,22 @@ class Reporter:
         now = time.monotonic_ns()
         label = info["orientation"]["label"]
         state = "settled" if info["settled"] else "decided"
-        with self.lock:
-            self.out.write(f"{(now - self.t0_ns) / 1e9:8.3f} s  armband orientation {label}"
-                           f" ({state} after {info['active_windows']} active windows,"
-                           f" {info['changes']} changes)\n")
-            if self.events is not None:
-                self.events.write(json.dumps({"type": "orientation", "t_ns": now, **info})
-                                  + "\n")
+        self._line_and_event(now, f"armband orientation {label} ({state} after "
+                             f"{info['active_windows']} active windows, {info['changes']}"
+                             f" changes)", "orientation", info)
 
     def on_adaptation(self, info: dict[str, Any]) -> None:
         """A line and an ``--events`` record (``type`` "adaptation") when the unlabelled
         adaptation has re-estimated the normalisation (the pipeline's thread)."""
-        now = time.monotonic_ns()
+        self._line_and_event(time.monotonic_ns(), f"adaptation {info['method']}: "
+                             f"normalisation re-estimated on {info['collected_s']:.1f} s of "
+                             f"the wearer's stream", "adaptation", info)
+
+    def _line_and_event(self, now: int, text: str, kind: str, info: dict[str, Any]) -> None:
         with self.lock:
-            self.out.write(f"{(now - self.t0_ns) / 1e9:8.3f} s  adaptation {info['method']}:"
-                           f" normalisation re-estimated on {info['collected_s']:.1f} s of the"
-                           f" wearer's stream\n")
+            self.out.write(f"{(now - self.t0_ns) / 1e9:8.3f} s  {text}\n")
             if self.events is not None:
-                self.events.write(json.dumps({"type": "adaptation", "t_ns": now, **info})
-                                  + "\n")
+                self.events.write(json.dumps({"type": kind, "t_ns": now, **info}) + "\n")
 
     def on_refused(self, decision: Decision, error: SafetyError) -> None:
         with self.lock:

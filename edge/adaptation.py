@@ -38,7 +38,7 @@ import numpy as np
 
 from edge.errors import ConfigError
 from edge.orientation import ChannelTemplate, channel_levels, level_pattern
-from edge.preprocess import PreprocessConfig, as_batch, filtered
+from edge.preprocess import PreprocessConfig, as_batch, channel_spread
 
 #: The methods, in order of how much they change (see the module's docstring).
 ADAPT_METHODS = ("none", "gain", "channel", "channel-half", "channel-quarter", "pattern",
@@ -64,18 +64,9 @@ def check_method(method: str, where: str = "adaptation") -> str:
 
 
 def spread(windows: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel ``(offset, scale)`` of ``windows`` as ``fit_normalisation`` defines them for
-    ``cfg.normalisation`` (mean and standard deviation, or minimum and range), float64."""
-    x = filtered(as_batch(windows, cfg), cfg).reshape(-1, cfg.channels).astype(np.float64)
-    if x.shape[0] == 0:
-        raise ValueError("adaptation: no samples to estimate the normalisation on")
-    if cfg.normalisation == "standard":
-        offset, scale = x.mean(axis=0), x.std(axis=0)
-    elif cfg.normalisation == "minmax":
-        offset, scale = x.min(axis=0), x.max(axis=0) - x.min(axis=0)
-    else:
-        offset, scale = np.zeros(cfg.channels), np.ones(cfg.channels)
-    return offset, scale
+    """Per-channel ``(offset, scale)`` of a wearer's ``windows``, exactly as the training
+    constants were computed (``edge.preprocess.channel_spread``)."""
+    return channel_spread(as_batch(windows, cfg), cfg)
 
 
 def pattern_gains(template: ChannelTemplate, windows: np.ndarray) -> np.ndarray | None:

@@ -246,20 +246,26 @@ def filtered(windows: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
     return highpass(batch, cfg.highpass_hz, cfg.sample_rate_hz)
 
 
+def channel_spread(windows: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel ``(offset, scale)`` of ``windows`` after the high-pass, float64, as
+    ``cfg.normalisation`` defines them (mean and standard deviation, minimum and range, or
+    0 and 1); ``ValueError`` for zero windows."""
+    x = filtered(windows, cfg).reshape(-1, cfg.channels).astype(np.float64)
+    if x.shape[0] == 0:
+        raise ValueError("cannot fit normalisation on zero windows")
+    if cfg.normalisation == "standard":
+        return x.mean(axis=0), x.std(axis=0)
+    if cfg.normalisation == "minmax":
+        return x.min(axis=0), x.max(axis=0) - x.min(axis=0)
+    return np.zeros(cfg.channels), np.ones(cfg.channels)
+
+
 def fit_normalisation(windows: np.ndarray, cfg: PreprocessConfig) -> PreprocessConfig:
     """Return ``cfg`` with per-channel constants fitted on (training) ``windows``.
 
     Constants are computed after the high-pass, on exactly what the network will see.
     """
-    x = filtered(windows, cfg).reshape(-1, cfg.channels).astype(np.float64)
-    if x.shape[0] == 0:
-        raise ValueError("cannot fit normalisation on zero windows")
-    if cfg.normalisation == "standard":
-        offset, scale = x.mean(axis=0), x.std(axis=0)
-    elif cfg.normalisation == "minmax":
-        offset, scale = x.min(axis=0), x.max(axis=0) - x.min(axis=0)
-    else:
-        offset, scale = np.zeros(cfg.channels), np.ones(cfg.channels)
+    offset, scale = channel_spread(windows, cfg)
     # A dead channel (constant) would divide by zero; scale 1 leaves it at its offset.
     scale = np.where(scale > 1e-6, scale, 1.0)
     return cfg.with_constants(offset.tolist(), scale.tolist())

@@ -10,7 +10,10 @@ of ``edge.adaptation.ADAPT_METHODS`` and scores all of the person's windows (fp3
 ``--eval-stride``) with it. The figure of merit of a method is the mean over the held-out
 people; a method is eligible only if it is never worse than ``none`` by more than
 ``--tolerance`` on any fold's mean. The choice (and every figure) goes to ``--json`` and,
-with ``--manifest``, into that manifest's ``adaptation`` record.
+with ``--manifest``, into that manifest's ``adaptation`` record; ``--report`` then scores the
+six test persons without and with it (worn as recorded and reversed rot+3, as-worn and
+auto-oriented) and writes that section into the model's report.md. ``--cache DIR`` keeps
+the fold networks, so a second run (another ``--seconds``, ``--report``) trains nothing.
 """
 
 from __future__ import annotations
@@ -27,18 +30,19 @@ import torch
 
 from edge.adaptation import ADAPT_METHODS, DEFAULT_SECONDS, MANIFEST_KEY, adapted
 from edge.manifest import read_manifest_json, write_manifest
+from edge.orientation import Orientation
 from edge.preprocess import fit_normalisation, network_input
-from export.cli import PREPROCESSING, TRAIN_STRIDES, TRAININGS, resolve_root, split_sizes
-from export.cv import folds_of
+from export.cli import PREPROCESSING, TRAIN_STRIDES, TRAININGS, resolve_root
+from export.cv import cv_split
 from export.data import (
-    Dataset,
     first_seconds,
     in_mode,
     load_dataset,
-    split_persons,
     windows_of,
 )
+from export.evaluate import evaluate_cross_subject, worn_dataset
 from export.orientation_fit import fit_template
+from export.report import ADAPTATION_HEADING, adaptation_section, replace_section
 from export.train import TrainConfig, predict_torch, train_crnn
 
 
@@ -74,6 +78,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="how much worse than none a fold's mean may be (default 0)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="write every figure and the choice here")
+    ap.add_argument("--report", action="store_true",
+                    help="with --manifest: also score the test persons without and with the "
+                         "choice (as-worn and auto-oriented, worn as recorded and reversed "
+                         "rot+3) and write that section into the model's report.md")
     ap.add_argument("--cache", type=Path,
                     help="keep each fold's trained networks here and reuse them (the same "
                          "split, mode and seed only)")
@@ -83,14 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     full, _ = TRAININGS[args.mode]
     cfg = TrainConfig(**{**full.to_dict(), "members": args.members})
-    ds = load_dataset(resolve_root(args.data))
-    n_test, n_val = split_sizes(len(ds.persons))
-    train_p, val_p, test_p = split_persons(ds.persons, n_test, n_val, args.seed)
-    pool = sorted(train_p + val_p)
-    ds = in_mode(Dataset(ds.root, ds.classes, ds.select(pool)), args.mode)
-    folds = folds_of(pool, args.folds, args.seed)
-    print(f"test persons set aside (never loaded into a window): {test_p}")
-    print(f"folds: {folds}", flush=True)
+    ds, pool, folds, test_p = cv_split(args.data, args.mode, args.folds, args.seed)
     pre0 = PREPROCESSING[args.mode]
     per_person: dict[str, dict[str, float]] = {}
     fold_means: dict[str, list[float]] = {}
@@ -167,7 +168,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         data[MANIFEST_KEY] = record
         write_manifest(data, path.parent)
         print(f"recorded in {path}")
+        if args.report:
+            report = path.parent / "report.md"
+            figures = test_figures(path.parent, resolve_root(args.data), args.mode, test_p)
+            text = report.read_text() if report.is_file() else ""
+            report.write_text(replace_section(text, ADAPTATION_HEADING, adaptation_section(
+                record, figures, len(test_p))))
+            print(f"wrote the test persons' figures into {report}")
     return 0
+
+
+#: The constructed orientations the report shows the adaptation with.
+REPORT_WORN = ("as-worn", "reversed rot+3")
+
+
+def test_figures(model: Path, root: Path, mode: str, persons: Sequence[str]
+                 ) -> dict[str, dict[str, Any]]:
+    """``evaluate_cross_subject`` on the test ``persons`` for every ``REPORT_WORN``
+    orientation, as-worn and auto-oriented, without and with the manifest's adaptation."""
+    ds = in_mode(load_dataset(root, persons=persons), mode)
+    out: dict[str, dict[str, Any]] = {}
+    for label in REPORT_WORN:
+        worn = Orientation.from_label(label)
+        wds = ds if worn.is_identity else worn_dataset(ds, worn)
+        out[label] = {}
+        for orient in ("as-worn", "auto"):
+            for adapt in ("none", "model"):
+                key = orient + ("+adapted" if adapt == "model" else "")
+                print(f"  test persons worn {label}: {key}", flush=True)
+                out[label][key] = evaluate_cross_subject(
+                    model, wds, list(persons), variants=("fp32", "int8"), orientation=orient,
+                    adaptation=adapt)
+    return out
 
 
 if __name__ == "__main__":

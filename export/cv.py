@@ -84,6 +84,22 @@ def folds_of(persons: list[str], k: int, seed: int) -> list[list[str]]:
     return [sorted(persons[i] for i in order[f::k]) for f in range(k)]
 
 
+def cv_split(data: Path, mode: str, k: int, seed: int
+             ) -> tuple[Dataset, list[str], list[list[str]], list[str]]:
+    """The non-test persons' recordings (in ``mode``), those persons, their ``k``
+    person-disjoint folds and the test persons (set aside, never loaded into a window),
+    split as ``edge-export`` splits them with ``seed``; prints the split."""
+    ds = load_dataset(resolve_root(data))
+    n_test, n_val = split_sizes(len(ds.persons))
+    train_p, val_p, test_p = split_persons(ds.persons, n_test, n_val, seed)
+    pool = sorted(train_p + val_p)
+    ds = in_mode(Dataset(ds.root, ds.classes, ds.select(pool)), mode)
+    folds = folds_of(pool, k, seed)
+    print(f"test persons set aside (never loaded into a window): {test_p}")
+    print(f"folds: {folds}", flush=True)
+    return ds, pool, folds, test_p
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", type=Path, required=True)
@@ -103,14 +119,7 @@ def main() -> None:
     base, candidates, eval_stride = MODES[args.mode]
     if args.eval_stride is not None:
         eval_stride = args.eval_stride
-    ds = load_dataset(resolve_root(args.data))
-    n_test, n_val = split_sizes(len(ds.persons))
-    train_p, val_p, test_p = split_persons(ds.persons, n_test, n_val, args.seed)
-    pool = sorted(train_p + val_p)
-    ds = in_mode(Dataset(ds.root, ds.classes, ds.select(pool)), args.mode)
-    folds = folds_of(pool, args.folds, args.seed)
-    print(f"test persons set aside (never loaded into a window): {test_p}")
-    print(f"folds: {folds}", flush=True)
+    ds, pool, folds, _ = cv_split(args.data, args.mode, args.folds, args.seed)
     pre0 = PREPROCESSING[args.mode]
     train_stride = TRAIN_STRIDES[args.mode]
     names = args.only.split(",") if args.only else list(candidates)

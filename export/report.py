@@ -87,6 +87,60 @@ def _orientation_section(orient: dict[str, Any], n_persons: int) -> list[str]:
     return lines
 
 
+ADAPTATION_HEADING = "## Adaptation without labels (test persons)"
+
+
+def adaptation_section(record: dict[str, Any], figures: dict[str, dict[str, Any]],
+                       n_persons: int) -> list[str]:
+    """The cross-validated choice of ``export.adapt_cv`` and the test persons' figures with
+    and without it, as-worn and auto-oriented side by side. ``figures[worn][key]`` is an
+    ``evaluate_cross_subject`` result for ``key`` in ``as-worn``, ``as-worn+adapted``,
+    ``auto``, ``auto+adapted``."""
+    method, seconds = record["method"], record["seconds"]
+    cv = record["cv"]
+    chosen = cv["none" if method == "none" else f"{method}@{seconds:g}"]
+    lines = [
+        ADAPTATION_HEADING, "",
+        f"The input normalisation re-estimated on each person's first {seconds:g} s "
+        f"(recorded order, no labels; `edge.adaptation`, docs/adaptation.md). Method "
+        f"`{method}`, chosen by leave-persons-out cross-validation inside the "
+        f"{len(record['cv_people'])} training people (`{record['chosen_by']}`): "
+        f"{chosen['mean'] * 100:.1f} % against {cv['none']['mean'] * 100:.1f} % without, "
+        f"fold means {', '.join(f'{f * 100:.1f}' for f in chosen['fold_means'])} against "
+        f"{', '.join(f'{f * 100:.1f}' for f in cv['none']['fold_means'])}. Below, the "
+        f"{n_persons} test persons, every window scored with the adapted constants; "
+        f"`auto` first finds and undoes the orientation (channel pattern). Command: "
+        f"`edge-eval --model models/emg-raw --dataset DIR --protocol cross-subject "
+        f"[--orientation auto] [--worn LABEL] --adaptation model`.",
+        "", "| worn | fp32 as-worn | fp32 adapted | fp32 auto | fp32 auto + adapted "
+        "| int8 as-worn | int8 adapted | int8 auto + adapted | worst person, adapted |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for worn, res in figures.items():
+        a, ad, u, ua = (res[k] for k in ("as-worn", "as-worn+adapted", "auto", "auto+adapted"))
+        lines.append(
+            f"| {worn} | {a['fp32']['mean'] * 100:.1f} | {ad['fp32']['mean'] * 100:.1f} | "
+            f"{u['fp32']['mean'] * 100:.1f} | {ua['fp32']['mean'] * 100:.1f} | "
+            f"{a['int8']['mean'] * 100:.1f} | {ad['int8']['mean'] * 100:.1f} | "
+            f"{ua['int8']['mean'] * 100:.1f} | {ad['fp32']['min'] * 100:.1f} |")
+    return [*lines, ""]
+
+
+def replace_section(text: str, heading: str, lines: Sequence[str],
+                    before: str = "## Targets") -> str:
+    """``text`` (a report) with the section under ``heading`` replaced by ``lines``, or
+    inserted before the ``before`` heading (at the end when there is none)."""
+    body = "\n".join(lines).rstrip("\n") + "\n\n"
+    start = text.find(heading + "\n")
+    if start >= 0:
+        nxt = text.find("\n## ", start + len(heading))
+        end = len(text) if nxt < 0 else nxt + 1
+        return text[:start] + body + text[end:]
+    at = text.find(before + "\n")
+    if at < 0:
+        return text.rstrip("\n") + "\n\n" + body
+    return text[:at] + body + text[at:]
+
+
 def _targets(cross: dict[str, Any], per_user: dict[str, Any] | None,
              manifest: dict[str, Any]) -> list[str]:
     """The issue's target figures against what this export reached."""

@@ -315,8 +315,7 @@ def test_edge_run_with_adaptation_re_estimates_and_reports_it(
     text = (REPO / "profiles" / "dev-2core.toml").read_text()
     text = text.replace('"../models/', f'"{REPO}/models/').replace(
         '"demo-script.toml"', f'"{REPO}/profiles/demo-script.toml"').replace(
-        'orientation = "as-worn"', 'orientation = "as-worn"\nadaptation = "channel"\n'
-                                   'adaptation_s = 2.0')
+        'adaptation = "none"', 'adaptation = "channel"\nadaptation_s = 2.0')
     assert 'adaptation = "channel"' in text
     p = tmp_path / "adapt.toml"
     p.write_text(text)
@@ -330,3 +329,64 @@ def test_edge_run_with_adaptation_re_estimates_and_reports_it(
     records = [json.loads(line) for line in events.read_text().splitlines()]
     adapt = [r for r in records if r.get("type") == "adaptation"]
     assert len(adapt) == 1 and adapt[0]["method"] == "channel"
+
+
+def _cv(mean: float, folds: list[float]) -> dict[str, object]:
+    return {"mean": mean, "min": min(folds), "fold_means": folds, "worse_than_none": 0}
+
+
+def test_the_cv_choice_must_beat_none_on_every_fold() -> None:
+    from export.adapt_cv import candidate, choose
+
+    assert candidate("none", 60) == "none" and candidate("pattern-half", 60.0) == "pattern-half@60"
+    results = {"none": _cv(0.80, [0.8, 0.8]),
+               "channel@60": _cv(0.86, [0.95, 0.77]),      # best mean, loses a fold
+               "pattern-half@60": _cv(0.83, [0.84, 0.82]),
+               "gain@60": _cv(0.81, [0.81, 0.81])}
+    assert choose(results, 0.0) == "pattern-half@60"
+    assert choose(results, 0.05) == "channel@60"            # a tolerance lets it in
+    assert choose({"none": _cv(0.8, [0.8]), "gain@60": _cv(0.7, [0.7])}, 0.0) == "none"
+    # A tie keeps none.
+    assert choose({"none": _cv(0.8, [0.8]), "gain@60": _cv(0.8, [0.8])}, 0.0) == "none"
+
+
+def test_the_report_section_is_replaced_or_inserted_before_the_targets() -> None:
+    from export.report import ADAPTATION_HEADING, adaptation_section, replace_section
+
+    record = {"method": "pattern-half", "seconds": 60.0, "chosen_by": "python -m export.adapt_cv",
+              "cv_people": ["a", "b"],
+              "cv": {"none": _cv(0.80, [0.8, 0.8]), "pattern-half@60": _cv(0.83, [0.84, 0.82])}}
+    res = {"fp32": {"mean": 0.75, "min": 0.5}, "int8": {"mean": 0.74, "min": 0.5}}
+    figures = {"as-worn": {"as-worn": res, "as-worn+adapted": res, "auto": res,
+                           "auto+adapted": res}}
+    lines = adaptation_section(record, figures, 6)
+    assert lines[0] == ADAPTATION_HEADING
+    assert "83.0 % against 80.0 % without" in lines[2]
+    assert lines[-2] == "| as-worn | 75.0 | 75.0 | 75.0 | 75.0 | 74.0 | 74.0 | 74.0 | 50.0 |"
+    text = "# r\n\n## Orientation\n\nx\n\n## Targets\n\nt\n"
+    once = replace_section(text, ADAPTATION_HEADING, lines)
+    assert once.index(ADAPTATION_HEADING) < once.index("## Targets")
+    assert once.index("## Orientation") < once.index(ADAPTATION_HEADING)
+    again = replace_section(once, ADAPTATION_HEADING, lines)
+    assert again == once and again.count(ADAPTATION_HEADING) == 1
+    assert replace_section("# r\n", ADAPTATION_HEADING, ["## X", "y"]) == "# r\n\n## X\ny\n\n"
+
+
+@needs_release
+def test_adaptation_model_takes_the_manifests_cross_validated_choice() -> None:
+    from app.run import adapting
+
+    clf = Classifier.from_manifest(RELEASE, "int8", threads=1)
+    choice = clf.manifest.raw["adaptation"]
+    assert choice["method"] in ADAPT_METHODS and choice["seconds"] == 60.0
+    # The choice beat no adaptation on every fold of the training people.
+    cv = choice["cv"]
+    picked = cv[f"{choice['method']}@60"]
+    assert all(a >= b for a, b in zip(picked["fold_means"], cv["none"]["fold_means"],
+                                      strict=True))
+    assert not set(choice["cv_people"]) & set(clf.manifest.raw["evaluation"]["persons"])
+    rec = adapting(clf, RELEASE / "manifest.json", "model", 45.0)
+    assert rec.adapter.method == choice["method"] and rec.adapter.seconds == 45.0
+    assert rec.adapter.template is not None       # the pattern methods' gesture patterns
+    for name in ("rpi4.toml", "jetson-nano.toml"):
+        assert 'adaptation = "model"' in (REPO / "profiles" / name).read_text()
