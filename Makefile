@@ -57,8 +57,12 @@ run-camera-arm: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# The release EMG model, then its unlabelled adaptation chosen by leave-persons-out CV inside
+# the training people and the test persons' figures with it (docs/adaptation.md; about 10
+# minutes more on 2 cores).
 export: $(STAMP)
 	$(BIN)/edge-export --data $(DATA)
+	$(PY) -m export.adapt_cv --data $(DATA) --seconds 60 --manifest models/emg-raw --report
 
 # The 50 Hz smoothed-mode model (models/emg-smoothed/), from the same raw recordings.
 export-smoothed: $(STAMP)
