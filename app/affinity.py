@@ -1,6 +1,8 @@
 """Where the runtime may run: CPU affinity, a cgroup v2 CPU quota, and busy processes as load.
 
-``edge-run --cores`` and ``edge-profile --cores`` pin with ``pin_to_cores``; ``edge-profile
+``edge-run --cores`` and ``edge-profile --cores`` pin with ``pin_to_cores``; a profile's
+``device.realtime_priority`` puts the runtime's threads under SCHED_FIFO (``use_realtime``);
+``edge-profile
 --stress N`` starts ``StressLoad`` on the same cores and ``--quota CPUS`` asks ``CpuQuota`` for
 a cgroup with ``cpu.max`` set, which only works where this user may write the cgroup tree (a
 container usually may not: ``CpuQuota.open`` then returns the reason, never raises).
@@ -47,6 +49,61 @@ def pin_to_cores(cores: list[int]) -> None:
         raise ConfigError(f"--cores {','.join(map(str, cores))}: core(s) {missing} are not"
                           f" available here; this process may use {allowed}")
     os.sched_setaffinity(0, cores)
+
+
+#: ``device.realtime_priority`` bounds: SCHED_FIFO's priorities on Linux.
+RT_PRIORITY_MAX = 99
+
+
+def use_realtime(priority: int) -> int:
+    """Put every thread of this process under ``SCHED_FIFO`` at ``priority`` (1..99); the
+    threads it starts later inherit it, processes it started before keep theirs. Returns how
+    many threads were moved. ``ConfigError`` saying how to allow it when this process may
+    not (no CAP_SYS_NICE and an RLIMIT_RTPRIO below ``priority``); nothing is changed then.
+
+    A SCHED_FIFO thread runs whenever it is ready, ahead of every normal process on its
+    cores: the sensor, recognition and publishing threads then meet their 25 ms deadlines
+    however busy the device is. The kernel's RT throttling
+    (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) keeps the rest alive if one
+    of them ever spins."""
+    if not 1 <= priority <= RT_PRIORITY_MAX:
+        raise ConfigError(f"device.realtime_priority: {priority} is not in 1..{RT_PRIORITY_MAX}"
+                          f" (0 keeps normal scheduling)")
+    param = os.sched_param(priority)
+    moved = 0
+    for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+        except ProcessLookupError:
+            continue   # the thread ended meanwhile
+        except PermissionError:
+            if moved:
+                _undo_realtime()
+            raise ConfigError(
+                f"device.realtime_priority = {priority}: this process may not use real-time "
+                f"scheduling (it needs CAP_SYS_NICE, or an RLIMIT_RTPRIO of at least "
+                f"{priority}); run it as root, grant it with `sudo setcap cap_sys_nice+ep "
+                f"$(readlink -f .venv/bin/python)`, raise `rtprio` for this user in "
+                f"/etc/security/limits.conf, or set device.realtime_priority = 0") from None
+        moved += 1
+    return moved
+
+
+def _undo_realtime() -> None:
+    for tid in (int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+
+
+def scheduling() -> str:
+    """This thread's scheduling, for reports: ``SCHED_FIFO priority 10`` or ``normal``."""
+    policy = os.sched_getscheduler(0)
+    if policy in (os.SCHED_FIFO, os.SCHED_RR):
+        name = "SCHED_FIFO" if policy == os.SCHED_FIFO else "SCHED_RR"
+        return f"{name} priority {os.sched_getparam(0).sched_priority}"
+    return "normal (SCHED_OTHER)"
 
 
 # What each stress process runs: pin itself to the cores it is given, then spin for ever.

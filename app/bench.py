@@ -474,6 +474,7 @@ def main(argv: list[str] | None = None) -> int:
                 "stress": args.stress, "pipeline": work.pipeline, "rate_hz": work.rate_hz,
                 "stride": work.stride, "period_us": period_us, "replay": replay_name,
                 "percentiles": PERCENTILE_SOURCE,
+                "realtime_priority": profile.device.realtime_priority,
                 "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0"),
                 "quota": {"requested_cpus": args.quota,
                           "applied": quota is not None and quota.path is not None,

@@ -325,7 +325,10 @@ def markdown(r: dict[str, Any]) -> str:
         f" {best['windows_in_window']} {unit}s per setting it is near the maximum, not a"
         " stable tail.",
         f"- Stress: {s['stress']} busy process(es) on the same cores."
-        f" Quota: {s['quota']['reason']}.",
+        f" Quota: {s['quota']['reason']}. Scheduling of the runtime's threads: "
+        + (f"SCHED_FIFO priority {s['realtime_priority']} (`device.realtime_priority`; the"
+           " simulators and the stress stay normal)." if s.get("realtime_priority")
+           else "normal (`device.realtime_priority = 0`)."),
         f"- Load average (1, 5, 15 min) before: {r['load_before']}, after: {r['load_after']}."
         + (" **The machine was shared with other work (load above the pinned cores), so every"
            " figure is pessimistic; re-measure on an idle device before acting on small"

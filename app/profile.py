@@ -11,7 +11,7 @@ in a profile resolve against the profile's own folder, so a profile works from a
 
 Schema (every table and field optional unless marked; see ``profiles/*.toml`` for examples):
 
-- ``[device]`` ``name``, ``cores``
+- ``[device]`` ``name``, ``cores``, ``realtime_priority`` (0, or SCHED_FIFO 1..99)
 - ``[sensor]`` ``kind`` (default ``myo``; the rest is the kind's own section, for the Myo see
   ``drivers.myo.config``: ``source`` sim|ble, ``mode`` raw|filtered|smoothed, ``replay``,
   ``data_subdir``, ``address``, ``name``, ``connect_timeout_s``, ``stall_ms``,
@@ -78,9 +78,15 @@ class DeviceConfig:
     name: str = "unnamed"
     # The CPU budget the runtime may use; ORT threads and the profiler's affinity follow it.
     cores: int = 2
+    # 1..99: the runtime's threads run under SCHED_FIFO at this priority, ahead of every
+    # normal process on the device (needs CAP_SYS_NICE or an rtprio limit; the simulators it
+    # starts keep normal scheduling; app.affinity.use_realtime). 0: normal scheduling.
+    realtime_priority: int = 0
 
     def __post_init__(self) -> None:
         _require("device.cores", self.cores >= 1, self.cores, "an integer >= 1")
+        _require("device.realtime_priority", 0 <= self.realtime_priority <= 99,
+                 self.realtime_priority, "0 (normal scheduling) or a SCHED_FIFO priority 1..99")
 
 
 @dataclass(frozen=True)

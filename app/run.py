@@ -51,7 +51,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from app.affinity import parse_cores, pin_to_cores
+from app.affinity import parse_cores, pin_to_cores, use_realtime
 from app.doctor import Needs, NotReadyError, failures, preflight
 from app.launch import (
     Subprocess,
@@ -563,6 +563,12 @@ def _run(args: argparse.Namespace) -> int:
                 join_timeout_s=profile.pipeline.join_timeout_s,
                 on_decision=on_decision, on_refused=reporter.on_refused,
             )
+            if profile.device.realtime_priority:
+                # After the simulators started (they keep normal scheduling), before the
+                # pipeline's and the sensor's threads (they inherit it).
+                moved = use_realtime(profile.device.realtime_priority)
+                print(f"scheduling: SCHED_FIFO priority {profile.device.realtime_priority} for"
+                      f" the runtime's {moved} threads and those it starts", flush=True)
             pipeline.start()
             try:
                 driver.start(timeout_s=sensor_cfg.connect_timeout_s)
