@@ -26,8 +26,8 @@ PRIORITY = 5
 
 
 def kernel_allows_fifo(priority: int = PRIORITY) -> bool:
-    code = ("import os\ntry:\n    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(%d))\n"
-            "except PermissionError:\n    raise SystemExit(3)\n" % priority)
+    code = (f"import os\ntry:\n    os.sched_setscheduler(0, os.SCHED_FIFO, "
+            f"os.sched_param({priority}))\nexcept PermissionError:\n    raise SystemExit(3)\n")
     return subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 
 
