@@ -355,6 +355,8 @@ def _edge_run_args(args: argparse.Namespace, cores: list[int], variant: str, thr
            "--model-override", f"{variant}:{threads}"]
     if args.data is not None:
         out += ["--data", str(args.data)]
+    if args.realtime is not None:
+        out += ["--realtime", str(args.realtime)]
     if args.source is not None:
         out += ["--source", args.source]
     if args.replay is not None:
@@ -380,6 +382,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stress", type=int, default=0,
                     help="busy processes on the same cores (a loaded device)")
     ap.add_argument("--quota", type=float, help="a cgroup v2 CPU quota, in CPUs (e.g. 1.5)")
+    ap.add_argument("--realtime", type=int, metavar="PRIORITY",
+                    help="the runtime's threads under SCHED_FIFO at PRIORITY (1..99; 0: "
+                         "normal), instead of the profile's device.realtime_priority")
     ap.add_argument("--queries", type=int, default=2000,
                     help=f"batch-1 queries per model and thread count (>= {MIN_QUERIES})")
     ap.add_argument("--source", choices=("sim", "ble"),
@@ -474,7 +479,8 @@ def main(argv: list[str] | None = None) -> int:
                 "stress": args.stress, "pipeline": work.pipeline, "rate_hz": work.rate_hz,
                 "stride": work.stride, "period_us": period_us, "replay": replay_name,
                 "percentiles": PERCENTILE_SOURCE,
-                "realtime_priority": profile.device.realtime_priority,
+                "realtime_priority": (profile.device.realtime_priority
+                                      if args.realtime is None else args.realtime),
                 "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0"),
                 "quota": {"requested_cpus": args.quota,
                           "applied": quota is not None and quota.path is not None,

@@ -2,7 +2,8 @@
 
     edge-run --profile profiles/NAME.toml [--source sim|ble] [--replay SCRIPT] [--loop]
              [--duration S] [--events FILE.jsonl] [--data ROOT] [--no-robots] [--quiet]
-             [--cores 0,1] [--view [PORT]] [--record FILE.mcap] [--startup-trace FILE.json]
+             [--cores 0,1] [--realtime PRIORITY] [--view [PORT]] [--record FILE.mcap]
+             [--startup-trace FILE.json]
 
 The sensor is any kind in the sensor registry (``[sensor] kind``): the Myo armband (``myo``,
 with ``--source``) or a camera (``camera``, ``drivers.camera``: picamera2, V4L2 or a replay of
@@ -343,6 +344,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="do not start or talk to robots (decisions are only printed)")
     ap.add_argument("--quiet", action="store_true", help="print only decisions with a command")
     ap.add_argument("--cores", type=parse_cores, help="pin to these CPU cores, e.g. 0,1")
+    ap.add_argument("--realtime", type=int, metavar="PRIORITY",
+                    help="run the runtime's threads under SCHED_FIFO at PRIORITY (1..99; 0:"
+                         " normal), instead of the profile's device.realtime_priority")
     ap.add_argument("--view", nargs="?", const=DEFAULT_VIEW_PORT, type=int, metavar="PORT",
                     help="serve a live view in the browser (Rerun) on PORT (default"
                          f" {DEFAULT_VIEW_PORT})")
@@ -389,6 +393,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.cores:
         pin_to_cores(args.cores)  # first: ORT's and DDS's threads inherit the affinity
     profile = load_profile(args.profile)
+    if args.realtime is not None:
+        profile = dataclasses.replace(profile, device=dataclasses.replace(
+            profile.device, realtime_priority=args.realtime))
     if args.model_override:
         variant, _, threads = args.model_override.partition(":")
         profile = dataclasses.replace(profile, model=dataclasses.replace(

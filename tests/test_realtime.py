@@ -143,3 +143,9 @@ except ConfigError as exc:
                          capture_output=True, text=True, check=True).stdout
     assert out.startswith("True device.realtime_priority = 5: this process may not"), out
     assert "setcap cap_sys_nice+ep" in out
+
+
+def test_edge_run_realtime_flag_is_checked_like_the_profile_field() -> None:
+    proc = run_cli("--profile", str(REPO / "profiles" / "dev-2core.toml"), "--realtime", "120")
+    assert proc.returncode == 2
+    assert_clean_error(proc, "device.realtime_priority", "120")
