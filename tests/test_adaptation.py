@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from fake_models import write_model_folder
 from test_orientation import RELEASE, REPO, needs_release
-from test_run_cli import assert_clean_error, run_cli
+from test_run_cli import assert_clean_error, dev_profile, run_cli
 
 from app.report import Reporter
 from edge.adaptation import (
@@ -312,13 +312,7 @@ def test_edge_run_with_adaptation_re_estimates_and_reports_it(
         tmp_path: Path, shared_data: Path) -> None:
     """The dev profile adapting on its first 2 s: edge-run says when, the summary and the
     diagnostics say what."""
-    text = (REPO / "profiles" / "dev-2core.toml").read_text()
-    text = text.replace('"../models/', f'"{REPO}/models/').replace(
-        '"demo-script.toml"', f'"{REPO}/profiles/demo-script.toml"').replace(
-        'adaptation = "none"', 'adaptation = "channel"\nadaptation_s = 2.0')
-    assert 'adaptation = "channel"' in text
-    p = tmp_path / "adapt.toml"
-    p.write_text(text)
+    p = dev_profile(tmp_path, 'adaptation = "none"', 'adaptation = "channel"\nadaptation_s = 2.0')
     events = tmp_path / "events.jsonl"
     proc = run_cli("--profile", str(p), "--data", str(shared_data), "--no-robots",
                    "--duration", "5", "--events", str(events))

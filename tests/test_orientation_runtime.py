@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fake_models import write_model_folder
-from test_orientation import RELEASE, REPO, needs_release
-from test_run_cli import assert_clean_error, run_cli
+from test_orientation import RELEASE, needs_release
+from test_run_cli import assert_clean_error, dev_profile, run_cli
 
 from app.report import Reporter
 from edge.errors import ConfigError
@@ -216,13 +216,7 @@ def test_edge_run_with_auto_orientation_feeds_the_detector_and_says_so(
         tmp_path: Path, shared_data: Path) -> None:
     """The dev profile with ``orientation = "auto"``: the replayed armband's active windows
     reach the detector (a decision needs 20 s of activity; this run is shorter)."""
-    text = (REPO / "profiles" / "dev-2core.toml").read_text()
-    text = text.replace('"../models/', f'"{REPO}/models/').replace(
-        '"demo-script.toml"', f'"{REPO}/profiles/demo-script.toml"').replace(
-        'orientation = "as-worn"', 'orientation = "auto"')
-    assert 'orientation = "auto"' in text
-    p = tmp_path / "auto.toml"
-    p.write_text(text)
+    p = dev_profile(tmp_path, 'orientation = "as-worn"', 'orientation = "auto"')
     proc = run_cli("--profile", str(p), "--data", str(shared_data), "--no-robots",
                    "--duration", "5")
     assert proc.returncode == 0, proc.stderr

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from test_orientation import REPO, needs_release
-from test_run_cli import assert_clean_error, run_cli
+from test_run_cli import assert_clean_error, dev_profile, run_cli
 
 from app.affinity import scheduling, use_realtime
 from app.profile import load_profile
@@ -80,13 +80,7 @@ def test_this_process_reports_normal_scheduling() -> None:
 @needs_release
 def test_edge_run_runs_its_threads_realtime_and_leaves_the_simulators_normal(
         tmp_path: Path, shared_data: Path) -> None:
-    text = (REPO / "profiles" / "dev-2core.toml").read_text()
-    text = text.replace('"../models/', f'"{REPO}/models/').replace(
-        '"demo-script.toml"', f'"{REPO}/profiles/demo-script.toml"').replace(
-        "[device]\n", f"[device]\nrealtime_priority = {PRIORITY}\n", 1)
-    assert f"realtime_priority = {PRIORITY}" in text
-    p = tmp_path / "rt.toml"
-    p.write_text(text)
+    p = dev_profile(tmp_path, "[device]\n", f"[device]\nrealtime_priority = {PRIORITY}\n")
     if not kernel_allows_fifo():
         proc = run_cli("--profile", str(p), "--data", str(shared_data), "--duration", "2")
         assert proc.returncode == 2

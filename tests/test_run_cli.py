@@ -33,6 +33,18 @@ def profile(tmp_path: Path, manifest: Path, extra: str = "", replay: str = "") -
     return p
 
 
+def dev_profile(tmp_path: Path, old: str, new: str) -> Path:
+    """``profiles/dev-2core.toml`` with its relative paths made absolute and ``old``
+    replaced by ``new`` (which must be in it), written into ``tmp_path``."""
+    text = (REPO / "profiles" / "dev-2core.toml").read_text()
+    assert old in text, old
+    text = text.replace('"../models/', f'"{REPO}/models/').replace(
+        '"demo-script.toml"', f'"{REPO}/profiles/demo-script.toml"').replace(old, new, 1)
+    p = tmp_path / "dev.toml"
+    p.write_text(text)
+    return p
+
+
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "app.run", *args], capture_output=True, text=True, timeout=60,
