@@ -126,19 +126,21 @@ def adaptation_section(record: dict[str, Any], figures: dict[str, dict[str, Any]
 
 
 def replace_section(text: str, heading: str, lines: Sequence[str],
-                    before: str = "## Targets") -> str:
+                    before: Sequence[str] = ("## Targets", "## How the choices were made")
+                    ) -> str:
     """``text`` (a report) with the section under ``heading`` replaced by ``lines``, or
-    inserted before the ``before`` heading (at the end when there is none)."""
+    inserted before the first of the ``before`` headings it has (at the end when none)."""
     body = "\n".join(lines).rstrip("\n") + "\n\n"
     start = text.find(heading + "\n")
     if start >= 0:
         nxt = text.find("\n## ", start + len(heading))
         end = len(text) if nxt < 0 else nxt + 1
         return text[:start] + body + text[end:]
-    at = text.find(before + "\n")
-    if at < 0:
-        return text.rstrip("\n") + "\n\n" + body
-    return text[:at] + body + text[at:]
+    for b in before:
+        at = text.find(b + "\n")
+        if at >= 0:
+            return text[:at] + body + text[at:]
+    return text.rstrip("\n") + "\n\n" + body
 
 
 def _targets(cross: dict[str, Any], per_user: dict[str, Any] | None,

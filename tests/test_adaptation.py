@@ -364,6 +364,9 @@ def test_the_report_section_is_replaced_or_inserted_before_the_targets() -> None
     again = replace_section(once, ADAPTATION_HEADING, lines)
     assert again == once and again.count(ADAPTATION_HEADING) == 1
     assert replace_section("# r\n", ADAPTATION_HEADING, ["## X", "y"]) == "# r\n\n## X\ny\n\n"
+    smoothed = "# r\n\n## How the choices were made\n\nc\n"   # no targets table
+    assert replace_section(smoothed, ADAPTATION_HEADING, lines).index(ADAPTATION_HEADING) < \
+        replace_section(smoothed, ADAPTATION_HEADING, lines).index("## How the choices")
 
 
 @needs_release
