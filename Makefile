@@ -67,6 +67,7 @@ export: $(STAMP)
 # The 50 Hz smoothed-mode model (models/emg-smoothed/), from the same raw recordings.
 export-smoothed: $(STAMP)
 	$(BIN)/edge-export --mode smoothed --data $(DATA)
+	$(PY) -m export.adapt_cv --data $(DATA) --mode smoothed --seconds 60 --manifest models/emg-smoothed --report
 
 # MediaPipe's hand networks to ONNX (models/hands/), in a conversion-only venv that holds
 # tensorflow; the default venv never does. Then the hand classifiers in the default venv.

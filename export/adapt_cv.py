@@ -156,7 +156,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     method, _, sec_text = chosen.partition("@")
     record = {"method": method, "seconds": float(sec_text) if sec_text else None,
               "mode": args.mode,
-              "chosen_by": f"python -m export.adapt_cv --folds {args.folds} --members "
+              "chosen_by": f"python -m export.adapt_cv"
+                           f"{'' if args.mode == 'raw' else ' --mode ' + args.mode}"
+                           f" --folds {args.folds} --members "
                            f"{cfg.members} --seconds {' '.join(f'{v:g}' for v in args.seconds)}"
                            f" (leave-persons-out inside the training people)",
               "cv": results, "cv_people": pool}
@@ -173,7 +175,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             figures = test_figures(path.parent, resolve_root(args.data), args.mode, test_p)
             text = report.read_text() if report.is_file() else ""
             report.write_text(replace_section(text, ADAPTATION_HEADING, adaptation_section(
-                record, figures, len(test_p))))
+                record, figures, len(test_p), f"models/{path.parent.name}")))
             print(f"wrote the test persons' figures into {report}")
     return 0
 

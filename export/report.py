@@ -91,7 +91,7 @@ ADAPTATION_HEADING = "## Adaptation without labels (test persons)"
 
 
 def adaptation_section(record: dict[str, Any], figures: dict[str, dict[str, Any]],
-                       n_persons: int) -> list[str]:
+                       n_persons: int, model: str = "models/emg-raw") -> list[str]:
     """The cross-validated choice of ``export.adapt_cv`` and the test persons' figures with
     and without it, as-worn and auto-oriented side by side. ``figures[worn][key]`` is an
     ``evaluate_cross_subject`` result for ``key`` in ``as-worn``, ``as-worn+adapted``,
@@ -110,7 +110,7 @@ def adaptation_section(record: dict[str, Any], figures: dict[str, dict[str, Any]
         f"{', '.join(f'{f * 100:.1f}' for f in cv['none']['fold_means'])}. Below, the "
         f"{n_persons} test persons, every window scored with the adapted constants; "
         f"`auto` first finds and undoes the orientation (channel pattern). Command: "
-        f"`edge-eval --model models/emg-raw --dataset DIR --protocol cross-subject "
+        f"`edge-eval --model {model} --dataset DIR --protocol cross-subject "
         f"[--orientation auto] [--worn LABEL] --adaptation model`.",
         "", "| worn | fp32 as-worn | fp32 adapted | fp32 auto | fp32 auto + adapted "
         "| int8 as-worn | int8 adapted | int8 auto + adapted | worst person, adapted |",

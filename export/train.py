@@ -56,6 +56,12 @@ class TrainConfig:
     #: leave-persons-out cross-validation on the non-test persons (``python -m export.cv``):
     #: 75.5 % against 80.2 % without, so it stays off.
     rotate_augment: int = 0
+    #: Each window worn in one of the 16 whole-electrode orientations at random (8 rotations x
+    #: 2 directions; ``edge.orientation``), so the network itself does not care how the band
+    #: is worn. Off: leave-persons-out cross-validation with the held-out people worn in
+    #: random orientations (``python -m export.orient_aug_cv``, docs/orientation.md) found the
+    #: channel-pattern detector in front of the plain network better.
+    orientation_augment: bool = False
     #: Random per-window, per-electrode gain in [1/g, g] on top of ``gain_augment``:
     #: skin contact differs electrode by electrode (1 disables). Chosen by leave-persons-out
     #: cross-validation on the non-test persons (``python -m export.cv``): 80.7 / 80.8 %
@@ -119,6 +125,13 @@ def _ema_update(ema_model: nn.Module, model: nn.Module, decay: float) -> None:
             e.copy_(b)
 
 
+def _orientation_permutations(channels: int) -> np.ndarray:
+    """``(16, C)``: the channel order of a window worn in each orientation."""
+    from edge.orientation import all_orientations
+
+    return np.stack([o.permutation for o in all_orientations(channels)]).astype(np.int64)
+
+
 def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
                n_classes: int, cfg: TrainConfig, log: Log = print,
                fixed_epochs: int | None = None,
@@ -180,6 +193,11 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
                                      size=len(idx))
                 ch = xb.shape[2]
                 cols = (np.arange(ch)[None, :] - shift[:, None]) % ch
+                xb = torch.gather(xb, 2, torch.from_numpy(cols)[:, None, :]
+                                  .expand(-1, xb.shape[1], -1))
+            if cfg.orientation_augment:
+                perms = _orientation_permutations(xb.shape[2])
+                cols = perms[rng.integers(0, len(perms), size=len(idx))]
                 xb = torch.gather(xb, 2, torch.from_numpy(cols)[:, None, :]
                                   .expand(-1, xb.shape[1], -1))
             if cfg.noise_augment > 0:

@@ -301,3 +301,24 @@ def test_in_graph_hudgins_features_match_the_baseline_features(myo_root: Path,
     probs = sess.run(["probs"], {"emg": x[:64]})[0]
     ref_p = model(torch.from_numpy(x[:64]))[0].detach().numpy()
     assert np.allclose(probs, ref_p, atol=1e-4)
+
+
+def test_orientation_augmentation_wears_windows_in_all_sixteen_ways() -> None:
+    from export.train import _orientation_permutations
+
+    perms = _orientation_permutations(8)
+    assert perms.shape == (16, 8) and len({tuple(p) for p in perms}) == 16
+    assert all(sorted(p) == list(range(8)) for p in perms)
+    assert TrainConfig().orientation_augment is False     # off: docs/orientation.md
+    # It changes what the network learns from (and stays reproducible).
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((96, 52, 8)).astype(np.float32)
+    y = rng.integers(0, 3, 96)
+    pre = PreprocessConfig.for_mode("raw").with_constants([0.0] * 8, [1.0] * 8)
+    runs = [train_crnn(x, y, x[:0], y[:0], 3, TrainConfig(epochs=1, batch_size=32,
+                                                          orientation_augment=aug),
+                       log=lambda s: None, fixed_epochs=1, pre=pre)[0]
+            for aug in (True, True, False)]
+    sd = [r.state_dict() for r in runs]
+    assert all(torch.equal(v, sd[1][k]) for k, v in sd[0].items())
+    assert not all(torch.equal(v, sd[2][k]) for k, v in sd[0].items())
