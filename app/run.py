@@ -301,21 +301,14 @@ def adapting(clf: Any, path: Path, method: str, seconds: float) -> Any:
     """``clf`` with its normalisation re-estimated on the wearer's first ``seconds``
     (``model.adaptation``; ``"model"``: the method the manifest records); ``ConfigError``
     for a model that is not EMG, or ``"model"`` with no recorded choice."""
-    from edge.adaptation import AdaptedRecogniser, NormalisationAdapter, manifest_choice
+    from edge.adaptation import AdaptedRecogniser, NormalisationAdapter, resolve_method
+    from edge.orientation import template_of
 
     kind = clf.manifest.model_kind.name
     if kind != "emg":
         raise ConfigError(f"model.adaptation = {method!r} is for armband (EMG) models; {path} "
                           f"is a {kind!r} model: remove model.adaptation or set it to \"none\"")
-    if method == "model":
-        choice = manifest_choice(clf.manifest.raw)
-        if choice is None:
-            raise ConfigError(f"model.adaptation = \"model\": {path} records no adaptation "
-                              f"choice; run `python -m export.adapt_cv --data DATA --manifest "
-                              f"{path.parent}` or name a method (gain, channel, channel-half)")
-        method = str(choice["method"])
-    from edge.orientation import template_of
-
+    method = resolve_method(clf.manifest.raw, method, f"{path}: model.adaptation")
     return AdaptedRecogniser(clf, NormalisationAdapter(
         clf.preprocessing, method, seconds, template=template_of(clf.manifest.raw, str(path))))
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -63,10 +62,26 @@ def check_method(method: str, where: str = "adaptation") -> str:
     return method
 
 
-def spread(windows: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel ``(offset, scale)`` of a wearer's ``windows``, exactly as the training
-    constants were computed (``edge.preprocess.channel_spread``)."""
-    return channel_spread(as_batch(windows, cfg), cfg)
+def require_template(method: str, template: ChannelTemplate | None) -> None:
+    """``ConfigError`` when ``method`` needs the orientation template and there is none."""
+    if method in PATTERN_METHODS and template is None:
+        raise ConfigError(f"adaptation {method!r} needs the model's orientation template "
+                          f"(its gesture patterns); add it with `python -m "
+                          f"export.orientation_sweep --model MODEL --data DATA "
+                          f"--fit-template` or choose another method")
+
+
+def resolve_method(manifest: Mapping[str, Any], method: str, where: str) -> str:
+    """``method`` checked; ``model`` becomes the method ``manifest`` (a raw manifest dict)
+    records (``ConfigError`` naming ``where``, the setting, when it records none)."""
+    if method == "model":
+        choice = manifest_choice(manifest)
+        if choice is None:
+            raise ConfigError(f"{where} = \"model\", but the model records no adaptation "
+                              f"choice; run `python -m export.adapt_cv --data DATA --manifest "
+                              f"MODEL` or name a method ({', '.join(ADAPT_METHODS[1:])})")
+        method = str(choice["method"])
+    return check_method(method, where)
 
 
 def pattern_gains(template: ChannelTemplate, windows: np.ndarray) -> np.ndarray | None:
@@ -107,17 +122,14 @@ def adapted(cfg: PreprocessConfig, windows: np.ndarray, method: str,
     base_off = np.asarray(cfg.offset, np.float64)
     base_scale = np.asarray(cfg.scale, np.float64)
     if method in PATTERN_METHODS:
-        if template is None:
-            raise ConfigError(f"adaptation {method!r} needs the model's orientation template "
-                              f"(its gesture patterns); add it with `python -m "
-                              f"export.orientation_sweep --model MODEL --data DATA "
-                              f"--fit-template` or choose another method")
+        require_template(method, template)
+        assert template is not None
         gains = pattern_gains(template, windows)
         if gains is None:
             return cfg
         return cfg.with_constants(base_off.tolist(),
                                   (base_scale * np.exp(gains * _SHRINK[method])).tolist())
-    offset, scale = spread(windows, cfg)
+    offset, scale = channel_spread(windows, cfg)
     alive = scale > 1e-6 * base_scale
     if not alive.any():
         return cfg
@@ -137,21 +149,6 @@ class _Recognises(Protocol):
     def predict(self, window: np.ndarray) -> np.ndarray: ...
 
 
-@dataclass
-class AdaptationState:
-    """What ``NormalisationAdapter.diagnostics`` reports."""
-
-    method: str
-    seconds: float
-    adapted: bool
-    collected_s: float
-    resets: int
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"method": self.method, "seconds": self.seconds, "adapted": self.adapted,
-                "collected_s": round(self.collected_s, 3), "resets": self.resets}
-
-
 class NormalisationAdapter:
     """Collects the first ``seconds`` of a wearer's windows, then gives the adapted constants.
 
@@ -166,9 +163,7 @@ class NormalisationAdapter:
                  on_adapted: Callable[[dict[str, Any]], None] | None = None,
                  template: ChannelTemplate | None = None) -> None:
         check_method(method)
-        if method in PATTERN_METHODS and template is None:
-            raise ConfigError(f"adaptation {method!r} needs the model's orientation template; "
-                              f"re-export the model or choose another method")
+        require_template(method, template)
         self.template = template
         if not seconds > 0:
             raise ConfigError(f"adaptation seconds: must be > 0, got {seconds}")
@@ -222,11 +217,12 @@ class NormalisationAdapter:
         self.current = self.base
 
     def diagnostics(self) -> dict[str, Any]:
-        collected = (self.need if self._done else len(self._kept)) * self.every * \
-            self.base.stride / self.base.sample_rate_hz
-        return AdaptationState(self.method, self.seconds, self.adapted,
-                               collected if self.method != "none" else 0.0,
-                               self.resets).to_dict()
+        """``method``, ``seconds``, ``adapted``, ``collected_s`` (of the wearer's stream),
+        ``resets``."""
+        kept = 0 if self.method == "none" else self.need if self._done else len(self._kept)
+        collected = kept * self.every * self.base.stride / self.base.sample_rate_hz
+        return {"method": self.method, "seconds": self.seconds, "adapted": self.adapted,
+                "collected_s": round(collected, 3), "resets": self.resets}
 
 
 class AdaptedRecogniser:

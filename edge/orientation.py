@@ -345,8 +345,9 @@ def level_pattern(levels: np.ndarray, offset: float = PATTERN_OFFSET) -> np.ndar
     return lg - lg.mean(axis=-1, keepdims=True)
 
 
-def _permutations(channels: int) -> np.ndarray:
-    return np.stack([o.permutation for o in all_orientations(channels)])
+def orientation_permutations(channels: int) -> np.ndarray:
+    """``(16, C)`` int64: ``all_orientations(channels)``'s permutations, in that order."""
+    return np.stack([o.permutation for o in all_orientations(channels)]).astype(np.int64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -376,7 +377,7 @@ class ChannelTemplate:
         if self.mode not in ("raw", "smoothed"):
             raise ConfigError(f"orientation template: mode {self.mode!r} is not raw or smoothed")
         object.__setattr__(self, "patterns", p)
-        object.__setattr__(self, "_perms", _permutations(p.shape[1]))
+        object.__setattr__(self, "_perms", orientation_permutations(p.shape[1]))
 
     @property
     def channels(self) -> int:

@@ -31,7 +31,7 @@ import torch
 from edge.adaptation import ADAPT_METHODS, DEFAULT_SECONDS, MANIFEST_KEY, adapted
 from edge.manifest import read_manifest_json, write_manifest
 from edge.orientation import Orientation
-from edge.preprocess import fit_normalisation, network_input
+from edge.preprocess import PreprocessConfig, fit_normalisation, network_input
 from export.cli import PREPROCESSING, TRAIN_STRIDES, TRAININGS, resolve_root
 from export.cv import cv_split
 from export.data import (
@@ -44,6 +44,25 @@ from export.evaluate import evaluate_cross_subject, worn_dataset
 from export.orientation_fit import fit_template
 from export.report import ADAPTATION_HEADING, adaptation_section, replace_section
 from export.train import TrainConfig, predict_torch, train_crnn
+
+
+def fold_network(cfg: TrainConfig, ntr: np.ndarray, ytr: np.ndarray, classes: int,
+                 pre: PreprocessConfig, cached: Path | None) -> Any:
+    """The network ``cfg`` trains on one fold's inputs (``fixed_epochs``: the schedule's
+    last), loaded from ``cached`` when that file exists and saved there when it does not."""
+    if cached is not None and cached.is_file():
+        return torch.load(cached, weights_only=False)
+    net, _ = train_crnn(ntr, ytr, ntr[:0], ytr[:0], classes, cfg, log=lambda s: None,
+                        fixed_epochs=cfg.epochs, pre=pre)
+    if cached is not None:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(net, cached)
+    return net
+
+
+def cache_name(mode: str, fold: int, folds: int, cfg: TrainConfig, tag: str = "") -> str:
+    """The file ``--cache`` keeps fold ``fold`` of ``folds``'s network in."""
+    return f"{mode}-fold{fold}of{folds}-seed{cfg.seed}{tag}.pt"
 
 
 def candidate(method: str, seconds: float) -> str:
@@ -104,17 +123,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         models = []
         for k in range(cfg.members):
             mcfg = TrainConfig(**{**cfg.to_dict(), "seed": cfg.seed + k})
-            cached = (None if args.cache is None else
-                      args.cache / f"{args.mode}-fold{i}of{len(folds)}-seed{mcfg.seed}.pt")
-            if cached is not None and cached.is_file():
-                models.append(torch.load(cached, weights_only=False))
-                continue
-            net, _ = train_crnn(ntr, ytr, ntr[:0], ytr[:0], len(ds.classes), mcfg,
-                                log=lambda s: None, fixed_epochs=mcfg.epochs, pre=pre)
-            models.append(net)
-            if cached is not None:
-                cached.parent.mkdir(parents=True, exist_ok=True)
-                torch.save(net, cached)
+            cached = (None if args.cache is None
+                      else args.cache / cache_name(args.mode, i, len(folds), mcfg))
+            models.append(fold_network(mcfg, ntr, ytr, len(ds.classes), pre, cached))
         template = fit_template(ds, fit_p, pre0)   # the pattern methods' gesture patterns
         print(f"fold {i + 1}/{len(folds)} {fold}: trained on {len(fit_p)} people "
               f"({time.monotonic() - t0:.0f} s)", flush=True)

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from edge.adaptation import ADAPT_METHODS, DEFAULT_SECONDS, adapted, check_method, manifest_choice
+from edge.adaptation import ADAPT_METHODS, DEFAULT_SECONDS, adapted, resolve_method
 from edge.decision import DecisionConfig, DecisionLayer
 from edge.errors import ConfigError, DatasetError, GestureEdgeError
 from edge.inference import Classifier
@@ -210,8 +210,9 @@ def evaluate_cross_subject(model: str | Path, ds: Dataset, persons: Sequence[str
     theirs with it; each variant's result then has ``adaptation``."""
     if orientation not in ORIENTATIONS:
         raise ConfigError(f"orientation: {orientation!r} is not one of {list(ORIENTATIONS)}")
-    adaptation = resolve_adaptation(load_manifest(model), adaptation)
     manifest = load_manifest(model)
+    adaptation = resolve_adaptation(manifest, adaptation)
+    template = template_of(manifest.raw) if adaptation != "none" else None
     check_classes(manifest, ds)
     out: dict[str, dict[str, Any]] = {}
     preds: dict[str, np.ndarray] = {}
@@ -235,7 +236,7 @@ def evaluate_cross_subject(model: str | Path, ds: Dataset, persons: Sequence[str
                 head = first_seconds(recs, base, adapt_seconds)
                 last = turn if turn is None or isinstance(turn, Orientation) else turn[-1]
                 clf.preprocessing = adapted(base, head if last is None else last.apply(head),
-                                            adaptation, template_of(manifest.raw))
+                                            adaptation, template)
             try:
                 parts.append(predict_recordings(clf, recs, orientation=turn))
             finally:
@@ -258,14 +259,7 @@ def evaluate_cross_subject(model: str | Path, ds: Dataset, persons: Sequence[str
 
 def resolve_adaptation(manifest: Manifest, adaptation: str) -> str:
     """``adaptation`` checked; ``model`` becomes the method the manifest records."""
-    if adaptation == "model":
-        choice = manifest_choice(manifest.raw)
-        if choice is None:
-            raise ConfigError(f"{manifest.path}: --adaptation model, but the manifest records "
-                              f"no adaptation choice; run `python -m export.adapt_cv --data "
-                              f"DATA --manifest {manifest.folder}` or name a method")
-        adaptation = str(choice["method"])
-    return check_method(adaptation, "--adaptation")
+    return resolve_method(manifest.raw, adaptation, f"{manifest.path}: --adaptation")
 
 
 #: Seconds of the person's rest recording replayed before each gesture for ``onset_timing``:

@@ -29,30 +29,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from edge.orientation import all_orientations, detect_pattern
 from edge.preprocess import fit_normalisation, network_input
+from export.adapt_cv import cache_name, fold_network
 from export.cli import PREPROCESSING, TRAIN_STRIDES, TRAININGS
 from export.cv import cv_split
 from export.data import windows_of
 from export.orientation_fit import fit_template
-from export.train import TrainConfig, predict_torch, train_crnn
+from export.train import TrainConfig, predict_torch
 
 WAYS = ("plain", "plain+detector", "augmented", "augmented+detector")
-
-
-def _train(cfg: TrainConfig, ntr: np.ndarray, ytr: np.ndarray, classes: int, pre: Any,
-           cache: Path | None, name: str) -> Any:
-    path = None if cache is None else cache / name
-    if path is not None and path.is_file():
-        return torch.load(path, weights_only=False)
-    net, _ = train_crnn(ntr, ytr, ntr[:0], ytr[:0], classes, cfg, log=lambda s: None,
-                        fixed_epochs=cfg.epochs, pre=pre)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(net, path)
-    return net
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -81,11 +68,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         xtr, ytr, _ = windows_of(ds.select(fit_p), pre0, stride=TRAIN_STRIDES["raw"])
         pre = fit_normalisation(xtr, pre0)
         ntr = network_input(xtr, pre)
-        tag = f"raw-fold{i}of{len(folds)}-seed{plain_cfg.seed}"
-        nets = {"plain": _train(plain_cfg, ntr, ytr, len(ds.classes), pre, args.cache,
-                                f"{tag}.pt"),
-                "augmented": _train(aug_cfg, ntr, ytr, len(ds.classes), pre, args.cache,
-                                    f"{tag}-orientaug.pt")}
+        nets = {}
+        for way, cfg, tag in (("plain", plain_cfg, ""), ("augmented", aug_cfg, "-orientaug")):
+            cached = (None if args.cache is None
+                      else args.cache / cache_name("raw", i, len(folds), cfg, tag))
+            nets[way] = fold_network(cfg, ntr, ytr, len(ds.classes), pre, cached)
         template = fit_template(ds, fit_p, pre0)
         print(f"fold {i + 1}/{len(folds)} {fold}: trained ({time.monotonic() - t0:.0f} s)",
               flush=True)

@@ -19,6 +19,7 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
 from torch import nn
 
+from edge.orientation import orientation_permutations
 from edge.preprocess import PreprocessConfig
 from export.model import CRNN, CRNNEnsemble
 
@@ -125,13 +126,6 @@ def _ema_update(ema_model: nn.Module, model: nn.Module, decay: float) -> None:
             e.copy_(b)
 
 
-def _orientation_permutations(channels: int) -> np.ndarray:
-    """``(16, C)``: the channel order of a window worn in each orientation."""
-    from edge.orientation import all_orientations
-
-    return np.stack([o.permutation for o in all_orientations(channels)]).astype(np.int64)
-
-
 def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
                n_classes: int, cfg: TrainConfig, log: Log = print,
                fixed_epochs: int | None = None,
@@ -171,6 +165,8 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
     epochs_log: list[dict[str, float]] = []
     t0 = time.monotonic()
     last = cfg.epochs if fixed_epochs is None else fixed_epochs
+    # orientation_augment: each window's channels in one of the 16 orders a wearer may give.
+    perms = orientation_permutations(xt.shape[2]) if cfg.orientation_augment else None
     for epoch in range(1, last + 1):
         te = time.monotonic()
         model.train()
@@ -195,8 +191,7 @@ def train_crnn(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_va
                 cols = (np.arange(ch)[None, :] - shift[:, None]) % ch
                 xb = torch.gather(xb, 2, torch.from_numpy(cols)[:, None, :]
                                   .expand(-1, xb.shape[1], -1))
-            if cfg.orientation_augment:
-                perms = _orientation_permutations(xb.shape[2])
+            if perms is not None:
                 cols = perms[rng.integers(0, len(perms), size=len(idx))]
                 xb = torch.gather(xb, 2, torch.from_numpy(cols)[:, None, :]
                                   .expand(-1, xb.shape[1], -1))

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from fake_models import write_model_folder
 from test_orientation import RELEASE, REPO, needs_release
-from test_run_cli import assert_clean_error, dev_profile, run_cli
+from test_run_cli import assert_clean_error, dev_profile, profile, run_cli
 
 from app.report import Reporter
 from edge.adaptation import (
@@ -24,13 +24,12 @@ from edge.adaptation import (
     adapted,
     check_method,
     pattern_gains,
-    spread,
 )
 from edge.errors import ConfigError
 from edge.inference import Classifier
 from edge.manifest import load_manifest
 from edge.orientation import Orientation, OrientedRecogniser, PatternDetector, template_of
-from edge.preprocess import PreprocessConfig, network_input
+from edge.preprocess import PreprocessConfig, channel_spread, network_input
 from export.data import first_seconds, load_dataset, stream_order, windows_of
 from export.evaluate import main as eval_main
 
@@ -88,7 +87,7 @@ def test_channel_adaptation_undoes_electrode_gains(recordings: list) -> None:
 def test_gain_adaptation_is_one_factor_and_channel_half_is_halfway(recordings: list) -> None:
     cfg = load_manifest(RELEASE).preprocessing
     head = gained(first_seconds(recordings, cfg, 20.0))
-    _, s = spread(head, cfg)
+    _, s = channel_spread(head, cfg)
     ratio = s / np.asarray(cfg.scale)
     g = np.asarray(adapted(cfg, head, "gain").scale) / np.asarray(cfg.scale)
     np.testing.assert_allclose(g, np.exp(np.log(ratio).mean()), rtol=1e-9)
@@ -262,26 +261,19 @@ def test_reporter_prints_and_records_the_adaptation() -> None:
     assert len(record["scale"]) == 8 and record["t_ns"] > 0
 
 
-def _profile(tmp_path: Path, manifest: Path | str, extra: str) -> Path:
-    p = tmp_path / "p.toml"
-    p.write_text(f'[model]\nmanifest = "{manifest}"\nvariant = "int8"\n{extra}\n'
-                 '[sensor]\nsource = "sim"\n')
-    return p
-
-
 def test_adaptation_model_without_a_recorded_choice_is_a_clean_error(tmp_path: Path) -> None:
     manifest = write_model_folder(tmp_path / "m")
-    proc = run_cli("--profile", str(_profile(tmp_path, manifest, 'adaptation = "model"')))
+    proc = run_cli("--profile", str(profile(tmp_path, manifest, model='adaptation = "model"\n')))
     assert proc.returncode == 2
     assert_clean_error(proc, "records no adaptation choice", "export.adapt_cv")
 
 
 def test_bad_adaptation_settings_name_the_field(tmp_path: Path) -> None:
     manifest = write_model_folder(tmp_path / "m")
-    proc = run_cli("--profile", str(_profile(tmp_path, manifest, 'adaptation = "adabn"')))
+    proc = run_cli("--profile", str(profile(tmp_path, manifest, model='adaptation = "adabn"\n')))
     assert_clean_error(proc, "model.adaptation", "adabn")
-    proc = run_cli("--profile", str(_profile(tmp_path, manifest,
-                                             'adaptation = "gain"\nadaptation_s = 0.5')))
+    proc = run_cli("--profile", str(profile(tmp_path, manifest,
+                                            model='adaptation = "gain"\nadaptation_s = 0.5\n')))
     assert_clean_error(proc, "model.adaptation_s", "0.5")
 
 

@@ -304,9 +304,9 @@ def test_in_graph_hudgins_features_match_the_baseline_features(myo_root: Path,
 
 
 def test_orientation_augmentation_wears_windows_in_all_sixteen_ways() -> None:
-    from export.train import _orientation_permutations
+    from edge.orientation import orientation_permutations
 
-    perms = _orientation_permutations(8)
+    perms = orientation_permutations(8)
     assert perms.shape == (16, 8) and len({tuple(p) for p in perms}) == 16
     assert all(sorted(p) == list(range(8)) for p in perms)
     assert TrainConfig().orientation_augment is False     # off: docs/orientation.md

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from fake_models import write_model_folder
 from test_orientation import RELEASE, needs_release
-from test_run_cli import assert_clean_error, dev_profile, run_cli
+from test_run_cli import assert_clean_error, dev_profile, profile, run_cli
 
 from app.report import Reporter
 from edge.errors import ConfigError
@@ -193,20 +193,14 @@ def test_reporter_prints_and_records_the_orientation() -> None:
 
 def test_auto_orientation_with_a_model_without_template_is_a_clean_error(
         tmp_path: Path) -> None:
-    manifest = write_model_folder(tmp_path / "m")
-    p = tmp_path / "p.toml"
-    p.write_text(f'[model]\nmanifest = "{manifest}"\nvariant = "int8"\norientation = "auto"\n'
-                 '[sensor]\nsource = "sim"\n')
+    p = profile(tmp_path, write_model_folder(tmp_path / "m"), model='orientation = "auto"\n')
     proc = run_cli("--profile", str(p))
     assert proc.returncode == 2
     assert_clean_error(proc, "no orientation template", "export.orientation_sweep")
 
 
 def test_an_unknown_orientation_setting_names_the_choices(tmp_path: Path) -> None:
-    manifest = write_model_folder(tmp_path / "m")
-    p = tmp_path / "p.toml"
-    p.write_text(f'[model]\nmanifest = "{manifest}"\norientation = "rotated"\n'
-                 '[sensor]\nsource = "sim"\n')
+    p = profile(tmp_path, write_model_folder(tmp_path / "m"), model='orientation = "rotated"\n')
     proc = run_cli("--profile", str(p))
     assert_clean_error(proc, "model.orientation", "rotated")
 

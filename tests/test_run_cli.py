@@ -24,10 +24,13 @@ from edge.errors import DatasetError
 REPO = Path(__file__).resolve().parents[1]
 
 
-def profile(tmp_path: Path, manifest: Path, extra: str = "", replay: str = "") -> Path:
+def profile(tmp_path: Path, manifest: Path, extra: str = "", replay: str = "",
+            model: str = "") -> Path:
+    """A profile of ``manifest`` (int8) on the simulated armband; ``model`` adds lines to
+    its ``[model]`` table, ``extra`` tables after ``[sensor]``."""
     p = tmp_path / "p.toml"
     p.write_text(
-        f'[model]\nmanifest = "{manifest}"\nvariant = "int8"\n'
+        f'[model]\nmanifest = "{manifest}"\nvariant = "int8"\n{model}'
         f'[sensor]\nsource = "sim"\nreplay = "{replay}"\n{extra}'
     )
     return p
