@@ -20,7 +20,7 @@ Schema (every table and field optional unless marked; see ``profiles/*.toml`` fo
   ``[sensor.faults]``) with ``connect_timeout_s`` and ``silence_reset_ms``)
 - ``[model]`` ``manifest`` (required), ``variant`` int8|fp32|baseline, ``force``,
   ``intra_threads``, ``spinning``, ``orientation`` as-worn|auto (EMG), ``adaptation``
-  none|model|gain|channel|channel-half and ``adaptation_s`` (EMG)
+  none|model or a method of ``edge.adaptation.ADAPT_METHODS``, and ``adaptation_s`` (EMG)
 - ``[pipeline]`` ``stride``, ``queue_depth``, ``ring_s``, ``join_timeout_s``
 - ``[decision]`` ``labels``, ``threshold``, ``vote_window``, ``ci_counter``, ``ci_alpha``,
   ``ci_max``, ``rest``, ``stop_threshold``, ``repeat_s``, ``refractory_s``, ``min_hold_s``,
@@ -107,7 +107,8 @@ class ModelConfig:
     # ``adaptation_s`` seconds (no labels; edge.adaptation, docs/adaptation.md), again after
     # every reconnection and orientation change. "model" takes the method the model's
     # manifest records (chosen by cross-validation, export.adapt_cv); "none" never adapts.
-    adaptation: Literal["none", "model", "gain", "channel", "channel-half"] = "none"
+    adaptation: Literal["none", "model", "gain", "channel", "channel-half", "channel-quarter",
+                        "pattern", "pattern-half"] = "none"
     adaptation_s: float = 60.0
 
     def __post_init__(self) -> None:

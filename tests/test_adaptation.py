@@ -268,6 +268,14 @@ def test_adaptation_model_without_a_recorded_choice_is_a_clean_error(tmp_path: P
     assert_clean_error(proc, "records no adaptation choice", "export.adapt_cv")
 
 
+@pytest.mark.parametrize("method", ["model", *ADAPT_METHODS])
+def test_the_profile_takes_every_adaptation_method(tmp_path: Path, method: str) -> None:
+    from app.profile import load_profile
+
+    p = profile(tmp_path, tmp_path / "m.json", model=f'adaptation = "{method}"\n')
+    assert load_profile(p).model.adaptation == method
+
+
 def test_bad_adaptation_settings_name_the_field(tmp_path: Path) -> None:
     manifest = write_model_folder(tmp_path / "m")
     proc = run_cli("--profile", str(profile(tmp_path, manifest, model='adaptation = "adabn"\n')))
