@@ -233,6 +233,9 @@ def test_replayed_recording_arrives_bit_exact_in_order_at_200_hz(
     assert np.array_equal(run.emg, expected)
     assert run.sim_end["dropped"] == 0 and run.sim_end["samples_streamed"] == 2000
     assert run.stats["lost_notifications"] == 0 and run.stats["malformed"] == 0
+    # every EMG and IMU notification took the driver's short path past bumble's stack
+    # (``notifications`` counts those two streams; the battery's are short-path too)
+    assert run.stats["short_path_notifications"] >= run.stats["notifications"] > 1000
     assert run.gaps == []
     assert np.all(np.diff(run.t_ns) >= 0)  # stamped in order of arrival
     span_s = (run.t_ns[-1] - run.t_ns[0]) / 1e9

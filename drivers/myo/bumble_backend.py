@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from typing import Any
 
 from bumble import att, hci
 from bumble.core import UUID, AdvertisingData, CommandTimeoutError
@@ -37,6 +38,75 @@ ADAPTER_POLL_S = 0.2
 # the connect timeout instead (see _open).
 HCI_REPLY_TIMEOUT_S = 2.0
 
+# The bytes of an HCI ACL packet that carries one whole ATT Handle Value Notification on the LE
+# fixed ATT channel (Core spec Vol 4 Part A 2 for the H4 type, Vol 4 Part E 5.4.2 for the ACL
+# header, Vol 3 Part A 3.1 for the L2CAP basic header, Vol 3 Part F 3.4.7.1 for the PDU):
+#   [0] 0x02 ACL | [1:3] handle (12 bits), packet boundary (2), broadcast (2) | [3:5] length
+#   [5:7] L2CAP length | [7:9] channel 0x0004 | [9] opcode 0x1B | [10:12] attribute handle
+#   [12:] the value
+_H4_ACL = 0x02
+_PB_FIRST_FLUSHABLE = 0b10
+_ATT_CID = 0x0004
+_ATT_HANDLE_VALUE_NOTIFICATION = 0x1B
+_NOTIFICATION_HEADER = 12
+
+
+class NotificationFastPath:
+    """Between the HCI transport's source and bumble's host: hands the notifications of the
+    subscribed streams (EMG at 100 per second, IMU at 50) straight to their callbacks, and
+    every other packet, unchanged and in order, to the host.
+
+    bumble takes each notification through its packet classes, ACL reassembly, L2CAP, the
+    GATT client and an event emitter, several hundred microseconds of Python a packet on an
+    edge core; the stream's payload needs none of it. Only a packet that is one complete
+    notification PDU on the current connection's ATT channel, for a handle registered with
+    ``route``, takes the short path: a fragment, a packet for another link or channel,
+    another ATT PDU or an unregistered handle go to bumble as before, so the protocol (and
+    bumble's view of the link) is the same. ``on_packet`` runs in the loop that reads the
+    transport, as bumble's own delivery does.
+    """
+
+    def __init__(self, host: Any) -> None:
+        self.host = host
+        self.connection_handle: int | None = None
+        self._routes: dict[int, NotificationCallback] = {}
+        self.delivered = 0  # notifications handed over on the short path
+
+    def route(self, connection_handle: int, attribute_handle: int,
+              callback: NotificationCallback) -> None:
+        """Deliver notifications of ``attribute_handle`` on ``connection_handle`` to
+        ``callback``; a new connection forgets the routes of the old one."""
+        if connection_handle != self.connection_handle:
+            self._routes.clear()
+            self.connection_handle = connection_handle
+        self._routes[attribute_handle] = callback
+
+    def clear(self) -> None:
+        """Forget every route (the link is gone); every packet goes to bumble."""
+        self._routes.clear()
+        self.connection_handle = None
+
+    def on_packet(self, packet: bytes) -> None:
+        routes = self._routes
+        if routes and len(packet) >= _NOTIFICATION_HEADER and packet[0] == _H4_ACL:
+            flags = packet[2] >> 4
+            acl_length = packet[3] | packet[4] << 8
+            callback = routes.get(packet[10] | packet[11] << 8)
+            if (callback is not None and packet[9] == _ATT_HANDLE_VALUE_NOTIFICATION
+                    and (packet[1] | (packet[2] & 0x0F) << 8) == self.connection_handle
+                    and flags == _PB_FIRST_FLUSHABLE  # a first (whole) packet, no broadcast
+                    and acl_length == len(packet) - 5
+                    and (packet[5] | packet[6] << 8) == acl_length - 4  # the whole L2CAP PDU
+                    and (packet[7] | packet[8] << 8) == _ATT_CID):
+                self.delivered += 1
+                callback(packet[_NOTIFICATION_HEADER:])
+                return
+        self.host.on_packet(packet)
+
+    def on_transport_lost(self) -> None:
+        self.clear()
+        self.host.on_transport_lost()
+
 
 class BumbleTransport(Transport):
     """A Myo link through bumble. ``hci`` is a bumble transport spec; ``address`` or ``name``
@@ -54,6 +124,8 @@ class BumbleTransport(Transport):
         self._connection: Connection | None = None
         self._peer: Peer | None = None
         self._chars: list[CharacteristicProxy[bytes]] = []
+        self._fast: NotificationFastPath | None = None
+        self._short_path_before = 0  # delivered by the short paths of closed HCI transports
 
     @property
     def is_connected(self) -> bool:
@@ -62,6 +134,11 @@ class BumbleTransport(Transport):
     @property
     def address(self) -> str | None:
         return self._address
+
+    @property
+    def short_path_notifications(self) -> int:
+        """Notifications that reached their callback on ``NotificationFastPath``, in all."""
+        return self._short_path_before + (self._fast.delivered if self._fast else 0)
 
     def _hci_alive(self) -> bool:
         """Whether the HCI transport is open and its far end has not gone away."""
@@ -92,6 +169,10 @@ class BumbleTransport(Transport):
                 await asyncio.sleep(ADAPTER_POLL_S)
         device = Device.with_hci("gesture-edge", hci.Address(_CENTRAL_ADDRESS),
                                  self._hci.source, self._hci.sink)
+        # The stream's notifications skip bumble's stack (NotificationFastPath); the host
+        # still gets every other packet, in order.
+        self._fast = NotificationFastPath(device.host)
+        self._hci.source.set_packet_sink(self._fast)
         started = asyncio.get_running_loop().time()
         try:
             # Bounded by the whole attempt's timeout, not by one command's: power-on is ~25
@@ -119,6 +200,8 @@ class BumbleTransport(Transport):
         """Close the HCI transport and forget the host device built on it; a link still
         recorded is reported down (a dead transport takes its links with it)."""
         hci_transport, self._hci, self._device = self._hci, None, None
+        self._short_path_before = self.short_path_notifications
+        self._fast = None
         if self._connection is not None:
             self._on_disconnection(0)
         if hci_transport is not None:
@@ -222,6 +305,8 @@ class BumbleTransport(Transport):
                      self._address, loop.time() - started)
 
     def _on_disconnection(self, _reason: int) -> None:
+        if self._fast is not None:
+            self._fast.clear()
         self._connection = None
         self._peer = None
         self._fire_disconnected()
@@ -262,7 +347,13 @@ class BumbleTransport(Transport):
         )
 
     async def subscribe(self, uuid: str, callback: NotificationCallback) -> None:
-        await self._char(uuid).subscribe(callback)
+        """See :meth:`Transport.subscribe`. The notifications reach ``callback`` through
+        ``NotificationFastPath`` (routed before the CCCD is written, so the first one takes
+        the same path as the rest); bumble's own subscription stays registered too."""
+        char = self._char(uuid)
+        if self._fast is not None and self._connection is not None:
+            self._fast.route(self._connection.handle, char.handle, callback)
+        await char.subscribe(callback)
 
     async def disconnect(self) -> None:
         """See :meth:`Transport.disconnect`; at most ``HCI_REPLY_TIMEOUT_S`` (2 s): a

@@ -318,6 +318,9 @@ class MyoDriver(Sensor):
             gaps=len(self.emg_ring.gaps()),
             last_error=self.last_error,
         )
+        short = getattr(self.transport, "short_path_notifications", None)
+        if short is not None:  # the transports that have a short path say how much took it
+            out["short_path_notifications"] = short
         return out
 
     # ------------------------------------------------------------------ callbacks
