@@ -9,7 +9,7 @@ PROFILE ?= profiles/dev-2core.toml
 STAMP   := $(VENV)/.installed
 EXTRAS  := edge,ros,ros-build,ble,export,view,record,dev
 
-.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-smoothed export-hands profile profile-camera lint clean-venv
+.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-smoothed export-mhi export-hands profile profile-camera lint clean-venv
 
 venv: $(STAMP)
 
@@ -68,6 +68,16 @@ export: $(STAMP)
 export-smoothed: $(STAMP)
 	$(BIN)/edge-export --mode smoothed --data $(DATA)
 	$(PY) -m export.adapt_cv --data $(DATA) --mode smoothed --seconds 60 --manifest models/emg-smoothed --report
+
+# The MHI gesture CNN (models/mhi/, issue 13): render the training clips (seed 1) and the
+# held-out clips (seed 2), train, export fp32 + int8, gate, report; then time it per frame.
+# About 25 min on 2 cores; the renders (about 6 GB of PNG frames) go to MHI_RENDERS.
+MHI_RENDERS ?= /tmp/gesture-edge-mhi-renders
+export-mhi: $(STAMP)
+	$(BIN)/edge-render-gestures --seed 1 --clips 3300 --out $(MHI_RENDERS)/train-s1
+	$(BIN)/edge-render-gestures --seed 2 --clips 1100 --out $(MHI_RENDERS)/test-s2
+	$(BIN)/edge-export --pipeline mhi --train $(MHI_RENDERS)/train-s1 --test $(MHI_RENDERS)/test-s2 --out models/mhi
+	$(PY) -m export.mhi_eval --model models/mhi --bench 600 --write-report
 
 # MediaPipe's hand networks to ONNX (models/hands/), in a conversion-only venv that holds
 # tensorflow; the default venv never does. Then the hand classifiers in the default venv.

@@ -149,6 +149,7 @@ class MhiSettings:
     size: tuple[int, int] = MHI_SIZE
     # Below this confidence a movement is invalid (the paper rejects invalid movements by a
     # confidence threshold): a wrong command moves a robot arm, a missed one costs a repeat.
+    # The default; the export chooses the manifest's by cross-validation (export.mhi_train).
     threshold: float = 0.7
     # A frame is "moving" when at least this fraction of MHI pixels moved: 0.6 % of 64x48 is
     # 18 pixels, more than camera noise leaves after the 10x area downscale or a small object

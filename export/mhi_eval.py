@@ -93,7 +93,10 @@ def evaluate_mhi(model: str | Path, dataset: Path, variants: Sequence[str] = VAR
         vals = list(s["per_person"].values())
         s.update(mean=float(np.mean(vals)), min=float(np.min(vals)), fit=recs[v].manifest.models[
             v].fit, scored=float(np.mean(ok)), clips=len(infos),
-            multiple_commands=int(sum(len(f) > 1 for f in fired[v])))
+            multiple_commands=int(sum(len(f) > 1 for f in fired[v])),
+            # clips that moved the robot other than asked: any command not the clip's own
+            wrong_command_clips=int(sum(any(c != i.label for c in f)
+                                        for f, i in zip(fired[v], infos, strict=True))))
         out[v] = s
         log(f"  {v}: {sum(ok)}/{len(ok)} clips scored ({100 * np.mean(ok):.1f} %)")
     if "fp32" in fired and "int8" in fired:

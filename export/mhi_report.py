@@ -40,19 +40,29 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any],
     for width, cv in tr["cross_validation"].items():
         lines.append(f"| {width} | {', '.join(f'{a * 100:.1f} %' for a in cv['fold_accuracy'])}"
                      f" | {cv['mean'] * 100:.1f} % |")
-    lines += ["", f"Chosen: width {tr['width']}.", "",
+    lines += ["", f"Chosen: width {tr['width']}.", ""]
+    if "threshold_cross_validation" in tr:
+        lines += ["Then the confidence threshold (below it a movement gives no command), on the "
+                  "chosen width's out-of-fold predictions, clip by clip:", "",
+                  "| threshold | out-of-fold clips scored |", "|---:|---:|"]
+        lines += [f"| {t} | {v * 100:.1f} % |" for t, v in tr["threshold_cross_validation"].items()]
+        lines += ["", f"Chosen: threshold {tr['threshold']:g}.", ""]
+    lines += [
               "## Held-out renders: clips scored",
               "",
               "A gesture clip scores when it gives exactly one command and it is its gesture; a "
-              "\"none\" clip when it gives none (the runtime's `MhiRecogniser`, clip by clip).",
+              "\"none\" clip when it gives none (the runtime's `MhiRecogniser`, clip by clip). A "
+              "clip with a wrong command gave a command that is not its gesture's (for a "
+              "\"none\" clip, any command): a move the arm should not have made.",
               "",
-              "| variant | scored | left arm | right arm | clips with >1 command |",
-              "|---|---:|---:|---:|---:|"]
+              "| variant | scored | left arm | right arm | clips with >1 command | clips with a "
+              "wrong command |",
+              "|---|---:|---:|---:|---:|---:|"]
     for v in ("fp32", "int8"):
         r = result[v]
         left, right = (r["per_person"].get(a, float("nan")) * 100 for a in ("left", "right"))
         lines.append(f"| {v} | {r['scored'] * 100:.1f} % | {left:.1f} % | {right:.1f} % | "
-                     f"{r['multiple_commands']} |")
+                     f"{r['multiple_commands']} | {r['wrong_command_clips']} |")
     fit = "fit" if manifest["models"]["int8"]["fit"] else "unfit"
     lines += ["", f"int8 gate: loses {gate['loss_points']:.2f} points against fp32 (limit "
               f"{gate['max_loss_points']}): **{fit}**;"
@@ -69,9 +79,9 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any],
         lines += ["## Time per 640x480 frame", "", f"`{timing['command']}`, run on CPU cores "
                   f"{cores} (grey + resize to 64x48 + MHI update, and a CNN run on every frame: "
                   "the worst case; the runtime runs the CNN only at a gesture's end). Measured "
-                  f"on this shared 2-core x86 machine at a load average of {load} (other jobs "
-                  "running): wall times include waiting for a core; the thread's CPU time "
-                  "does not.", "",
+                  f"on this 2-core x86 machine at a load average of {load} over the minute "
+                  "before: wall times include any wait for a core (other processes); the "
+                  "thread's CPU time does not.", "",
                   "| variant | MHI update p50 / p99 | CNN p50 / p99 | MHI + CNN p50 / p99 | "
                   "MHI + CNN thread CPU p50 / p99 |", "|---|---:|---:|---:|---:|"]
         for v, t in timing["results"].items():
@@ -86,10 +96,8 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any],
         lines += ["", f"The issue's goal, MHI update + CNN p99 <= {goal:g} ms per frame: "
                   f"{'met' if worst_cpu <= goal else 'NOT met'} in the thread's CPU time "
                   f"(worst variant p99 {worst_cpu} ms); in wall time "
-                  f"{'met' if worst_wall <= goal else 'NOT met'} here (p99 {worst_wall} ms), "
-                  "the difference to the CPU time being time the thread did not run (the "
-                  "session has one thread; other jobs held the cores); an unloaded 2-core "
-                  "device was not measured.", ""]
+                  f"{'met' if worst_wall <= goal else 'NOT met'} here (p99 {worst_wall} ms). "
+                  "On a device, run the same command there.", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

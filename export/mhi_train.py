@@ -4,12 +4,13 @@
     (the same as python -m export.mhi_train --train ... )
 
 ``--train`` and ``--test`` are folders written by ``edge-render-gestures`` with different
-seeds, so no test figure was seen or tuned on: the CNN's width is chosen by 3-fold
-cross-validation over the training clips, the final CNN is trained on all of them, exported
-fp32 and int8 (static QDQ, calibrated on training MHIs), and both are scored on the test
-clips through the runtime's ``MhiRecogniser`` (``export.mhi_eval``). int8 is marked unfit
-when it loses more than ``INT8_MAX_LOSS_POINTS`` against fp32 there. The figures are on
-held-out *renders*, not on video of people.
+seeds, so no test figure was seen or tuned on: the CNN's width, and then the confidence
+threshold below which a movement gives no command, are chosen by 3-fold cross-validation over
+the training clips (the threshold on the out-of-fold clips scored); the final CNN is trained
+on all of them, exported fp32 and int8 (static QDQ, calibrated on training MHIs), and both
+are scored on the test clips through the runtime's ``MhiRecogniser`` (``export.mhi_eval``).
+int8 is marked unfit when it loses more than ``INT8_MAX_LOSS_POINTS`` against fp32 there. The
+figures are on held-out *renders*, not on video of people.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import json
 import sys
 import tempfile
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +51,10 @@ FILES = {"fp32": "mhi_cnn_fp32.onnx", "int8": "mhi_cnn_int8.onnx"}
 CHECKPOINT = "mhi_cnn.pt"
 EVALUATION = "evaluation.json"
 #: The widths cross-validation chooses from (channels of the first conv block).
-WIDTHS = (4, 8)
+WIDTHS = (8, 16)
+#: The confidence thresholds cross-validation chooses from (``MhiSettings.threshold``: below
+#: it a movement is invalid and gives no command).
+THRESHOLDS = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 QUANT_SETTINGS: dict[str, object] = {
     "format": "QDQ", "per_channel": True, "reduce_range": True, "activation_type": "QUInt8",
     "weight_type": "QInt8", "calibrate_method": "MinMax",
@@ -133,22 +138,56 @@ def predict(model: MhiCNN, x: np.ndarray) -> np.ndarray:
 
 def cross_validate(x: np.ndarray, y: np.ndarray, ids: np.ndarray, settings: MhiSettings,
                    seed: int, folds: int = 3, log: Any = print, widths: Sequence[int] = WIDTHS,
-                   epochs: int = 40) -> dict[str, Any]:
-    """Sample accuracy of each width over ``folds`` folds by clip, inside the training set."""
+                   epochs: int = 40) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Sample accuracy of each width over ``folds`` folds by clip, inside the training set, and
+    each width's out-of-fold class probabilities (every sample predicted by the CNN that did
+    not see its clip)."""
     clips = np.unique(ids)
     fold_of = dict(zip(clips, np.random.default_rng(seed).permutation(len(clips)) % folds,
                        strict=True))
     f = np.array([fold_of[i] for i in ids])
     out: dict[str, Any] = {}
+    held_out: dict[str, np.ndarray] = {}
     for width in widths:
         accs = []
+        probs = np.zeros((len(x), len(LABELS)), np.float32)
         for k in range(folds):
             model = train_cnn(x[f != k], y[f != k], settings, width, seed, epochs)
-            accs.append(float((predict(model, x[f == k]).argmax(1) == y[f == k]).mean()))
+            probs[f == k] = predict(model, x[f == k])
+            accs.append(float((probs[f == k].argmax(1) == y[f == k]).mean()))
+            log(f"  cv width {width} fold {k + 1}/{folds}: {accs[-1] * 100:.1f} %")
         out[str(width)] = {"fold_accuracy": [round(a, 4) for a in accs],
                            "mean": round(float(np.mean(accs)), 4)}
+        held_out[str(width)] = probs
         log(f"  cv width {width}: {out[str(width)]}")
-    return out
+    return out, held_out
+
+
+def clips_scored(probs: np.ndarray, y: np.ndarray, ids: np.ndarray, threshold: float) -> float:
+    """The fraction of clips scored if the recogniser fired every sample whose best class is a
+    gesture at ``threshold`` or above: a gesture clip scores when exactly its label fires (once
+    or more: its samples are tau frames apart, so repeats are the runtime's one per tau), a
+    "none" clip when nothing does."""
+    none = LABELS.index(NONE_LABEL)
+    best, conf = probs.argmax(1), probs.max(1)
+    fires = (best != none) & (conf >= threshold)
+    scored = 0
+    clips = np.unique(ids)
+    for c in clips:
+        mine = ids == c
+        fired = set(best[mine & fires].tolist())
+        label = int(y[mine][0])
+        scored += fired == set() if label == none else fired == {label}
+    return scored / len(clips)
+
+
+def choose_threshold(probs: np.ndarray, y: np.ndarray, ids: np.ndarray,
+                     thresholds: Sequence[float] = THRESHOLDS) -> tuple[float, dict[str, float]]:
+    """The threshold with the most out-of-fold clips scored (the higher one on a tie: a wrong
+    command moves the arm) and the table it was chosen from."""
+    table = {f"{t:g}": round(clips_scored(probs, y, ids, t), 4) for t in thresholds}
+    best = max(thresholds, key=lambda t: (table[f"{t:g}"], t))
+    return float(best), table
 
 
 def export_onnx(model: MhiCNN, path: Path) -> Path:
@@ -174,8 +213,8 @@ def quantize(fp32: Path, int8: Path, calibration: np.ndarray) -> Path:
 
 
 def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print,
-          widths: Sequence[int] = WIDTHS, epochs: int = 40,
-          command: str | None = None) -> dict[str, Any]:
+          widths: Sequence[int] = WIDTHS, epochs: int = 40, command: str | None = None,
+          thresholds: Sequence[float] = THRESHOLDS) -> dict[str, Any]:
     """The whole export; returns the manifest written to ``out/manifest.json``. ``command`` is
     the command line recorded as ``created_from`` (default: this process's).
 
@@ -187,9 +226,13 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print,
     settings = MhiSettings()
     x, y, ids = clip_samples(train, settings, log)
     log("cross-validation inside the training renders (3 folds by clip):")
-    cv = cross_validate(x, y, ids, settings, seed, log=log, widths=widths, epochs=epochs)
+    cv, held_out = cross_validate(x, y, ids, settings, seed, log=log, widths=widths,
+                                  epochs=epochs)
     width = int(max(cv, key=lambda k: (cv[k]["mean"], -int(k))))
-    log(f"chosen width {width}; training on all {len(x)} samples")
+    threshold, threshold_cv = choose_threshold(held_out[str(width)], y, ids, thresholds)
+    settings = replace(settings, threshold=threshold)
+    log(f"chosen width {width}, threshold {threshold:g} (out-of-fold clips scored "
+        f"{threshold_cv}); training on all {len(x)} samples")
     model = train_cnn(x, y, settings, width, seed, epochs)
     out.mkdir(parents=True, exist_ok=True)
     fp32 = export_onnx(model, out / FILES["fp32"])
@@ -217,7 +260,9 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, log: Any = print,
                                                   / initializer_bytes(fp32), 3)},
         "training": {"renders": str(train), "clips": int(len(np.unique(ids))),
                      "samples": int(len(x)), "seed": seed, "width": width, "epochs": epochs,
-                     "cross_validation": cv, "int8_calibration_mhis": int(len(calib))},
+                     "cross_validation": cv, "threshold": threshold,
+                     "threshold_cross_validation": threshold_cv,
+                     "int8_calibration_mhis": int(len(calib))},
         "versions": library_versions(),
     }
     _write(out, manifest)

@@ -10,7 +10,7 @@ the profile's home pose, ``up`` a 5 cm step in +z, ``close`` / ``open`` the grip
 reach to just short of it), ``stop`` a hold; a clip of invalid movement sends nothing. The
 robots' own records and the trajectories on the wire are checked against that.
 
-The CNN is right on about 78 % of held-out renders, so the clips are fixed (seed and number)
+The CNN scores 97-98 % of held-out renders, not all, so the clips are fixed (seed and number)
 and first run through the same recogniser in this process, frame by frame as the camera gives
 them: if the model no longer fires these labels the test says so before it starts anything,
 and a difference across processes is the runtime's.
