@@ -42,7 +42,7 @@ from export.data import (
 )
 from export.evaluate import evaluate_cross_subject, worn_dataset
 from export.orientation_fit import fit_template
-from export.report import ADAPTATION_HEADING, adaptation_section, replace_section
+from export.report import ADAPTATION_HEADING, adaptation_section, candidate, replace_section
 from export.train import TrainConfig, predict_torch, train_crnn
 
 
@@ -63,11 +63,6 @@ def fold_network(cfg: TrainConfig, ntr: np.ndarray, ytr: np.ndarray, classes: in
 def cache_name(mode: str, fold: int, folds: int, cfg: TrainConfig, tag: str = "") -> str:
     """The file ``--cache`` keeps fold ``fold`` of ``folds``'s network in."""
     return f"{mode}-fold{fold}of{folds}-seed{cfg.seed}{tag}.pt"
-
-
-def candidate(method: str, seconds: float) -> str:
-    """A candidate's name: ``none``, or the method and its seconds (``channel@60``)."""
-    return "none" if method == "none" else f"{method}@{seconds:g}"
 
 
 def choose(results: dict[str, Any], tolerance: float) -> str:

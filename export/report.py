@@ -90,6 +90,12 @@ def _orientation_section(orient: dict[str, Any], n_persons: int) -> list[str]:
 ADAPTATION_HEADING = "## Adaptation without labels (test persons)"
 
 
+def candidate(method: str, seconds: float) -> str:
+    """An adaptation candidate's name in ``export.adapt_cv``'s table and the manifest's
+    record: ``none``, or the method and its seconds (``channel@60``)."""
+    return "none" if method == "none" else f"{method}@{seconds:g}"
+
+
 def adaptation_section(record: dict[str, Any], figures: dict[str, dict[str, Any]],
                        n_persons: int, model: str = "models/emg-raw") -> list[str]:
     """The cross-validated choice of ``export.adapt_cv`` and the test persons' figures with
@@ -98,7 +104,7 @@ def adaptation_section(record: dict[str, Any], figures: dict[str, dict[str, Any]
     ``auto``, ``auto+adapted``."""
     method, seconds = record["method"], record["seconds"]
     cv = record["cv"]
-    chosen = cv["none" if method == "none" else f"{method}@{seconds:g}"]
+    chosen = cv[candidate(method, seconds)]
     lines = [
         ADAPTATION_HEADING, "",
         f"The input normalisation re-estimated on each person's first {seconds:g} s "
