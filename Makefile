@@ -9,7 +9,7 @@ PROFILE ?= profiles/dev-2core.toml
 STAMP   := $(VENV)/.installed
 EXTRAS  := edge,ros,ros-build,ble,export,view,record,dev
 
-.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-smoothed export-mhi export-hands profile profile-camera lint clean-venv
+.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-smoothed export-mhi export-hands profile profile-camera profile-camera-arm lint clean-venv
 
 venv: $(STAMP)
 
@@ -101,6 +101,12 @@ profile: $(STAMP)
 # landmark networks at 1 and 2 threads, a minute per setting.
 profile-camera: $(STAMP)
 	$(BIN)/edge-profile --profile profiles/dev-camera.toml --data $(DATA)
+
+# The motion-history camera profile (UR3 + gripper) on 22 rendered clips (seed 3, as make
+# run-camera-arm plays them): profiles/reports/dev-camera-arm/.
+profile-camera-arm: $(STAMP)
+	$(BIN)/edge-render-gestures --seed 3 --clips 22 --out /tmp/mhi-demo
+	$(BIN)/edge-profile --profile profiles/dev-camera-arm.toml --replay /tmp/mhi-demo/replay.toml
 
 lint: $(STAMP)
 	$(BIN)/ruff check app edge export firmware_sim drivers tests

@@ -7,14 +7,15 @@
 For every model variant of the manifest (EMG: fp32, int8, baseline; a hand model: fp32 and the
 gated int8 landmark network) at 1 and 2 inference threads (``--settings`` picks some), it runs
 the real ``edge-run`` (``app.benchrun``): the sensor's replay looping at its true rate (the
-simulated armband, or the camera replay of real photos), the pipeline, ROS 2 publishing to the
-simulated robots in their own processes, which stamp each command on CLOCK_MONOTONIC. All of it
-is pinned to the given cores (``--cores``, default the first ``device.cores``); ``--stress N``
-adds N busy processes on the same cores; ``--quota`` puts the runtime in a cgroup v2 group with
-``cpu.max`` where the machine allows it, and the report says plainly when it does not. After
-``--warmup`` seconds past the first decision, ``--duration`` seconds are measured: per-stage and
-end-to-end percentiles (``app.benchstats``), missed deadlines, queue drops, CPU per thread and
-per process, resident memory, start to first decision and command.
+simulated armband, or the camera replay of real photos or rendered clips), the pipeline, ROS 2
+publishing to the simulated robots in their own processes, which stamp each command on
+CLOCK_MONOTONIC. All of it is pinned to the given cores (``--cores``, default the first
+``device.cores``); ``--stress N`` adds N busy processes on the same cores; ``--quota`` puts the
+runtime in a cgroup v2 group with ``cpu.max`` where the machine allows it, and the report says
+plainly when it does not. After ``--warmup`` seconds past the first decision, ``--duration``
+seconds are measured: per-stage and end-to-end percentiles (``app.benchstats``), missed
+deadlines, queue drops, CPU per thread and per process, resident memory, start to first
+decision and command.
 
 Before the runs, in this process, on the same real inputs (``app.benchwork``: EMG windows, or
 one pass of the camera replay's frames in order): each variant's load time, batch-1 ``predict``
@@ -26,7 +27,8 @@ the decision period; a camera: the whole-frame goal, 33 ms), the most accurate w
 manifest has held-out figures for all, then the fastest. ``DIR`` (default
 ``profiles/reports/<device name>``) gets ``report.md``, ``report.json`` and PNG plots
 (``app.benchreport``); ``settings.pipeline`` in the JSON names the acquisition
-(``emg-window`` or ``camera-frame``). Blocks for about a minute per setting.
+(``emg-window``, ``camera-frame`` for the hand models, ``camera-mhi`` for the motion-history
+CNN). Blocks for about a minute per setting.
 """
 
 from __future__ import annotations
@@ -180,8 +182,17 @@ def measure_variants(work: Workload, variants: Sequence[str], warmup: int, queri
     return results
 
 
+#: What a manifest's held-out accuracy is, by pipeline (the recommendation's words).
+ACCURACY_WORDS = {"emg-window": "Accuracy across subjects (held-out people), mean / worst person",
+                  "camera-frame": "Held-out accuracy (real test photos, a missed hand wrong;"
+                                  " one figure, shown as both mean and worst)",
+                  "camera-mhi": "Held-out accuracy (clips of held-out renders scored; one"
+                                " figure, shown as both mean and worst)"}
+
+
 def choose(results: list[VariantResult], preferred: str = "int8", period_us: float = 25_000.0,
-           budget_us: float | None = None) -> tuple[VariantResult, list[str]]:
+           budget_us: float | None = None, pipeline: str = "emg-window"
+           ) -> tuple[VariantResult, list[str]]:
     """The variant (and thread count) to run, and the reasons, in words with numbers.
 
     Rule: only variants the export marked fit; only those whose p99 stays within
@@ -223,7 +234,7 @@ def choose(results: list[VariantResult], preferred: str = "int8", period_us: flo
         best_min = max(worst[id(r)] for r in contenders)
         contenders = [r for r in contenders if best_min - worst[id(r)] <= ACCURACY_TIE_POINTS]
         reasons.append(
-            "Accuracy across subjects (held-out people), mean / worst person: "
+            ACCURACY_WORDS[pipeline] + ": "
             + ", ".join(sorted({f"{r.variant} {r.accuracy:.1f} / {worst_or(r):.1f} %"
                                 for r in fast}))
             + f"; within {ACCURACY_TIE_POINTS:g} point(s) of the best on both: "
@@ -333,8 +344,8 @@ def _latency(values_ns: list[int]) -> Latency:
 
 
 def recommend(runs: list[dict[str, Any]], stage_ns: dict[str, list[dict[str, int]]],
-              preferred: str, period_us: float, budget_us: float | None = None
-              ) -> tuple[str, list[str]]:
+              preferred: str, period_us: float, budget_us: float | None = None,
+              pipeline: str = "emg-window") -> tuple[str, list[str]]:
     """The id of the run to recommend and why: ``choose``'s rule (only variants that pass the
     manifest's accuracy gate, accuracy first, then the fastest) on the inference stage measured
     inside the real system."""
@@ -345,7 +356,7 @@ def recommend(runs: list[dict[str, Any]], stage_ns: dict[str, list[dict[str, int
             run["model"], run["threads"], run["kind"], run["fit"], run["accuracy_pct"],
             _latency(series["window_ready"]), _latency(series["inference"]),
             run["accuracy_worst_pct"]))
-    best, reasons = choose(results, preferred, period_us, budget_us)
+    best, reasons = choose(results, preferred, period_us, budget_us, pipeline)
     return f"{best.variant}/{best.threads}t", reasons
 
 
@@ -464,7 +475,7 @@ def main(argv: list[str] | None = None) -> int:
                 if stress is not None:
                     stress.check()
         best, reasons = recommend(runs, stage_ns, profile.model.variant, period_us,
-                                  work.budget_us)
+                                  work.budget_us, work.pipeline)
         command = "edge-profile " + " ".join(argv if argv is not None else sys.argv[1:])
         replay = args.replay or profile.replay_path
         replay_name = replay.name if replay is not None else "-"

@@ -150,6 +150,30 @@ PIPELINES: dict[str, PipelineText] = {
         " test photos, a missed hand counted wrong); the int8 landmark network has no held-out"
         " figure of its own, its gate compares it with fp32 on the landmarks and the counts.",
     ),
+    "camera-mhi": PipelineText(
+        unit="frame",
+        end_to_end=("sample_to_publish", "frame arrival -> published"),
+        source="the camera replay (`drivers.camera` backend `replay`, rendered gesture clips"
+        " (`edge-render-gestures`) decoded with OpenCV and resized to the profile's size)"
+        " looping `{replay}` at {rate:g} frames/s on the monotonic clock",
+        goal_note="`frame arrival -> published` (`sample_to_publish`) is the whole frame: from"
+        " the frame's capture stamp (the replay stamps each frame with its deadline, as a camera"
+        " stamps its exposure) through waiting in the newest-frame slot, the grey + resize +"
+        " motion-history update, the CNN on the frame a gesture ends and the decision, to the"
+        " command handed to ROS 2; the motion-history issue asks for MHI update + CNN p99 <= 5"
+        " ms per frame (`models/mhi/report.md` times that alone) within the camera's 33 ms.",
+        spans_note="`window_ready` is frame capture -> taken from the newest-frame slot by the"
+        " pipeline; `inference` is the MHI recogniser: the motion-history update on every frame"
+        " and the CNN only on the frames a gesture ends, so this span is bimodal by design"
+        " (its tail is the CNN's frames).",
+        start_note="Python imports, model load, the simulated robots, ROS discovery, the first"
+        " frame decoded",
+        cpu_note="The camera replay's reader thread (decoding each rendered frame, resizing it,"
+        " as a real camera's reader converts its frames) runs inside the runtime and counts in"
+        " its CPU.",
+        accuracy_note="Accuracy is the manifest's held-out figure: the clips of held-out renders"
+        " (another seed) that gave exactly their one command; rendered clips, not people.",
+    ),
 }
 
 
@@ -166,7 +190,7 @@ def goals(runs: list[dict[str, Any]], recommended: str, stress: int,
     r = next(x for x in runs if x["id"] == recommended)
     span, words = PIPELINES[pipeline].end_to_end
     p99 = r["latency_us"][span]["p99"]
-    if pipeline == "camera-frame":
+    if pipeline in ("camera-frame", "camera-mhi"):
         out = [_goal(f"{words} p99 (the whole frame)", p99, "us", GOAL_CAMERA_FRAME_P99_US)]
         per_frame = ((models or {}).get(r["model"]) or {}).get("cpu_per_frame_us") or {}
         for kind, what, goal in (

@@ -51,7 +51,8 @@ class Workload:
     held-out figure for it) and, where there is one, ``gate`` (what the gate measured).
     """
 
-    pipeline: str               # settings.pipeline of report.json: "emg-window" | "camera-frame"
+    pipeline: str               # settings.pipeline of report.json: "emg-window" |
+    #                             "camera-frame" (hands) | "camera-mhi" (motion history)
     rate_hz: float
     stride: int
     inputs: Sequence[np.ndarray]
@@ -195,7 +196,7 @@ def replay_frames(profile: Profile, data: Path | None, replay: Path | None
         cfg = cfg.with_replay(replay.resolve())
     if cfg.backend is not Backend.REPLAY:
         raise ConfigError(f"{profile.path.name}: sensor.backend = {str(cfg.backend)!r}; edge-"
-                          "profile measures a camera pipeline on a replay of real photos: pass"
+                          "profile measures a camera pipeline on a replay (photos or clips): pass"
                           " --replay SCRIPT (e.g. profiles/camera-demo-script.toml)")
     cfg = dataclasses.replace(cfg, loop=False, faults=type(cfg.faults)())
     backend = ReplayBackend.from_config(cfg, base_dir=profile.path.parent, data_root=data,
@@ -223,13 +224,16 @@ def replay_frames(profile: Profile, data: Path | None, replay: Path | None
 
 def held_out_pct(acc: dict[str, Any]) -> float | None:
     """A frame model's held-out accuracy in %: real photos (a missed hand wrong), else its test
-    rows; None when the manifest has neither."""
+    rows, else held-out renders' clips scored (the MHI CNN); None when the manifest has none."""
     photos = acc.get("test_photos")
     if isinstance(photos, dict) and isinstance(photos.get("accuracy_all_photos"), (int, float)):
         return 100.0 * float(photos["accuracy_all_photos"])
     test = acc.get("test")
     if isinstance(test, dict) and isinstance(test.get("accuracy"), (int, float)):
         return 100.0 * float(test["accuracy"])
+    renders = acc.get("held-out-renders")  # the MHI CNN: clips scored on held-out renders
+    if isinstance(renders, dict) and isinstance(renders.get("clips_scored"), (int, float)):
+        return 100.0 * float(renders["clips_scored"])
     return None
 
 
@@ -301,5 +305,7 @@ def _frame_workload(profile: Profile, manifest: Any, data: Path | None, replay: 
     def detections(rec: Any) -> int:
         return int(rec.tracker.stats.detections_run)
 
-    return Workload("camera-frame", fps, 1, frames, variants, open_, profiled, budget_us, notes,
+    # The motion-history pipeline reads rendered clips and no hands: its report says so.
+    pipeline = "camera-mhi" if manifest.kind == "mhi" else "camera-frame"
+    return Workload(pipeline, fps, 1, frames, variants, open_, profiled, budget_us, notes,
                     detections if hand else None)

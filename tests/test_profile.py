@@ -229,3 +229,28 @@ def test_a_profile_with_real_robots_is_refused_without_real_robots(
         os.sched_setaffinity(0, before)
     assert status == 2
     assert "--real-robots" in capsys.readouterr().err
+
+
+def test_the_mhi_camera_profile_is_profiled_as_rendered_clips_with_their_held_out_figure(
+        tmp_path: Path) -> None:
+    """dev-camera-arm.toml on a replay of rendered clips: its own pipeline text (no hands, no
+    photos), the manifest's held-out-render figure as the accuracy, the whole-frame goal."""
+    from app.benchreport import PIPELINES, goals
+    from export.render_gestures import write_dataset
+
+    write_dataset(tmp_path / "clips", seed=5, clips=2)
+    profile = load_profile(REPO / "profiles" / "dev-camera-arm.toml")
+    work = workload(profile, None, tmp_path / "clips" / "replay.toml", LATENCY_BUDGET,
+                    GOAL_CAMERA_FRAME_P99_US)
+    assert (work.pipeline, work.rate_hz, work.stride) == ("camera-mhi", 30.0, 1)
+    assert work.inputs[0].shape == (480, 640, 3)
+    manifest = json.loads((REPO / "models" / "mhi" / "manifest.json").read_text())
+    for v in ("fp32", "int8"):
+        held_out = manifest["models"][v]["accuracy"]["held-out-renders"]["clips_scored"]
+        assert work.variants[v]["accuracy_pct"] == pytest.approx(100 * held_out)
+    text = PIPELINES[work.pipeline]
+    assert "rendered gesture clips" in text.source and "hand" not in text.spans_note
+    run = {"id": "int8/1t", "model": "int8", "latency_us": {"sample_to_publish": {"p99": 6000}}}
+    (goal,) = goals([run], "int8/1t", 0, work.pipeline)
+    assert goal["figure"].startswith("frame arrival -> published p99") and goal["met"]
+    assert goal["goal"] == GOAL_CAMERA_FRAME_P99_US
