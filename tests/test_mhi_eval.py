@@ -28,6 +28,7 @@ def test_a_silent_model_scores_exactly_the_none_clips(renders: Path, tmp_path: P
     assert all(c["fired"]["fp32"] == [] for c in clips)
     assert [c["scored"]["fp32"] for c in clips] == [c["label"] == "none" for c in clips]
     assert result["fp32"]["scored"] == pytest.approx(2 / 22)
+    assert result["fp32"]["wrong_command_clips"] == 0  # silence moves nothing
     # the EMG evaluation's keys, per arm here
     assert {"per_person", "mean", "min", "windows", "confusion", "fit"} <= set(result["fp32"])
     assert set(result["fp32"]["per_person"]) <= {"left", "right"}
@@ -44,6 +45,9 @@ def test_a_model_that_always_says_up_scores_only_up_clips_that_fire_once(renders
                                        c["label"] == "none" and fired == [])
     # at least the up clips fire (they move), so some clip is scored and some is not
     assert any(c["scored"]["fp32"] for c in result["clips"] if c["label"] == "up")
+    # every clip of another gesture (or none) that fired "up" moved the arm wrongly
+    wrong = [c for c in result["clips"] if c["label"] != "up" and c["fired"]["fp32"]]
+    assert wrong and result["fp32"]["wrong_command_clips"] == len(wrong)
 
 
 def test_the_command_prints_json_with_per_clip_outcomes(renders: Path, tmp_path: Path,
