@@ -53,6 +53,7 @@ import numpy as np
 from app.affinity import CpuQuota, StressLoad, parse_cores, pin_to_cores
 from app.benchreport import (
     GOAL_CAMERA_FRAME_P99_US,
+    PIPELINES,
     goals,
     heaviest_ops,
     run_entry,
@@ -182,14 +183,6 @@ def measure_variants(work: Workload, variants: Sequence[str], warmup: int, queri
     return results
 
 
-#: What a manifest's held-out accuracy is, by pipeline (the recommendation's words).
-ACCURACY_WORDS = {"emg-window": "Accuracy across subjects (held-out people), mean / worst person",
-                  "camera-frame": "Held-out accuracy (real test photos, a missed hand wrong;"
-                                  " one figure, shown as both mean and worst)",
-                  "camera-mhi": "Held-out accuracy (clips of held-out renders scored; one"
-                                " figure, shown as both mean and worst)"}
-
-
 def choose(results: list[VariantResult], preferred: str = "int8", period_us: float = 25_000.0,
            budget_us: float | None = None, pipeline: str = "emg-window"
            ) -> tuple[VariantResult, list[str]]:
@@ -234,7 +227,7 @@ def choose(results: list[VariantResult], preferred: str = "int8", period_us: flo
         best_min = max(worst[id(r)] for r in contenders)
         contenders = [r for r in contenders if best_min - worst[id(r)] <= ACCURACY_TIE_POINTS]
         reasons.append(
-            ACCURACY_WORDS[pipeline] + ": "
+            PIPELINES[pipeline].accuracy_words + ": "
             + ", ".join(sorted({f"{r.variant} {r.accuracy:.1f} / {worst_or(r):.1f} %"
                                 for r in fast}))
             + f"; within {ACCURACY_TIE_POINTS:g} point(s) of the best on both: "

@@ -97,6 +97,7 @@ class PipelineText:
     start_note: str    # what comes before the first command
     cpu_note: str      # what the runtime's CPU holds
     accuracy_note: str  # what the models table's accuracy is
+    accuracy_words: str  # how the recommendation names that accuracy (mean / worst)
 
 
 PIPELINES: dict[str, PipelineText] = {
@@ -118,6 +119,7 @@ PIPELINES: dict[str, PipelineText] = {
         " the runtime.",
         accuracy_note="Accuracy is the manifest's cross-subject figure on held-out people:"
         " the mean and the worst person.",
+        accuracy_words="Accuracy across subjects (held-out people), mean / worst person",
     ),
     "camera-frame": PipelineText(
         unit="frame",
@@ -149,6 +151,8 @@ PIPELINES: dict[str, PipelineText] = {
         accuracy_note="Accuracy is the manifest's held-out figure (for the finger counts: real"
         " test photos, a missed hand counted wrong); the int8 landmark network has no held-out"
         " figure of its own, its gate compares it with fp32 on the landmarks and the counts.",
+        accuracy_words="Held-out accuracy (real test photos, a missed hand wrong; one figure,"
+        " shown as both mean and worst)",
     ),
     "camera-mhi": PipelineText(
         unit="frame",
@@ -173,6 +177,8 @@ PIPELINES: dict[str, PipelineText] = {
         " its CPU.",
         accuracy_note="Accuracy is the manifest's held-out figure: the clips of held-out renders"
         " (another seed) that gave exactly their one command; rendered clips, not people.",
+        accuracy_words="Held-out accuracy (clips of held-out renders scored; one figure, shown"
+        " as both mean and worst)",
     ),
 }
 
@@ -190,7 +196,7 @@ def goals(runs: list[dict[str, Any]], recommended: str, stress: int,
     r = next(x for x in runs if x["id"] == recommended)
     span, words = PIPELINES[pipeline].end_to_end
     p99 = r["latency_us"][span]["p99"]
-    if pipeline in ("camera-frame", "camera-mhi"):
+    if PIPELINES[pipeline].unit == "frame":
         out = [_goal(f"{words} p99 (the whole frame)", p99, "us", GOAL_CAMERA_FRAME_P99_US)]
         per_frame = ((models or {}).get(r["model"]) or {}).get("cpu_per_frame_us") or {}
         for kind, what, goal in (
