@@ -21,7 +21,7 @@ Schema (every table and field optional unless marked; see ``profiles/*.toml`` fo
 - ``[model]`` ``manifest`` (required), ``variant`` int8|fp32|baseline, ``force``,
   ``intra_threads``, ``spinning``, ``orientation`` as-worn|auto (EMG), ``adaptation``
   none|model or a method of ``edge.adaptation.ADAPT_METHODS``, and ``adaptation_s`` (EMG)
-- ``[pipeline]`` ``stride``, ``queue_depth``, ``ring_s``, ``join_timeout_s``
+- ``[pipeline]`` ``stride``, ``threads`` 4|1, ``queue_depth``, ``ring_s``, ``join_timeout_s``
 - ``[decision]`` ``labels``, ``threshold``, ``vote_window``, ``ci_counter``, ``ci_alpha``,
   ``ci_max``, ``rest``, ``stop_threshold``, ``repeat_s``, ``refractory_s``, ``min_hold_s``,
   ``require_agreement``
@@ -122,6 +122,10 @@ class ModelConfig:
 class PipelineConfig:
     # A new window every 5 samples (25 ms at 200 Hz), as the shared dataset's paper.
     stride: int = 5
+    # 4: a thread per stage with queues between (cameras: capture overlaps the CNN); 1: the
+    # four stages in turn on one thread, no hand-offs (light per-window work such as the EMG
+    # CRNN; edge.pipeline).
+    threads: int = 4
     # Items waiting between two stages; beyond it the oldest is dropped (fresh data matters
     # more than old data for a robot).
     queue_depth: int = 4
@@ -132,6 +136,8 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         _require("pipeline.stride", self.stride >= 1, self.stride, "samples >= 1")
+        _require("pipeline.threads", self.threads in (1, 4), self.threads,
+                 "4 (a thread per stage) or 1 (the stages in turn on one thread)")
         _require("pipeline.queue_depth", self.queue_depth >= 1, self.queue_depth, ">= 1")
         _require("pipeline.ring_s", self.ring_s >= 1.0, self.ring_s, "seconds >= 1")
         _require("pipeline.join_timeout_s", self.join_timeout_s > 0, self.join_timeout_s, "> 0")

@@ -497,7 +497,8 @@ def replay(recording: Recording, profile: Profile, *,
     pipeline = Pipeline(
         acquisition, model.classifier, DecisionLayer(profile.decision_config(model.labels)),
         profile.mapper(stops_only=profile.signs_only), sink,
-        queue_depth=profile.pipeline.queue_depth, join_timeout_s=profile.pipeline.join_timeout_s,
+        queue_depth=profile.pipeline.queue_depth, threads=profile.pipeline.threads,
+        join_timeout_s=profile.pipeline.join_timeout_s,
         on_decision=feeder.on_decision,
     )
     pipeline.start()

@@ -559,7 +559,7 @@ def _run(args: argparse.Namespace) -> int:
             on_decision = _first_decision_traced(reporter, trace, args.startup_trace)
             pipeline = Pipeline(
                 acquisition, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
-                queue_depth=profile.pipeline.queue_depth,
+                queue_depth=profile.pipeline.queue_depth, threads=profile.pipeline.threads,
                 join_timeout_s=profile.pipeline.join_timeout_s,
                 on_decision=on_decision, on_refused=reporter.on_refused,
             )

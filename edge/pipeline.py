@@ -1,10 +1,19 @@
-"""The four-stage runtime: acquisition, recognition, decision, transmission, one thread each.
+"""The four-stage runtime: acquisition, recognition, decision, transmission, a thread each.
 
-Stages are connected by bounded ``DropOldestQueue``s: when a stage falls behind, the oldest
-waiting item is dropped and counted (a robot wants the newest gesture, not a backlog), and
-acquisition never blocks on a slow consumer. Every item carries the ``time.monotonic_ns`` stamp
-of each stage it passed, starting with the arrival stamp of the window's newest sample as the
-ring recorded it (``sample``), then ``acquired``, ``recognised``, ``decided`` and ``sent``.
+With ``threads=1`` the same four stages run in turn on one thread instead, each window through
+all of them before the next is read: for light per-window work (the EMG CRNN's 0.2-1 ms every
+25 ms), where the three hand-offs between threads cost more CPU than they overlap
+(profiles/reports/dev-2core-cpu.md). The four threads are for work that should overlap the
+sensor, such as a camera's CNN. Otherwise the two behave alike: the same stamps, the same
+decisions; with one thread a slow window makes the source skip (and count) windows instead of a
+queue dropping them.
+
+In the four-thread form stages are connected by bounded ``DropOldestQueue``s: when a stage
+falls behind, the oldest waiting item is dropped and counted (a robot wants the newest gesture,
+not a backlog), and acquisition never blocks on a slow consumer. Every item carries the
+``time.monotonic_ns`` stamp of each stage it passed, starting with the arrival stamp of the
+window's newest sample as the ring recorded it (``sample``), then ``acquired``,
+``recognised``, ``decided`` and ``sent``.
 
 ``Pipeline`` knows nothing of BLE, ONNX or ROS: it reads an ``edge.acquisition.Acquisition``
 (sliding windows over a ``SampleRing``, or the newest frame of a latest-value slot), calls a
@@ -18,7 +27,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Generic, Protocol, TypeVar
 
@@ -149,7 +158,8 @@ class PipelineStats:
 
 
 class Pipeline:
-    """Acquisition -> recognition -> decision -> transmission, each on its own thread.
+    """Acquisition -> recognition -> decision -> transmission, each on its own thread
+    (``threads=4``, the default) or all four in turn on one (``threads=1``).
 
     ``source`` is where inputs come from (``edge.acquisition.RingWindows`` for EMG,
     ``LatestFrames`` for a camera); its ``reset_after_ns`` is the silence after which the
@@ -170,12 +180,17 @@ class Pipeline:
         sink: CommandSink,
         *,
         queue_depth: int = 4,
+        threads: int = 4,
         join_timeout_s: float = 2.0,
         poll_s: float = 0.05,
         on_decision: Callable[[Decision], None] | None = None,
         on_refused: Callable[[Decision, SafetyError], None] | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
     ) -> None:
+        if threads not in (1, 4):
+            raise ConfigError(f"pipeline threads must be 4 (a thread per stage) or 1 (every "
+                              f"stage in turn on one thread), got {threads!r}")
+        self.threads = threads
         self.source = source
         self.recogniser = recogniser
         self.decision = decision
@@ -197,6 +212,7 @@ class Pipeline:
             recogniser, "predict_indexed", None)
         self.stats = PipelineStats()
         self.failure: BaseException | None = None
+        self._last_sample_ns: int | None = None  # the decision stage's previous window
         self._acq_stop = threading.Event()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -204,15 +220,15 @@ class Pipeline:
     # ---- lifecycle ----------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start the four threads; returns at once."""
+        """Start the stage threads (four, or one with ``threads=1``); returns at once."""
         if self._threads:
             raise RuntimeError("Pipeline.start called twice; make a new Pipeline")
-        targets = (
+        targets: tuple[tuple[str, Callable[[], None]], ...] = (
             ("acquisition", self._acquisition),
             ("recognition", self._recognition),
             ("decision", self._decision),
             ("transmission", self._transmission),
-        )
+        ) if self.threads == 4 else (("stages", self._inline),)
         for name, target in targets:
             t = threading.Thread(target=self._guard, args=(target,), name=f"edge-{name}",
                                  daemon=True)
@@ -236,7 +252,8 @@ class Pipeline:
         if acq is not None:
             acq.join(self.join_timeout_s)
         if drain and acq is not None and not acq.is_alive():
-            self.queues["recognition"].put(_END)
+            if self.threads == 4:
+                self.queues["recognition"].put(_END)
         else:
             self._halt()
         for t in self._threads:
@@ -275,8 +292,13 @@ class Pipeline:
     # ---- stages -------------------------------------------------------------------------
 
     def _acquisition(self) -> None:
-        src = self.source
         out = self.queues["recognition"]
+        for item in self._acquired():
+            out.put(item)
+
+    def _acquired(self) -> Iterator[_Item]:
+        """Each window (or frame) the source gives, stamped, until stop."""
+        src = self.source
         src.begin()  # start with the newest data, not a backlog
         # A source that can be interrupted waits for its data alone; stop() wakes it.
         timeout_s = None if hasattr(src, "interrupt") else self.poll_s
@@ -287,80 +309,87 @@ class Pipeline:
                 continue
             stamps = {"sample": got.t_ns, "acquired": self.clock()}
             self.stats.gap_windows += got.gap
-            out.put(_Item(got.first_index, got.data, stamps, got.gap))
             self.stats.windows += 1
+            yield _Item(got.first_index, got.data, stamps, got.gap)
+
+    def _inline(self) -> None:
+        """``threads=1``: each window passes recognition, decision and transmission on the
+        acquisition's thread before the next is read (no hand-off, no queue to drop from)."""
+        for item in self._acquired():
+            self._recognise(item)
+            self._decide(item)
+            self._transmit(item)
 
     def _next(self, name: str) -> _Item | _End | None:
         # No timeout: a put or stop()'s close wakes it, nothing else.
         return self.queues[name].get(None)
 
-    def _recognition(self) -> None:
-        out = self.queues["decision"]
+    def _stage(self, name: str, work: Callable[[_Item], None], after: str | None) -> None:
+        """One stage's thread: take from its queue, ``work`` on it, pass it on; the end
+        marker goes on too, so a graceful stop drains the stages in order."""
+        out = self.queues[after] if after is not None else None
         while not self._stop.is_set():
-            item = self._next("recognition")
+            item = self._next(name)
             if item is None:
                 continue
-            if isinstance(item, _End):
+            if not isinstance(item, _End):
+                work(item)
+            if out is not None:
                 out.put(item)
+            if isinstance(item, _End):
                 return
-            if self._predict_indexed is not None:
-                probs = self._predict_indexed(item.window, item.first_index)
-            else:
-                probs = self.recogniser.predict(item.window)
-            item.probabilities = np.asarray(probs)
-            item.stage_ns["recognised"] = self.clock()
-            self.stats.recognised += 1
-            out.put(item)
+
+    def _recognition(self) -> None:
+        self._stage("recognition", self._recognise, "decision")
 
     def _decision(self) -> None:
-        out = self.queues["transmission"]
-        last_t: int | None = None
-        reset_after_ns = self.source.reset_after_ns
-        while not self._stop.is_set():
-            item = self._next("decision")
-            if item is None:
-                continue
-            if isinstance(item, _End):
-                out.put(item)
-                return
-            assert item.probabilities is not None
-            t = item.stage_ns["sample"]
-            if last_t is not None and t - last_t > reset_after_ns:
-                # The sensor stalled or reconnected: the votes, counter and hold describe
-                # the arm before the silence, not now. Start afresh.
-                self.decision.reset()
-                self.stats.decision_resets += 1
-            last_t = t
-            verdict = self.decision.update(t, item.probabilities)
-            command = (self.mapper.command(verdict.fire, t, repeat=verdict.reason == "repeat")
-                       if verdict.fire else None)
-            item.stage_ns["decided"] = self.clock()
-            item.decision = Decision(t, verdict.label, verdict.confidence, command,
-                                     item.stage_ns, verdict.reason, verdict.accepted,
-                                     item.probabilities)
-            out.put(item)
+        self._stage("decision", self._decide, "transmission")
 
     def _transmission(self) -> None:
-        while not self._stop.is_set():
-            item = self._next("transmission")
-            if item is None:
-                continue
-            if isinstance(item, _End):
-                return
-            dec = item.decision
-            assert dec is not None
-            try:
-                self.sink.send(dec)
-            except SafetyError as exc:
-                self.stats.refused += 1
-                if self.on_refused is not None:
-                    self.on_refused(dec, exc)
-            else:
-                self.stats.commands += dec.command is not None
-            dec.stage_ns["sent"] = self.clock()
-            self.stats.decisions += 1
-            if self.on_decision is not None:
-                self.on_decision(dec)
+        self._stage("transmission", self._transmit, None)
+
+    def _recognise(self, item: _Item) -> None:
+        if self._predict_indexed is not None:
+            probs = self._predict_indexed(item.window, item.first_index)
+        else:
+            probs = self.recogniser.predict(item.window)
+        item.probabilities = np.asarray(probs)
+        item.stage_ns["recognised"] = self.clock()
+        self.stats.recognised += 1
+
+    def _decide(self, item: _Item) -> None:
+        assert item.probabilities is not None
+        t = item.stage_ns["sample"]
+        last_t = self._last_sample_ns
+        if last_t is not None and t - last_t > self.source.reset_after_ns:
+            # The sensor stalled or reconnected: the votes, counter and hold describe
+            # the arm before the silence, not now. Start afresh.
+            self.decision.reset()
+            self.stats.decision_resets += 1
+        self._last_sample_ns = t
+        verdict = self.decision.update(t, item.probabilities)
+        command = (self.mapper.command(verdict.fire, t, repeat=verdict.reason == "repeat")
+                   if verdict.fire else None)
+        item.stage_ns["decided"] = self.clock()
+        item.decision = Decision(t, verdict.label, verdict.confidence, command,
+                                 item.stage_ns, verdict.reason, verdict.accepted,
+                                 item.probabilities)
+
+    def _transmit(self, item: _Item) -> None:
+        dec = item.decision
+        assert dec is not None
+        try:
+            self.sink.send(dec)
+        except SafetyError as exc:
+            self.stats.refused += 1
+            if self.on_refused is not None:
+                self.on_refused(dec, exc)
+        else:
+            self.stats.commands += dec.command is not None
+        dec.stage_ns["sent"] = self.clock()
+        self.stats.decisions += 1
+        if self.on_decision is not None:
+            self.on_decision(dec)
 
 
 class NullSink:

@@ -1,4 +1,5 @@
-"""The four-thread pipeline with a fake recogniser and a recording sink (no BLE, ONNX or ROS)."""
+"""The pipeline (four threads or one) with a fake recogniser and a recording sink (no BLE,
+ONNX or ROS)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 from edge.acquisition import LatestFrames, RingWindows
 from edge.commands import GripperCommand, JointJog
 from edge.decision import Decision, DecisionConfig, DecisionLayer
-from edge.errors import ModelError, SafetyError
+from edge.errors import ConfigError, ModelError, SafetyError
 from edge.frames import Frame, LatestFrame
 from edge.mapping import DEFAULT_MAPS, SHARED7_LABELS, DriveLimits, GestureMapper
 from edge.pipeline import STAGES, DropOldestQueue, Pipeline, RecordingSink
@@ -60,6 +61,12 @@ def make(
     return p, ring, rec_sink  # type: ignore[return-value]
 
 
+@pytest.fixture(params=[4, 1], ids=["4 threads", "1 thread"])
+def threads(request: pytest.FixtureRequest) -> int:
+    """The pipeline's two forms (a thread per stage, or the stages in turn on one) behave alike."""
+    return int(request.param)
+
+
 def wait_until(cond: object, what: str) -> None:
     deadline = time.monotonic() + WAIT_S
     while not cond():  # type: ignore[operator]
@@ -94,8 +101,8 @@ def script(*segments: tuple[str, float]) -> list[int]:
     return out
 
 
-def test_gestures_become_commands_and_rest_commands_nothing() -> None:
-    p, ring, sink = make()
+def test_gestures_become_commands_and_rest_commands_nothing(threads: int) -> None:
+    p, ring, sink = make(threads=threads)
     p.start()
     feed(p, ring, script(("neutral", 1), ("hand_close", 1), ("neutral", 1), ("hand_open", 1),
                          ("neutral", 1), ("wrist_flexion", 1), ("neutral", 1)))
@@ -115,8 +122,8 @@ def test_gestures_become_commands_and_rest_commands_nothing() -> None:
             assert d.command is None
 
 
-def test_every_decision_carries_stage_stamps_in_order() -> None:
-    p, ring, sink = make()
+def test_every_decision_carries_stage_stamps_in_order(threads: int) -> None:
+    p, ring, sink = make(threads=threads)
     p.start()
     feed(p, ring, script(("neutral", 0.5), ("hand_close", 0.5)), real_time=True)
     p.stop()
@@ -149,8 +156,8 @@ def test_back_pressure_drops_oldest_and_never_blocks_acquisition() -> None:
     assert sink.decisions[-1].t_ns == (ring.head - 1) * PERIOD_NS
 
 
-def test_starved_acquisition_skips_to_the_newest_window() -> None:
-    p, ring, sink = make()
+def test_starved_acquisition_skips_to_the_newest_window(threads: int) -> None:
+    p, ring, sink = make(threads=threads)
     p.start()
     feed(p, ring, script(("neutral", 0.2)))
     before = p.stats.windows
@@ -163,8 +170,8 @@ def test_starved_acquisition_skips_to_the_newest_window() -> None:
     assert sink.decisions[-1].t_ns == (ring.head - 1) * PERIOD_NS
 
 
-def test_gap_in_a_window_is_counted() -> None:
-    p, ring, _ = make()
+def test_gap_in_a_window_is_counted(threads: int) -> None:
+    p, ring, _ = make(threads=threads)
     p.start()
     feed(p, ring, script(("neutral", 0.1)))
     ring.mark_gap(3, 0)
@@ -195,9 +202,9 @@ def test_drop_oldest_queue_close_wakes_a_waiting_get() -> None:
 
 
 @pytest.mark.parametrize("drain", [True, False])
-def test_stages_blocked_in_their_waits_end_on_stop(drain: bool) -> None:
+def test_stages_blocked_in_their_waits_end_on_stop(drain: bool, threads: int) -> None:
     """No stage polls: with a poll period of an hour, only stop's wake-ups can end them."""
-    p, ring, sink = make(poll_s=3600.0, join_timeout_s=WAIT_S)
+    p, ring, sink = make(threads=threads, poll_s=3600.0, join_timeout_s=WAIT_S)
     p.start()
     feed(p, ring, script(("neutral", W / 200)))  # one window through every stage
     wait_until(lambda: len(sink.decisions) == 1, "the first decision")
@@ -220,12 +227,12 @@ def test_stop_is_bounded_and_names_a_stuck_thread() -> None:
     wait_until(lambda: not p.running, "the recogniser to end")
 
 
-def test_recogniser_failure_stops_the_pipeline() -> None:
+def test_recogniser_failure_stops_the_pipeline(threads: int) -> None:
     class Broken:
         def predict(self, window: np.ndarray) -> np.ndarray:
             raise ModelError("input shape mismatch")
 
-    p, ring, _ = make(recogniser=Broken())
+    p, ring, _ = make(threads=threads, recogniser=Broken())
     p.start()
     feed(p, ring, script(("neutral", 0.1)), lockstep=False)
     assert p.wait(WAIT_S)
@@ -233,7 +240,7 @@ def test_recogniser_failure_stops_the_pipeline() -> None:
     assert isinstance(p.failure, ModelError)
 
 
-def test_refused_commands_are_counted_and_the_pipeline_goes_on() -> None:
+def test_refused_commands_are_counted_and_the_pipeline_goes_on(threads: int) -> None:
     class Refusing(RecordingSink):
         def send(self, decision: Decision) -> None:
             if decision.command is not None:
@@ -242,7 +249,7 @@ def test_refused_commands_are_counted_and_the_pipeline_goes_on() -> None:
 
     refused: list[str] = []
     sink = Refusing()
-    p, ring, _ = make(sink=sink, on_refused=lambda d, e: refused.append(str(e)))
+    p, ring, _ = make(threads=threads, sink=sink, on_refused=lambda d, e: refused.append(str(e)))
     p.start()
     feed(p, ring, script(("neutral", 0.5), ("hand_close", 0.5), ("neutral", 0.5)))
     p.stop()
@@ -251,9 +258,9 @@ def test_refused_commands_are_counted_and_the_pipeline_goes_on() -> None:
     assert p.stats.decisions == p.stats.windows
 
 
-def test_on_decision_sees_every_decision_after_sending() -> None:
+def test_on_decision_sees_every_decision_after_sending(threads: int) -> None:
     seen: list[Decision] = []
-    p, ring, sink = make(on_decision=seen.append)
+    p, ring, sink = make(threads=threads, on_decision=seen.append)
     p.start()
     feed(p, ring, script(("neutral", 0.3)))
     p.stop()
@@ -261,8 +268,8 @@ def test_on_decision_sees_every_decision_after_sending() -> None:
     assert all("sent" in d.stage_ns for d in seen)
 
 
-def test_a_sensor_silence_resets_the_decision_history() -> None:
-    p, ring, sink = make()
+def test_a_sensor_silence_resets_the_decision_history(threads: int) -> None:
+    p, ring, sink = make(threads=threads)
     p.start()
     feed(p, ring, script(("hand_close", 0.5)))
     assert p.decision.holding == "hand_close"
@@ -287,7 +294,7 @@ class FrameLabelRecogniser:
 
 
 @pytest.mark.parametrize("drain", [True, False])
-def test_camera_stages_wake_on_a_frame_and_end_on_stop(drain: bool) -> None:
+def test_camera_stages_wake_on_a_frame_and_end_on_stop(drain: bool, threads: int) -> None:
     """A camera source polls nothing either: with a poll period of an hour, only the slot's
     put wakes the acquisition thread, and only stop's interrupt ends its wait."""
     slot = LatestFrame()
@@ -298,7 +305,7 @@ def test_camera_stages_wake_on_a_frame_and_end_on_stop(drain: bool) -> None:
         LatestFrames(slot, max_age_ms=1e12, reset_after_ns=RESET_AFTER_NS),
         FrameLabelRecogniser(), DecisionLayer(cfg),  # type: ignore[arg-type]
         GestureMapper(DEFAULT_MAPS["shared7"], DriveLimits()), sink,  # type: ignore[arg-type]
-        poll_s=3600.0, join_timeout_s=WAIT_S,
+        poll_s=3600.0, join_timeout_s=WAIT_S, threads=threads,
     )
     p.start()
     image = np.zeros((4, 4, 3), np.uint8)
@@ -309,3 +316,26 @@ def test_camera_stages_wake_on_a_frame_and_end_on_stop(drain: bool) -> None:
     # acquisition now waits in the slot for the next frame; the others on empty queues
     assert p.stop(drain=drain) == []
     assert not p.running and p.failure is None
+
+
+def test_one_thread_runs_every_stage_on_it_and_a_slow_window_skips_instead_of_dropping(
+) -> None:
+    gate = threading.Event()
+    p, ring, sink = make(recogniser=LabelRecogniser(gate=gate), threads=1)
+    p.start()
+    assert [t.name for t in p._threads] == ["edge-stages"]
+    feed(p, ring, script(("neutral", W / 200)), until="windows")  # one window, held
+    # 0.5 s more arrives while the recogniser holds the only thread: no queue fills, the
+    # source skips to the newest window when the thread comes back.
+    ring.write(np.zeros((100, 2), dtype=np.int16),
+               (ring.head + np.arange(100, dtype=np.int64)) * PERIOD_NS)
+    gate.set()
+    wait_until(lambda: p.stats.decisions == 2, "the newest window's decision")
+    p.stop()
+    assert p.stats.skipped_windows == 19 and sum(p.stats.dropped.values()) == 0
+    assert [d.t_ns for d in sink.decisions] == [(W - 1) * PERIOD_NS, (ring.head - 1) * PERIOD_NS]
+
+
+def test_threads_other_than_four_or_one_are_refused() -> None:
+    with pytest.raises(ConfigError, match="threads must be 4 .* or 1 .*got 2"):
+        make(threads=2)
