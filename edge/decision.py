@@ -204,7 +204,8 @@ class DecisionLayer:
     def reset(self) -> None:
         """Forget all history (votes, counter, hold, refractory)."""
         self._votes: deque[int | None] = deque(maxlen=self.config.vote_window)
-        self._probs: deque[np.ndarray] = deque(maxlen=self.config.vote_window)
+        # Each window's top probability (its vote's, when it voted), beside its vote.
+        self._confs: deque[float] = deque(maxlen=self.config.vote_window)
         self._run_label: str | None = None
         self._run_length = 0
         self._run_start: int = 0
@@ -254,7 +255,7 @@ class DecisionLayer:
 
         # 2. Rejection and 3. vote.
         self._votes.append(best if conf >= cfg.threshold else None)
-        self._probs.append(p)
+        self._confs.append(conf)
         result, p_result = self._vote()
 
         # 4. Counter.
@@ -320,8 +321,14 @@ class DecisionLayer:
         if 2 * n <= self.config.vote_window:
             return None, 0.0
         # p_g: mean probability of the winner over the windows that voted for it.
-        ps = [pr[winner] for v, pr in zip(self._votes, self._probs, strict=True) if v == winner]
-        return self.config.labels[winner], float(np.mean(ps))
+        # A window that voted for the winner had it as its top class, so its probability of
+        # the winner is its top probability. Plain floats: a numpy mean of a 5-element list
+        # costs more than the whole vote on a cold cache.
+        total = 0.0
+        for v, conf in zip(self._votes, self._confs, strict=True):
+            if v == winner:
+                total += conf
+        return self.config.labels[winner], total / n
 
     def _end_hold(self) -> None:
         self._accepted = None
@@ -330,7 +337,7 @@ class DecisionLayer:
 
     def _clear_history(self) -> None:
         self._votes.clear()
-        self._probs.clear()
+        self._confs.clear()
         self._run_label, self._run_length = None, 0
         self._end_hold()
 
