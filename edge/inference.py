@@ -10,11 +10,14 @@ graph matches the CPU it runs on).
 for EMG) and applies the preprocessing the manifest's model kind selects
 (``edge.modelkinds``; ``edge.preprocess`` for ``emg``) with the manifest's constants, so the
 runtime cannot disagree with training. A model that is a chain of sessions (manifest version
-2) runs them in turn, each file checked against its own hash.
+2) runs them in turn, each file checked against its own hash. A one-session model's
+``predict`` runs with its input and output bound to arrays made once (``_BoundRun``), not
+converted and allocated again for each window; ``predict_batch`` uses ``session.run``.
 """
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +90,46 @@ def _open_stage(manifest: Manifest, stage: Stage, threads: int, spinning: bool
     return session
 
 
+class _BoundRun:
+    """One input ``(1, ...)`` and one float32 output ``(1, n)`` of a session bound to arrays
+    made once, for the runtime's one window at a time.
+
+    ``session.run`` converts the input dict and allocates its outputs on every call; bound,
+    each window is a copy into ``x``, ``run_with_iobinding`` and a copy out of ``y`` (about
+    5 % of a paced CRNN window here, the same numbers; tests compare both). A lock
+    keeps two threads from sharing the arrays at once.
+    """
+
+    def __init__(self, session: ort.InferenceSession, name: str, output: str,
+                 dtype: type, shape: tuple[int, ...], n_out: int) -> None:
+        self.session = session
+        self.x = np.zeros((1, *shape), dtype=dtype)
+        self.y = np.zeros((1, n_out), dtype=np.float32)
+        self.binding = session.io_binding()
+        self.binding.bind_input(name, "cpu", 0, dtype, list(self.x.shape), self.x.ctypes.data)
+        self.binding.bind_output(output, "cpu", 0, np.float32, list(self.y.shape),
+                                 self.y.ctypes.data)
+        self._lock = threading.Lock()
+
+    @classmethod
+    def for_session(cls, session: ort.InferenceSession, name: str, output: str, dtype: type,
+                    shape: tuple[int, ...]) -> _BoundRun | None:
+        """A binding when the input's shape after the batch is fixed and the output is float32
+        of a fixed width ``(batch, n)``; else None (the caller uses ``session.run``)."""
+        out = next(o for o in session.get_outputs() if o.name == output)
+        dims = list(out.shape)
+        if (out.type != "tensor(float)" or len(dims) != 2 or not isinstance(dims[1], int)
+                or not all(isinstance(d, int) and d > 0 for d in shape)):
+            return None
+        return cls(session, name, output, dtype, shape, dims[1])
+
+    def run(self, x: np.ndarray) -> np.ndarray:
+        with self._lock:
+            np.copyto(self.x, x, casting="same_kind")
+            self.session.run_with_iobinding(self.binding)
+            return self.y.copy()
+
+
 class Classifier:
     """One model variant of a manifest, ready to classify raw EMG windows.
 
@@ -110,6 +153,9 @@ class Classifier:
                                              self.entry.size_bytes, self.entry.input,
                                              self.entry.output),)
         self._io = [(st.input.name, st.output, NUMPY_TYPES[st.input.dtype]) for st in stages]
+        self._bound = (_BoundRun.for_session(self.session, *self._io[0],
+                                             tuple(stages[0].input.shape[1:]))
+                       if len(self.sessions) == 1 else None)
 
     @classmethod
     def from_manifest(cls, path: str | Path, variant: str = "int8", threads: int = 1,
@@ -159,6 +205,8 @@ class Classifier:
         if x.shape[0] != 1 or (self.kind.acquisition == "window" and w.ndim != 2):
             raise ValueError(f"predict takes one input (EMG: one window (W, C)); got shape"
                              f" {w.shape}; use predict_batch for a batch")
+        if self._bound is not None:
+            return self._bound.run(x)[0]
         return self.run_prepared(x)[0]
 
     def predict_batch(self, windows: np.ndarray) -> np.ndarray:
