@@ -7,6 +7,7 @@ module takes about as long as its longest stream, ~12 s); each test then checks 
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import json
 import os
 import queue
@@ -244,6 +245,9 @@ def test_replayed_recording_arrives_bit_exact_in_order_at_200_hz(
     assert abs(rate - 200) / 200 < 0.01
     assert run.stats["battery"] == 87 and run.stats["firmware"] == "1.5.1970 RevD"
     assert "set_sleep_mode:01" in run.sim_end["commands"]  # never-sleep set by the driver
+    # the driver's loop is uvloop's whenever uvloop is installed (the ble extra has it)
+    assert run.stats["event_loop"] == (
+        "uvloop" if importlib.util.find_spec("uvloop") is not None else "asyncio")
 
 
 def test_imu_arrives_at_50_hz_as_unit_quaternions(runs: dict[str, Future[Any]]) -> None:

@@ -18,7 +18,10 @@ losses the order shows, up to 0.5 s later for those only the timing shows (a who
 EMG0..3, or any IMU/FV loss), since a loss must first be told apart from a late burst.
 
 The asyncio core is :meth:`MyoDriver.run`; :meth:`MyoDriver.start`/:meth:`MyoDriver.stop`
-run it in a thread for the synchronous runtime.
+run it in a thread for the synchronous runtime, on uvloop's event loop when uvloop is installed
+(the ``ble`` extra has it; asyncio's own loop otherwise). At 100 notifications a second the
+loop's own work per wake-up is most of this thread: uvloop's, in C, cost about 0.5 points of a
+core less than asyncio's here (profiles/reports/dev-2core-cpu.md).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ logger = logging.getLogger(__name__)
 
 State = SensorState  # the driver's states are the shared sensor states
 _P = TypeVar("_P")  # what a payload parser returns
+_R = TypeVar("_R")
 
 _MS = 1_000_000
 EMG_PERIOD_NS = 10 * _MS  # one EMG notification every 10 ms (all four characteristics)
@@ -195,6 +199,16 @@ class ArrivalTracker:
         return lost
 
 
+def run_loop(coro: Coroutine[Any, Any, _R]) -> _R:
+    """Run ``coro`` to its end on a new event loop in this thread: uvloop's when installed,
+    else asyncio's (``asyncio.run``)."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
+
+
 class MyoDriver(Sensor):
     """One armband, streaming into rings, reconnecting by itself (sensor kind ``myo``).
 
@@ -277,6 +291,7 @@ class MyoDriver(Sensor):
         self._resumed = False
         self._sessions = 0
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.event_loop: str | None = None  # whose loop run() is on: "uvloop" or "asyncio"
         self._stop: asyncio.Event | None = None
         self._link_down: asyncio.Event | None = None
         self._thread: threading.Thread | None = None
@@ -317,6 +332,7 @@ class MyoDriver(Sensor):
             rate_hz=self.rate_hz,
             gaps=len(self.emg_ring.gaps()),
             last_error=self.last_error,
+            event_loop=self.event_loop,
         )
         short = getattr(self.transport, "short_path_notifications", None)
         if short is not None:  # the transports that have a short path say how much took it
@@ -550,6 +566,7 @@ class MyoDriver(Sensor):
         Raises the connection error only when ``reconnect`` is False.
         """
         self._loop = asyncio.get_running_loop()
+        self.event_loop = type(self._loop).__module__.split(".")[0]  # "uvloop" or "asyncio"
         self._stop = asyncio.Event()
         self._link_down = asyncio.Event()
         watchdog = asyncio.create_task(self._watchdog())
@@ -664,7 +681,7 @@ class MyoDriver(Sensor):
 
     def _thread_main(self) -> None:
         try:
-            asyncio.run(self.run())
+            run_loop(self.run())
         except BaseException as exc:  # handed to start()/stop() callers via _thread_error
             self._thread_error = exc
             logger.error("armband driver ended: %s", exc)
