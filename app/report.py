@@ -21,9 +21,11 @@ LATENCY_KEEP = 100_000
 
 
 def decision_json(decision: Decision, refused: str | None = None) -> dict[str, Any]:
-    """One ``--events`` record: t_ns, gesture, confidence, command, reason, stage latencies."""
+    """One ``--events`` record: t_ns, the sensor's index of the input (the window's first
+    sample, or the frame's number), gesture, confidence, command, reason, stage latencies."""
     return {
         "t_ns": decision.t_ns,
+        "index": decision.index,
         "gesture": decision.gesture,
         "confidence": round(float(decision.confidence), 4),
         "command": command_to_dict(decision.command),

@@ -173,6 +173,9 @@ class Decision:
     #: order), or None for a decision no window made (a sentence's action); the live view
     #: (``app.view``) plots them. Never written after the decision is made.
     probabilities: np.ndarray | None = field(default=None, compare=False, repr=False)
+    #: The sensor's index of the input decided: the window's first sample (EMG) or the
+    #: frame's number (camera); None for a decision no input made.
+    index: int | None = None
 
     def latencies_ns(self) -> dict[str, int]:
         """Time spent between consecutive stages, keyed ``"<from>-><to>"``, plus ``total``."""

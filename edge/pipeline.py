@@ -373,7 +373,7 @@ class Pipeline:
         item.stage_ns["decided"] = self.clock()
         item.decision = Decision(t, verdict.label, verdict.confidence, command,
                                  item.stage_ns, verdict.reason, verdict.accepted,
-                                 item.probabilities)
+                                 item.probabilities, item.first_index)
 
     def _transmit(self, item: _Item) -> None:
         dec = item.decision

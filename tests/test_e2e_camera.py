@@ -14,7 +14,6 @@ its window of decisions after the hand has gone; never later).
 from __future__ import annotations
 
 import csv
-import math
 import os
 import re
 import time
@@ -90,15 +89,11 @@ def segment_times(t0_ns: int) -> list[tuple[str, int, int]]:
     return out
 
 
-def replay_start_ns(stdout: str, records: list[dict]) -> int:
-    """When the replay's frame 0 was due: frames are stamped on the grid t0 + k / fps, and the
-    sensor turns streaming just after frame 0 arrived (well within one period)."""
-    found = re.search(r"connecting -> streaming \(t_ns (\d+)\)", stdout)
-    assert found, stdout[-2000:]
-    t_stream = int(found.group(1))
-    period = 1e9 / FPS
-    first = records[0]["t_ns"]
-    return first - round(math.ceil((first - t_stream) / period) * period)
+def replay_start_ns(records: list[dict]) -> int:
+    """When the replay's frame 0 was due: frame k is stamped with its deadline
+    t0 + floor(k * 1e9 / fps), and each decision names its frame (``index``)."""
+    first = records[0]
+    return first["t_ns"] - first["index"] * 10**9 // FPS
 
 
 def test_camera_replay_drives_the_base_as_the_hand_says(tmp_path: Path) -> None:
@@ -113,7 +108,7 @@ def test_camera_replay_drives_the_base_as_the_hand_says(tmp_path: Path) -> None:
                                          "--data", str(data_root))
     assert "hand-fingers/fp32" in proc.stdout
     assert robots["violations"] == 0
-    t0 = replay_start_ns(proc.stdout, records)
+    t0 = replay_start_ns(records)
     segs = segment_times(t0)
     period_ns = 1e9 / FPS
     # The vote may keep the previous count for half its window after the view changes.

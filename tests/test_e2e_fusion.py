@@ -75,7 +75,7 @@ def test_fused_recogniser_drives_the_base(tmp_path: Path) -> None:
         assert agree <= outputs
 
     # The commands follow the counts the photos show.
-    t0 = replay_start_ns(proc.stdout, records)
+    t0 = replay_start_ns(records)
     period_ns = 1e9 / FPS
     lag_ns = (vote_window // 2 + 1) * period_ns  # the vote may keep the previous count
     bounds, t = [], t0

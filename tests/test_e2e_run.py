@@ -235,7 +235,10 @@ def check_demo_outcome(records: list[dict], robots: dict, stdout: str) -> None:
     theirs = any(child_env().get(name) for name in PROFILE_VARIABLES)
     assert ("your Fast DDS profile" if theirs else "announcements every 0.25 s") in stdout
     for r in records:
-        assert {"t_ns", "gesture", "confidence", "command", "latency_ms"} <= set(r)
+        assert {"t_ns", "index", "gesture", "confidence", "command", "latency_ms"} <= set(r)
+    # Each decision names its window's first sample: a window every stride samples.
+    steps = {b["index"] - a["index"] for a, b in zip(records, records[1:], strict=False)}
+    assert min(steps) > 0 and all(step % 5 == 0 for step in steps), sorted(steps)
     commands = [r for r in records if r["command"] is not None]
     kinds = collapse([(c["command"]["type"], c["command"].get("position"),
                        c["command"].get("joint")) for c in commands])

@@ -113,6 +113,10 @@ def test_gestures_become_commands_and_rest_commands_nothing(threads: int) -> Non
                                                            DEFAULT_MAPS["shared7"][
                                                                "wrist_flexion"].delta_rad),  # type: ignore[union-attr]
     ]
+    # Each decision names its window's first sample (sample i is stamped i periods).
+    assert [d.index for d in sink.decisions] == [
+        d.t_ns // PERIOD_NS - (W - 1) for d in sink.decisions]
+    assert [d.index for d in sink.decisions[:3]] == [0, S, 2 * S]
     # Every window became a decision: nothing was dropped in lockstep.
     assert p.stats.windows == p.stats.recognised == p.stats.decisions == len(sink.decisions)
     assert sum(p.stats.dropped.values()) == 0 and p.stats.skipped_windows == 0
