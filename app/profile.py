@@ -39,6 +39,10 @@ Schema (every table and field optional unless marked; see ``profiles/*.toml`` fo
 - ``[sentences]`` sign sentences (``edge.sentences.SentenceSettings``: ``codebook`` and
   ``signs`` required, ``confusion``, ``actions``, ``gesture_commands``, ``speak``, ...; paths
   relative to the profile's folder); example ``profiles/dev-2core-sentences.toml``
+- ``[task]`` the fetch-and-deliver task (``edge.task.TaskSettings``: ``home_deg`` and
+  ``[task.objects]`` ``<gesture> = { name = "bowl", pick = [x, y, z] }`` required, ``dwell_s``,
+  ``approach_m``, ``hand_clearance_m``, ``tool_length_m``, ``max_speed_m_s``, ...); example
+  ``profiles/dev-camera-task.toml``
 """
 
 from __future__ import annotations
@@ -69,6 +73,7 @@ from edge.mapping import (
 )
 from edge.sensor import sensor_config_type
 from edge.sentences import SentenceLayer, SentenceSettings, build_layer, sentence_settings_from_dict
+from edge.task import TaskSettings, task_settings_from_dict
 
 DEFAULT_SENSOR_KIND = "myo"
 
@@ -196,6 +201,8 @@ class Profile:
     qos: QosConfig = QosConfig()
     # Sign sentences on top of the decisions (issue 14); None: gestures command directly.
     sentences: SentenceSettings | None = None
+    # The fetch-and-deliver task (issue 18); None: no task.
+    task: TaskSettings | None = None
     path: Path = Path("profile.toml")
 
     def resolve(self, relative: str) -> Path:
@@ -286,8 +293,12 @@ def profile_from_dict(table: Mapping[str, Any], path: str | Path = "profile.toml
             if not isinstance(sentences, Mapping):
                 raise ConfigError(f"[sentences] must be a table, got {sentences!r}")
             sentences = sentence_settings_from_dict(sentences)
+        task = rest.pop("task", None)
+        if task is not None:
+            task = task_settings_from_dict(task)
         built: Profile = build("", Profile, rest)
-        profile = dataclasses.replace(built, sensor=sensor, sentences=sentences, path=path)
+        profile = dataclasses.replace(built, sensor=sensor, sentences=sentences, task=task,
+                                      path=path)
         profile.actions()  # parse the map now, so a bad action fails at load
         if profile.labels:  # otherwise checked against the model's labels when it loads
             profile.decision_config()

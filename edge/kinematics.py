@@ -39,6 +39,12 @@ JOINT_LIMITS: tuple[tuple[float, float] | None, ...] = (
 JOINT_SPEED_LIMITS: tuple[float, ...] = tuple(
     math.radians(v) for v in (180, 180, 180, 360, 360, 360)
 )
+# A single-point JointTrajectory with zero end velocity is interpolated by the controller as a
+# cubic from the current state; a cubic with zero velocity at both ends peaks at 1.5 times the
+# mean velocity. The node stretches durations by this factor so the peak joint speed, not the
+# mean, is in limits (drivers.ros.limits.plan_motion); edge.task bounds the tool's peak speed
+# with it.
+CUBIC_PEAK_FACTOR = 1.5
 # UR3 reach is 500 mm (datasheet); see ``wrist_reach`` for how it is measured here.
 REACH_M = 0.5
 
@@ -214,27 +220,42 @@ def cartesian_step_target(
     values) when the target leaves the workspace, hits a joint limit, or needs a joint jump
     larger than ``limits.max_joint_delta_rad``. Pure computation, never blocks.
     """
-    limits = limits or StepLimits()
     if len(current) != 6:
         raise ValueError(f"need 6 current joint angles, got {len(current)}")
     axis = step.axis.lower()
     if axis not in ("x", "y", "z"):
         raise ValueError(f"CartesianStep axis must be x, y or z, got {step.axis!r}")
-    cur: Joints = tuple(float(v) for v in current)  # type: ignore[assignment]
-    pose = forward(cur)
-    target = pose.copy()
+    target = forward(tuple(float(v) for v in current))
     target[{"x": 0, "y": 1, "z": 2}[axis], 3] += step.metres
+    return pose_target(current, target, limits, what=f"step {axis}{step.metres:+.3f} m")
+
+
+def pose_target(
+    current: tuple[float, ...], target: np.ndarray, limits: StepLimits | None = None,
+    what: str = "target",
+) -> JointTarget:
+    """Joint target that puts the flange at ``target`` (4x4, base frame), nearest ``current``.
+
+    The same checks as a Cartesian step (reach, keep-out radius, joint limits, the largest
+    joint jump, the FK check); a ``SafetyError`` starts with ``what`` ("<what> refused: ...")
+    and names the values. Pure computation, never blocks.
+    """
+    limits = limits or StepLimits()
+    if len(current) != 6:
+        raise ValueError(f"need 6 current joint angles, got {len(current)}")
+    cur: Joints = tuple(float(v) for v in current)  # type: ignore[assignment]
+    target = np.asarray(target, dtype=np.float64)
     pos = target[:3, 3]
     reach = wrist_reach(target)
     if reach > limits.reach_m:
         raise SafetyError(
-            f"step {axis}{step.metres:+.3f} m refused: the wrist would be {reach * 1000:.0f} mm"
+            f"{what} refused: the wrist would be {reach * 1000:.0f} mm"
             f" from the shoulder, beyond the {limits.reach_m * 1000:.0f} mm reach; step back"
         )
     radius = math.hypot(pos[0], pos[1])
     if radius < limits.min_radius_m:
         raise SafetyError(
-            f"step {axis}{step.metres:+.3f} m refused: the tool would be {radius * 1000:.0f} mm"
+            f"{what} refused: the tool would be {radius * 1000:.0f} mm"
             f" from the base axis, inside the {limits.min_radius_m * 1000:.0f} mm keep-out"
         )
     candidates = []
@@ -244,7 +265,7 @@ def cartesian_step_target(
             candidates.append(near)
     if not candidates:
         raise SafetyError(
-            f"step {axis}{step.metres:+.3f} m refused: no joint solution for tool position"
+            f"{what} refused: no joint solution for tool position"
             f" {np.round(pos, 4).tolist()} within the joint limits"
         )
     best = min(candidates, key=lambda q: sum(abs(a - b) for a, b in zip(q, cur, strict=True)))
@@ -252,10 +273,10 @@ def cartesian_step_target(
     if jump > limits.max_joint_delta_rad:
         worst = max(range(6), key=lambda i: abs(best[i] - cur[i]))
         raise SafetyError(
-            f"step {axis}{step.metres:+.3f} m refused: {UR3_JOINTS[worst]} would move"
+            f"{what} refused: {UR3_JOINTS[worst]} would move"
             f" {math.degrees(jump):.1f} deg (limit {math.degrees(limits.max_joint_delta_rad):.1f}"
             f" deg per step), the arm is near a singularity; jog the joints instead"
         )
     if _pose_error(forward(best), target) > limits.tolerance_m:
-        raise SafetyError(f"step {axis}{step.metres:+.3f} m refused: IK check failed")
+        raise SafetyError(f"{what} refused: IK check failed")
     return JointTarget(best)

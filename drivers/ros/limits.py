@@ -12,13 +12,10 @@ from dataclasses import dataclass, field
 
 from edge.commands import UR3_JOINTS
 from edge.errors import ConfigError, SafetyError
+from edge.kinematics import CUBIC_PEAK_FACTOR
 
 TWO_PI = 2.0 * math.pi
 
-# A single-point JointTrajectory with zero end velocity is interpolated by the controller as a
-# cubic from the current state; a cubic with zero velocity at both ends peaks at 1.5 times the
-# mean velocity. Durations are stretched by this factor so the peak, not the mean, is in limits.
-CUBIC_PEAK_FACTOR = 1.5
 
 
 @dataclass(frozen=True)
