@@ -81,6 +81,11 @@ def _death_signal_hook() -> Any:
     return hook
 
 
+# After a helper ended its output readers are at end of file within milliseconds; a grandchild
+# that holds the pipes open keeps them reading, and is not waited for longer than this.
+READERS_JOIN_S = 1.0
+
+
 class Subprocess:
     """A helper process whose stdout lines are read by a thread; terminated on ``close``."""
 
@@ -96,10 +101,14 @@ class Subprocess:
             )
         except OSError as exc:
             raise DeviceError(f"cannot start {name} ({' '.join(argv)}): {exc}") from None
-        threading.Thread(target=self._read, args=(self.proc.stdout, True), daemon=True,
-                         name=f"{name}-stdout").start()
-        threading.Thread(target=self._read, args=(self.proc.stderr, False), daemon=True,
-                         name=f"{name}-stderr").start()
+        self._readers = [
+            threading.Thread(target=self._read, args=(self.proc.stdout, True), daemon=True,
+                             name=f"{name}-stdout"),
+            threading.Thread(target=self._read, args=(self.proc.stderr, False), daemon=True,
+                             name=f"{name}-stderr"),
+        ]
+        for reader in self._readers:
+            reader.start()
 
     def _read(self, stream: IO[str] | None, is_stdout: bool) -> None:
         assert stream is not None
@@ -151,7 +160,8 @@ class Subprocess:
                 if self.stderr_tail else "")
 
     def close(self, timeout_s: float = 3.0) -> None:
-        """SIGTERM, then SIGKILL after ``timeout_s``; blocks at most about 2 x ``timeout_s``."""
+        """SIGTERM, then SIGKILL after ``timeout_s``, then the pipes closed once their readers
+        are done; blocks at most about 2 x ``timeout_s`` + ``READERS_JOIN_S``."""
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -159,6 +169,14 @@ class Subprocess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout_s)
+        # The readers end at the pipes' end of file (a grandchild holding them open keeps them
+        # going: they are daemons, and the pipes are then left to them).
+        deadline = time.monotonic() + READERS_JOIN_S
+        for reader in self._readers:
+            reader.join(max(0.0, deadline - time.monotonic()))
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None and not any(r.is_alive() for r in self._readers):
+                stream.close()
 
 
 def describe_sim_robots(stats: Path) -> str:

@@ -324,6 +324,7 @@ class GripperFeedback:
     t_sent_ns: int
     done: bool
     detail: str = ""
+    failed: bool = False  # the goal was not accepted: the gripper did not move
 
 
 @dataclass(frozen=True)
@@ -401,6 +402,11 @@ class FetchTask:
         command, self._pending = self._pending, None
         if status != "sent" and not isinstance(command, Stop):
             self._abort(t_ns, f"{command_to_dict(command)} {status} by the node: {detail}")
+
+    def take_events(self) -> list[TaskEvent]:
+        """The events since the last ``tick`` (an ``outcome`` may add one)."""
+        events, self._events = self._events, []
+        return events
 
     def reset(self, t_ns: int) -> None:
         """Leave ``aborted`` for ``idle`` (an operator has made the cell safe)."""
@@ -515,7 +521,12 @@ class FetchTask:
                                     f" {_rounded(joints)}) not reached")
                 return None
             if step.kind == "grip":
-                if gripper is not None and gripper.done and gripper.t_sent_ns >= step.sent_ns:
+                answered = (gripper is not None and gripper.done
+                            and gripper.t_sent_ns >= step.sent_ns)
+                if answered and gripper is not None and gripper.failed:
+                    self._abort(t_ns, f"gripper goal {step.value.position:g}: {gripper.detail}")
+                    return None
+                if answered and gripper is not None:
                     self._events.append(TaskEvent(t_ns, self.stage, "gripper", gripper.detail,
                                                   {"position": step.value.position}))
                     self._steps.pop(0)

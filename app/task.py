@@ -1,0 +1,188 @@
+"""The fetch-and-deliver task (``edge.task``) carried over the ROS node.
+
+``TaskRunner`` ticks a ``FetchTask`` at ``TICK_HZ`` in a thread of its own (``task-runner``):
+each tick it reads the UR3's joints and the gripper's last goal from the node
+(``drivers.ros.node.EdgeRosNode``: ``joint_positions``, ``gripper_status``), sends the command
+the task asks for through ``publish`` (so every step goes through the node's supervisor, its
+limits and its refusals, as a gesture's command does) and answers the task with the outcome,
+and publishes every task event as JSON (``"type": "task"``) on the events topic. While the arm
+works, each tick is the node's heartbeat: the task, not a gesture stream, is then what decides
+the arm's motion, and a runner that stops ticking lets the node's watchdog hold the arm.
+
+Observations (the recogniser's label, the hand's position in the base frame) come in through
+``observe`` from any thread; ``TaskSink`` is the pipeline's sink that hands them on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from app.launch import Subprocess, sim_robots_argv
+from app.run import ROBOTS_READY_TIMEOUT_S
+from drivers.ros.config import node_config
+from edge.decision import Decision
+from edge.errors import ConfigError, DeviceError
+from edge.task import FetchTask, GripperFeedback, TaskEvent, TaskPlanner, TaskSettings
+
+#: The task's tick rate: a step of the node's shortest 0.1 s is seen arriving within 20 ms,
+#: and the node's /joint_states reader holds the newest of the UR3's 125 Hz samples.
+TICK_HZ = 50.0
+
+
+def task_planner(settings: TaskSettings, step_limits: Any, arm_limits: Any) -> TaskPlanner:
+    """The planner for a profile's ``[task]``: its ``[arm]`` step limits tightened to the node's
+    (``ArmLimits``: step limit, position margin) and the node's shortest step duration."""
+    limits = step_limits.within(arm_limits.max_step_rad, arm_limits.position_margin_rad)
+    return TaskPlanner(settings, limits, arm_limits.min_duration_s)
+
+
+def fetch_task(profile: Any, arm_limits: Any) -> FetchTask:
+    """The profile's task; ``ConfigError`` when it has no ``[task]`` table."""
+    if profile.task is None:
+        raise ConfigError(f"profile {profile.path.name} has no [task] table; see"
+                          " profiles/dev-camera-task.toml")
+    return FetchTask(profile.task, task_planner(profile.task, profile.arm.step_limits(),
+                                                arm_limits))
+
+
+def gripper_feedback(status: Mapping[str, Any]) -> GripperFeedback | None:
+    """The task's view of ``EdgeRosNode.gripper_status()``: None before the first goal; done
+    when the goal has a result or was not accepted (then with the reason)."""
+    if "t_sent_ns" not in status:
+        return None
+    result = status.get("result")
+    if status.get("accepted") is False:
+        return GripperFeedback(int(status["t_sent_ns"]), True, "goal rejected", failed=True)
+    if result is None:
+        return GripperFeedback(int(status["t_sent_ns"]), False)
+    detail = (f"at {result['position']:.3f} rad, reached_goal {result['reached_goal']},"
+              f" stalled {result['stalled']}")
+    return GripperFeedback(int(status["t_sent_ns"]), True, detail)
+
+
+@contextlib.contextmanager
+def simulated_cell(profile: Any, stats: Path | None,
+                   sim_args: Sequence[str] = ()) -> Iterator[Any]:
+    """The profile's simulated robots (``edge-sim-robots``, one process each, ``sim_args``
+    added) and a started ``EdgeRosNode`` that has heard from every one of them.
+
+    Blocks until then, at most ``ROBOTS_READY_TIMEOUT_S`` twice (``DeviceTimeoutError``). On
+    exit the node closes (stopping the robots), then the simulators (up to 10 s each way),
+    which write ``stats`` as they end.
+    """
+    from drivers.ros.node import EdgeRosNode
+
+    robots = Subprocess("edge-sim-robots", [*sim_robots_argv(profile, stats), *sim_args])
+    node = EdgeRosNode(node_config(profile.robots, profile.topics))
+    try:
+        node.start()
+        robots.wait_line("READY", ROBOTS_READY_TIMEOUT_S)
+        node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
+        yield node
+    finally:
+        node.close()
+        robots.close(timeout_s=10.0)
+
+
+class TaskRunner:
+    """Ticks ``task`` over ``node`` (an ``EdgeRosNode`` or anything with its ``publish``,
+    ``joint_positions``, ``gripper_status``, ``heartbeat``, ``report_event`` and ``stop``).
+
+    ``start`` starts the thread; ``close`` stops it (a bounded join, ``join_timeout_s``).
+    ``on_event`` is called with each event (from the runner's thread; it must not block).
+    A failure inside a tick stops the robots and the runner and is kept in ``failure``.
+    """
+
+    def __init__(self, task: FetchTask, node: Any, *, rate_hz: float = TICK_HZ,
+                 clock: Callable[[], int] = time.monotonic_ns,
+                 on_event: Callable[[TaskEvent], None] | None = None,
+                 join_timeout_s: float = 2.0) -> None:
+        self.task = task
+        self.node = node
+        self.period_s = 1.0 / rate_hz
+        self.clock = clock
+        self.on_event = on_event
+        self.join_timeout_s = join_timeout_s
+        self.failure: BaseException | None = None
+        self._lock = threading.Lock()  # the task is not thread-safe: observe vs tick
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> TaskRunner:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def observe(self, label: str | None, hand: Sequence[float] | None,
+                t_ns: int | None = None) -> None:
+        """One recogniser result (any thread; never blocks longer than a tick)."""
+        with self._lock:
+            self.task.observe(label, hand, self.clock() if t_ns is None else t_ns)
+
+    def reset(self) -> None:
+        with self._lock:
+            self.task.reset(self.clock())
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="task-runner", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join(self.join_timeout_s)
+            if self._thread.is_alive():
+                raise DeviceError(f"the task runner did not stop within {self.join_timeout_s} s")
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._done.is_set():
+            try:
+                self.tick_once()
+            except Exception as exc:  # a bug must not leave the arm moving unattended
+                self.failure = exc
+                self.node.stop(f"task runner failed: {type(exc).__name__}: {exc}")
+                return
+            next_t += self.period_s
+            self._done.wait(max(0.0, next_t - time.monotonic()))
+
+    def tick_once(self) -> None:
+        """One tick: the task's command to the node, its outcome back, its events out."""
+        joints = self.node.joint_positions
+        gripper = gripper_feedback(self.node.gripper_status())
+        with self._lock:
+            now = self.clock()
+            tick = self.task.tick(now, joints, gripper)
+            if tick.command is not None:
+                outcome = self.node.publish(tick.command)
+                self.task.outcome(outcome.status, outcome.detail, self.clock())
+            elif self.task.busy:
+                self.node.heartbeat()
+            events = [*tick.events, *self.task.take_events()]
+        for event in events:
+            self.node.report_event(event.to_json())
+            if self.on_event is not None:
+                self.on_event(event)
+
+
+class TaskSink:
+    """The pipeline's sink for a task: each decision's gesture, with the hand's position
+    ``hand_of(decision)`` gives (base frame, m; None when no hand is seen), to the runner; the
+    decision itself on to ``inner`` (which reports it and keeps the node's watchdog fed)."""
+
+    def __init__(self, runner: TaskRunner, inner: Any,
+                 hand_of: Callable[[Decision], Sequence[float] | None]) -> None:
+        self.runner = runner
+        self.inner = inner
+        self.hand_of = hand_of
+
+    def send(self, decision: Decision) -> None:
+        self.runner.observe(decision.gesture, self.hand_of(decision), decision.t_ns)
+        self.inner.send(decision)

@@ -1,0 +1,192 @@
+"""End to end, the fetch-and-deliver task (issue 18 section 3) on the simulated UR3 and Robotiq.
+
+The robots run in their own processes (``edge-sim-robots``, real rclpy and Fast DDS between
+them and this process); the runtime here is ``profiles/dev-camera-task.toml``'s task
+(``app.task.TaskRunner`` over the ROS node), fed by a test-side recogniser that reports a
+gesture and the hand's position 30 times a second, as the camera pipeline would. The gripper
+simulator has an object between its fingers, so closing stalls on it. The arm's own
+``/joint_states`` (its 125 Hz samples, with the velocities it moved at) and the robots' records
+are checked: the TCP reaches the pick position, the gripper closes there, the TCP comes down
+over the hand and the gripper opens above it, the approach is vertical, and the tool never
+moves faster than 0.5 m/s; then an object out of reach is a refusal on the events topic and
+the arm does not move.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from test_e2e_run import ros_probe
+
+from app.profile import load_profile
+from app.task import TaskRunner, fetch_task, simulated_cell
+from edge.task import MAX_TCP_SPEED_M_S, TaskEvent, TaskObject
+
+REPO = Path(__file__).resolve().parents[1]
+PROFILE = REPO / "profiles" / "dev-camera-task.toml"
+CLOSED_RAD = 0.7929
+HAND = (-0.30, -0.15, 0.05)  # an open palm held out beside the table (base frame, m)
+FAR = (-0.60, 0.30, 0.03)  # 67 cm from the base axis: beyond the UR3's reach
+# The arm settles a step to within the task's settle_rad (2 mrad): about 1 mm at the tool.
+ARRIVAL_TOL_M = 2e-3
+# Lateral wander of a vertical descent: the descent starts from a step settled to 2 mrad and
+# each 2.7 cm step is a joint-space cubic between two points of the line (sub-millimetre bow).
+DESCENT_TOL_M = 5e-3
+# A velocity sample is the arm's step over its tick; ticks late under load show as a larger
+# step over a longer tick, so the speed is exact in the simulator's own time up to rounding.
+SPEED_TOL_M_S = 1e-3
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def wait_for(what: str, condition: Callable[[], bool], deadline_s: float) -> None:
+    deadline = time.monotonic() + deadline_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"{what}: not within {deadline_s:g} s")
+        time.sleep(0.02)
+
+
+class Recogniser(threading.Thread):
+    """Reports ``label`` and the hand at 30 Hz until told otherwise (``show``)."""
+
+    def __init__(self, runner: TaskRunner) -> None:
+        super().__init__(name="fake-recogniser", daemon=True)
+        self.runner = runner
+        self.label: str | None = None
+        self.hand: tuple[float, ...] | None = None
+        self.done = threading.Event()
+
+    def show(self, label: str | None, hand: tuple[float, ...] | None) -> None:
+        self.label, self.hand = label, hand
+
+    def run(self) -> None:
+        while not self.done.wait(1 / 30):
+            self.runner.observe(self.label, self.hand)
+
+
+def test_a_gesture_fetches_its_object_into_the_hand_and_an_unreachable_one_moves_nothing(
+        tmp_path: Path) -> None:
+    profile = load_profile(PROFILE)
+    assert profile.task is not None
+    task_settings = dataclasses.replace(profile.task, objects={
+        **profile.task.objects, "far": TaskObject("crate", FAR)})
+    profile = dataclasses.replace(profile, task=task_settings)
+    bowl = np.asarray(task_settings.objects["closed_fist"].pick)
+    release = np.add(HAND, [0.0, 0.0, task_settings.hand_clearance_m])
+
+    samples: list[tuple[list[float], list[float]]] = []  # (positions, velocities)
+    published: list[dict[str, Any]] = []
+
+    def subscribe(node: Any) -> None:
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import String
+
+        from drivers.ros import qos
+
+        node.create_subscription(
+            JointState, profile.topics.joint_states,
+            lambda m: samples.append((list(m.position), list(m.velocity))), qos.SENSOR_DATA)
+        node.create_subscription(
+            String, profile.topics.events, lambda m: published.append(json.loads(m.data)),
+            qos.EVENTS)
+
+    # Each event with the TCP when it happened and how many joint states had come by then.
+    events: list[tuple[TaskEvent, np.ndarray, int]] = []
+    stats = tmp_path / "robots.json"
+    with ros_probe("e2e_task_probe", subscribe), \
+            simulated_cell(profile, stats, ["--gripper-object-at", "150"]) as node:
+        task = fetch_task(profile, node.config.arm_limits)
+        planner = task.planner
+
+        def on_event(event: TaskEvent) -> None:
+            events.append((event, planner.tcp(node.joint_positions), len(samples)))
+
+        wait_for("the probe's events subscription matched",
+                 lambda: node.node.count_subscribers(profile.topics.events) >= 1, 20.0)
+        with TaskRunner(task, node, on_event=on_event) as runner:
+            fake = Recogniser(runner)
+            fake.start()
+            fake.show("closed_fist", HAND)
+            wait_for("the grasp started", lambda: any(
+                e.kind == "stage" and e.stage == "grasp" for e, *_ in events), 10.0)
+            fake.show(None, HAND)  # the fist opens into a palm held out for the bowl
+            wait_for("the bowl delivered", lambda: any(
+                e.kind in ("done", "aborted") for e, *_ in events), 40.0)
+            assert runner.failure is None
+            sent_before = node.counts()["trajectories"]
+            kinds = [f"{e.kind}:{e.stage.value}" for e, *_ in events]
+            assert kinds == ["stage:recognised", "stage:wait", "stage:grasp", "gripper:grasp",
+                             "stage:deliver", "gripper:deliver", "stage:home", "done:idle"], \
+                [e.to_json() for e, *_ in events]
+            done = len(samples)
+
+            fake.show("far", HAND)
+            wait_for("the crate refused", lambda: any(e.kind == "refused" for e, *_ in events),
+                     10.0)
+            refused = next(e for e, *_ in events if e.kind == "refused")
+            fake.show(None, HAND)
+            # The arm stands still after the refusal: 50 more samples of it (0.4 s at 125 Hz).
+            after = len(samples)
+            wait_for("joint states after the refusal", lambda: len(samples) >= after + 50, 10.0)
+            wait_for("the refusal on the events topic", lambda: any(
+                p.get("type") == "task" and p.get("kind") == "refused" for p in published), 5.0)
+            fake.done.set()
+            fake.join(2.0)
+        assert node.counts()["trajectories"] == sent_before
+        assert node.counts()["refused"] == 0 and node.counts()["clamped"] == 0
+
+    # The delivery: closed at the bowl's pick position, opened at the clearance above the hand.
+    by_kind = {(e.kind, e.stage.value): (tcp, n) for e, tcp, n in events}
+    assert np.linalg.norm(by_kind[("gripper", "grasp")][0] - bowl) <= ARRIVAL_TOL_M
+    assert np.linalg.norm(by_kind[("gripper", "deliver")][0] - release) <= ARRIVAL_TOL_M
+    delivery = task.deliveries[0]
+    assert delivery["object"] == "bowl" and delivery["delivery_s"] > 0
+    print(f"\ndelivery {delivery['delivery_s']} s (gesture seen -> gripper open), cycle"
+          f" {delivery['cycle_s']} s (-> home), {len(samples)} joint states")
+
+    # The executed motion, from the arm's own samples: tool speed, vertical approaches.
+    moving = [(np.asarray(q), np.asarray(v)) for q, v in samples[:done] if any(v)]
+    assert len(moving) > 200, "the probe saw the arm move"
+    h = 1e-5
+    speeds = [float(np.linalg.norm(planner.tcp(q + v * h) - planner.tcp(q)) / h)
+              for q, v in moving]
+    assert max(speeds) <= MAX_TCP_SPEED_M_S + SPEED_TOL_M_S, max(speeds)
+    print(f"tool speed at most {max(speeds):.3f} m/s over {len(moving)} moving samples")
+    tcp = np.array([planner.tcp(q) for q, _ in samples[:done]])
+    for stage, target in (("grasp", bowl), ("deliver", release)):
+        # From where the tool is over its target at the hover height to the gripper's answer,
+        # it goes straight down.
+        leg = tcp[by_kind[("stage", stage)][1]:by_kind[("gripper", stage)][1]]
+        hover = np.add(target, [0.0, 0.0, task_settings.approach_m])
+        at = np.flatnonzero(np.linalg.norm(leg - hover, axis=1) <= ARRIVAL_TOL_M)
+        assert len(at) > 0, f"{stage}: the tool never came to {hover.round(3)}"
+        descent = leg[at[0]:]
+        assert descent[-1, 2] == pytest.approx(target[2], abs=ARRIVAL_TOL_M)
+        side = np.linalg.norm(descent[:, :2] - target[:2], axis=1)
+        assert float(side.max()) <= DESCENT_TOL_M, f"{stage}: the approach is straight down"
+    assert min(tcp[:, 2]) >= bowl[2] - ARRIVAL_TOL_M  # never below the object
+
+    # The refusal: said why, nothing moved.
+    assert "crate" in refused.detail or refused.data["object"] == "crate"
+    assert "beyond the 500 mm reach" in refused.detail
+    still = np.array([q for q, _ in samples[after:]])
+    assert np.abs(still - still[0]).max() < 1e-9
+    assert np.abs(still[0] - np.asarray(task_settings.home)).max() < task_settings.settle_rad
+
+    robots = json.loads(stats.read_text())
+    assert robots["violations"] == 0
+    goals = [(g["goal_rad"], g["stalled"]) for g in robots["robotiq"]["history"]]
+    assert goals == [(CLOSED_RAD, True), (0.0, False)], goals  # closed on the bowl, opened
+    # What the arm received: the task's steps, and the hold the node sends as it closes.
+    assert robots["ur3"]["trajectories"] == sent_before + 1
+    assert np.abs(np.subtract(robots["ur3"]["positions"], task_settings.home)).max() < \
+        task_settings.settle_rad
