@@ -81,6 +81,8 @@ def _death_signal_hook() -> Any:
     return hook
 
 
+# edge-sim-robots starts one process per robot, each importing rclpy (1-3 s on 2 cores).
+ROBOTS_READY_TIMEOUT_S = 40.0
 # After a helper ended its output readers are at end of file within milliseconds; a grandchild
 # that holds the pipes open keeps them reading, and is not waited for longer than this.
 READERS_JOIN_S = 1.0

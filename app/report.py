@@ -93,6 +93,15 @@ class Reporter:
             if self.events is not None:
                 self.events.write(json.dumps({"type": kind, "t_ns": now, **info}) + "\n")
 
+    def on_task(self, event: Any) -> None:
+        """A line and an ``--events`` record (``type`` "task") per event of the fetch-and-deliver
+        task (``edge.task.TaskEvent``), printed even with ``--quiet``: each moves or stops the
+        arm."""
+        record = event.to_json()
+        info = {k: v for k, v in record.items() if k not in ("type", "t_ns")}
+        self._line_and_event(event.t_ns, f"task {record['stage']} {record['kind']}:"
+                             f" {record['detail']}", "task", info)
+
     def on_refused(self, decision: Decision, error: SafetyError) -> None:
         with self.lock:
             self.refused[id(decision)] = str(error)

@@ -55,6 +55,7 @@ import numpy as np
 from app.affinity import parse_cores, pin_to_cores, use_realtime
 from app.doctor import Needs, NotReadyError, failures, preflight
 from app.launch import (
+    ROBOTS_READY_TIMEOUT_S,
     Subprocess,
     describe_sim_robots,
     prepare_script,
@@ -65,6 +66,7 @@ from app.profile import Profile, check_model_fits_sensor, load_profile
 from app.report import Reporter
 from app.signals import Interrupted, signals_raise
 from app.startup import StartupTrace
+from app.task import HandLocator, TaskRunner, TaskSink, fetch_task
 from app.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
 from app.view import LiveView, RerunLogger, ViewSink, start_view, stop_view
 from drivers.ros import distro as ros_distro
@@ -91,8 +93,6 @@ from edge.sentences import SentenceEvent, SentenceLayer, SentenceSink, Speaker
 
 # How long the simulator may take to print READY (it imports bumble and opens a socket).
 SIM_READY_TIMEOUT_S = 20.0
-# edge-sim-robots starts one process per robot, each importing rclpy (1-3 s on 2 cores).
-ROBOTS_READY_TIMEOUT_S = 40.0
 # After the replay ends, the windows still in flight get this long to reach the robots.
 END_TAIL_S = 0.5
 EXIT_USER, EXIT_RUNTIME, EXIT_SIGNAL = 2, 1, 130
@@ -429,6 +429,10 @@ def _run(args: argparse.Namespace) -> int:
     check_decision = getattr(model.classifier, "check_decision", None)
     if callable(check_decision):
         check_decision(decision_cfg)  # a recogniser that decides itself (the MHI's) refuses
+    # The fetch-and-deliver task (issue 18): its hand locator fails now on a missing
+    # calibration or a model that finds no hand, before any helper starts.
+    locate_hand = _task_hand_locator(profile, model, args.no_robots)
+    task_runner: TaskRunner | None = None
     # While spelling, a sign's own command never leaves the pipeline (a stop does).
     mapper = profile.mapper(stops_only=profile.signs_only)
     # Built before anything starts, so a bad codebook or confusion file fails first.
@@ -517,6 +521,10 @@ def _run(args: argparse.Namespace) -> int:
                 node.wait_for_robots(timeout_s=ROBOTS_READY_TIMEOUT_S)
                 trace.mark("robots_discovered")
                 sink = RosSink(node, profile.arm.step_limits())
+                if locate_hand is not None:
+                    # The task moves the arm; the gestures (and the hand) only feed it.
+                    task_runner = TaskRunner(fetch_task(profile, node.config.arm_limits), node)
+                    sink = TaskSink(task_runner, sink, locate_hand)
 
             acquisition: Acquisition
             if ring is not None:
@@ -557,6 +565,9 @@ def _run(args: argparse.Namespace) -> int:
             if recorder is not None:
                 sink = BesideSinks(sink, [recorder])
             on_decision = _first_decision_traced(reporter, trace, args.startup_trace)
+            if task_runner is not None:
+                task_runner.on_event = reporter.on_task
+                task_runner.start()
             pipeline = Pipeline(
                 acquisition, model.classifier, DecisionLayer(decision_cfg), mapper, sink,
                 queue_depth=profile.pipeline.queue_depth,
@@ -605,6 +616,8 @@ def _run(args: argparse.Namespace) -> int:
             if view is not None:
                 steps.append(("view stop", lambda: None if stop_view(*view)
                               else alive.append("edge-view")))
+            if task_runner is not None:
+                steps.append(("task runner stop", task_runner.close))
             if node is not None:
                 steps.append(("ROS node close", node.close))
             if recorder is not None:
@@ -650,6 +663,28 @@ def _run(args: argparse.Namespace) -> int:
         sys.stdout.write(reporter.summary(pipeline.stats.as_dict(), extra))
         sys.stdout.flush()
     return status
+
+
+def _task_hand_locator(profile: Profile, model: ModelInfo,
+                       no_robots: bool) -> HandLocator | None:
+    """The hand locator of a profile with a ``[task]`` (None without one); ``ConfigError``
+    when the task cannot run: no arm and gripper, ``--no-robots``, no camera calibration, or
+    a model that finds no hand."""
+    task = profile.task
+    if task is None:
+        return None
+    targets = profile.robots.targets
+    if no_robots or "ur3" not in targets or "gripper" not in targets:
+        raise ConfigError(
+            f"{profile.path.name}: [task] fetches objects with the UR3 and its gripper; it needs"
+            f" robots.targets with 'ur3' and 'gripper' (has {list(targets)})"
+            + (" and cannot run with --no-robots" if no_robots else ""))
+    size = (getattr(profile.sensor, "width", 0), getattr(profile.sensor, "height", 0))
+    if profile.sensor.kind != "camera" or not all(size):
+        raise ConfigError(f"{profile.path.name}: [task] finds the hand in camera frames; the"
+                          f" sensor is {profile.sensor.kind!r}")
+    return HandLocator(model.classifier, profile.resolve(task.calibration), size,
+                       task.palm_width_m)
 
 
 def _start_view(port: int, profile: Profile, model: ModelInfo, ring: SampleRing | None,

@@ -22,11 +22,15 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from app.launch import Subprocess, sim_robots_argv
-from app.run import ROBOTS_READY_TIMEOUT_S
+import cv2
+import numpy as np
+
+from app.launch import ROBOTS_READY_TIMEOUT_S, Subprocess, sim_robots_argv
 from drivers.ros.config import node_config
 from edge.decision import Decision
 from edge.errors import ConfigError, DeviceError
+from edge.handeye import load_calibration
+from edge.handpose import hand_pose
 from edge.task import FetchTask, GripperFeedback, TaskEvent, TaskPlanner, TaskSettings
 
 #: The task's tick rate: a step of the node's shortest 0.1 s is seen arriving within 20 ms,
@@ -170,6 +174,45 @@ class TaskRunner:
             self.node.report_event(event.to_json())
             if self.on_event is not None:
                 self.on_event(event)
+
+
+class HandLocator:
+    """The hand's position in the robot base frame from a hand recogniser's newest hand.
+
+    ``recogniser.last_hand`` is the hand of the newest frame (``edge.hand_models`` keeps the
+    pair (frame, hand), ``edge.image_models`` the hand alone; None: no hand in view). Its
+    landmarks are undistorted with the calibration's distortion, then ``edge.handpose.
+    hand_pose`` (palm width, the calibration's intrinsics scaled to ``frame_size``) through the
+    calibration's camera-to-base transform. Never blocks (about 0.1 ms).
+    """
+
+    def __init__(self, recogniser: Any, calibration: Path, frame_size: tuple[int, int],
+                 palm_width_m: float) -> None:
+        if not hasattr(recogniser, "last_hand"):
+            raise ConfigError(
+                f"the task needs the hand's position, and the model's recogniser"
+                f" ({type(recogniser).__name__}) finds no hand; use a hand-landmark model"
+                " (models/hand-shape)")
+        intrinsics, self.dist, self.base_T_camera = load_calibration(calibration)
+        self.intrinsics = intrinsics.scaled(*frame_size)
+        self.recogniser = recogniser
+        self.palm_width_m = palm_width_m
+
+    def __call__(self, decision: Decision | None = None) -> np.ndarray | None:
+        found = self.recogniser.last_hand
+        hand = found[1] if isinstance(found, tuple) else found
+        if hand is None:
+            return None
+        landmarks = np.array(hand.landmarks, dtype=np.float64)
+        k = self.intrinsics.matrix
+        landmarks[:, :2] = cv2.undistortPoints(
+            landmarks[:, None, :2], k, self.dist, P=k).reshape(-1, 2)
+        try:
+            pose = hand_pose(landmarks, self.intrinsics, handedness=hand.handedness,
+                             palm_width_m=self.palm_width_m, base_from_camera=self.base_T_camera)
+        except ValueError:  # a palm seen edge-on or too small to measure: no position
+            return None
+        return np.asarray(pose.position)
 
 
 class TaskSink:

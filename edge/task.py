@@ -125,6 +125,11 @@ class TaskSettings:
     settle_rad: float = 0.002
     #: Labels that abort the task at any stage (a stop gesture).
     abort_labels: tuple[str, ...] = ()
+    # Where the hand is (edge-run): the camera calibration edge-calibrate-camera wrote
+    # (relative to the profile's folder) and the user's palm width (index to little finger
+    # base; the distance to the hand is proportional to it, edge.handpose).
+    calibration: str = "camera-calibration.json"
+    palm_width_m: float = 0.08
 
     def __post_init__(self) -> None:
         _require("task.objects", bool(self.objects), self.objects,
@@ -145,6 +150,8 @@ class TaskSettings:
         for name in ("move_timeout_s", "grip_timeout_s", "hand_max_age_s", "hand_wait_s"):
             value = getattr(self, name)
             _require(f"task.{name}", 0.0 < value <= 60.0, value, "0 .. 60 s")
+        _require("task.palm_width_m", 0.04 <= self.palm_width_m <= 0.15, self.palm_width_m,
+                 "0.04 .. 0.15 m (an adult's is about 0.07 .. 0.09 m)")
         _require("task.settle_rad", 1e-4 <= self.settle_rad <= 0.05, self.settle_rad,
                  "0.0001 .. 0.05 rad")
         clash = sorted(set(self.abort_labels) & set(self.objects))
