@@ -157,3 +157,19 @@ def test_edge_run_refuses_a_task_without_its_calibration_naming_the_file(tmp_pat
         'manifest = "../', f'manifest = "{REPO}/'))
     assert_clean_error(run_cli("--profile", str(other)), "needs robots.targets with 'ur3' and"
                                                          " 'gripper' (has ['base'])")
+
+
+@pytest.mark.parametrize("name", ["dev-camera-task", "rpi4-camera-task"])
+def test_the_task_profiles_load_with_their_model_and_map_the_papers_gestures(name: str) -> None:
+    from app.profile import load_profile
+    from app.run import load_model
+
+    profile = load_profile(REPO / "profiles" / f"{name}.toml")
+    model = load_model(profile)  # runs the chain once on a black frame of the camera's size
+    assert profile.decision_config(model.labels).labels == model.labels
+    assert hasattr(model.classifier, "last_hand")  # the hand locator's source
+    assert profile.task is not None and profile.mapper().actions.get("closed_fist") is None
+    objects = {label: o.name for label, o in profile.task.objects.items()}
+    assert objects == {"closed_fist": "bowl", "pointing": "banana", "waving": "can",
+                       "beckoning": "cup"}
+    assert {"closed_fist", "pointing"} <= set(model.labels)  # the static ones, usable now
