@@ -216,9 +216,11 @@ class HandLocator:
 
 
 class TaskSink:
-    """The pipeline's sink for a task: each decision's gesture, with the hand's position
-    ``hand_of(decision)`` gives (base frame, m; None when no hand is seen), to the runner; the
-    decision itself on to ``inner`` (which reports it and keeps the node's watchdog fed)."""
+    """The pipeline's sink for a task: each decision's accepted gesture (``Decision.accepted``:
+    voted over the decision window and above the threshold, not one frame's best class), with
+    the hand's position ``hand_of(decision)`` gives (base frame, m; None when no hand is
+    seen), to the runner; the decision itself on to ``inner`` (which reports it and keeps the
+    node's watchdog fed)."""
 
     def __init__(self, runner: TaskRunner, inner: Any,
                  hand_of: Callable[[Decision], Sequence[float] | None]) -> None:
@@ -227,5 +229,60 @@ class TaskSink:
         self.hand_of = hand_of
 
     def send(self, decision: Decision) -> None:
-        self.runner.observe(decision.gesture, self.hand_of(decision), decision.t_ns)
+        self.runner.observe(decision.accepted, self.hand_of(decision), decision.t_ns)
         self.inner.send(decision)
+
+
+class GestureFeed:
+    """Reports gestures and a hand position to a ``TaskRunner`` at ``fps``, as a recogniser
+    of a camera at that rate would, from a thread of its own (``gesture-feed``).
+
+    ``show(label, hand)`` reports that pair on every frame from now on; ``play(labels, hand,
+    then)`` reports one label of ``labels`` a frame, then ``then`` (a label) from the end on.
+    For the trials command and the tests: the runner cannot tell it from ``TaskSink``.
+    """
+
+    def __init__(self, runner: TaskRunner, fps: float = 30.0) -> None:
+        self.runner = runner
+        self.period_s = 1.0 / fps
+        self._lock = threading.Lock()
+        self._script: list[str | None] = []
+        self._label: str | None = None
+        self._hand: Sequence[float] | None = None
+        self._done = threading.Event()
+        self._played = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gesture-feed", daemon=True)
+
+    def __enter__(self) -> GestureFeed:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join(2.0)
+
+    def show(self, label: str | None, hand: Sequence[float] | None) -> None:
+        with self._lock:
+            self._script, self._label, self._hand = [], label, hand
+
+    def play(self, labels: Sequence[str | None], hand: Sequence[float] | None,
+             then: str | None = None) -> None:
+        with self._lock:
+            self._script, self._label, self._hand = list(labels), then, hand
+            self._played.clear()
+
+    def wait_played(self, timeout_s: float) -> bool:
+        """Block until the last ``play``'s labels are all out (at most ``timeout_s``)."""
+        return self._played.wait(timeout_s)
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._done.is_set():
+            with self._lock:
+                label = self._script.pop(0) if self._script else self._label
+                if not self._script:
+                    self._played.set()
+                hand = self._hand
+            self.runner.observe(label, hand)
+            next_t += self.period_s
+            self._done.wait(max(0.0, next_t - time.monotonic()))

@@ -2,21 +2,20 @@
 
 The robots run in their own processes (``edge-sim-robots``, real rclpy and Fast DDS between
 them and this process); the runtime here is ``profiles/dev-camera-task.toml``'s task
-(``app.task.TaskRunner`` over the ROS node), fed by a test-side recogniser that reports a
-gesture and the hand's position 30 times a second, as the camera pipeline would. The gripper
-simulator has an object between its fingers, so closing stalls on it. The arm's own
-``/joint_states`` (its 125 Hz samples, with the velocities it moved at) and the robots' records
-are checked: the TCP reaches the pick position, the gripper closes there, the TCP comes down
-over the hand and the gripper opens above it, the approach is vertical, and the tool never
-moves faster than 0.5 m/s; then an object out of reach is a refusal on the events topic and
-the arm does not move.
+(``app.task.TaskRunner`` over the ROS node), fed by a test-side recogniser
+(``app.task.GestureFeed``) that reports a gesture and the hand's position 30 times a second,
+as the camera pipeline would. The gripper simulator has an object between its fingers, so
+closing stalls on it. The arm's own ``/joint_states`` (its 125 Hz samples, with the velocities
+it moved at) and the robots' records are checked: the TCP reaches the pick position, the
+gripper closes there, the TCP comes down over the hand and the gripper opens above it, the
+approach is vertical, and the tool never moves faster than 0.5 m/s; then an object out of
+reach is a refusal on the events topic and the arm does not move.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -27,7 +26,7 @@ import pytest
 from test_e2e_run import ros_probe
 
 from app.profile import load_profile
-from app.task import TaskRunner, fetch_task, simulated_cell
+from app.task import GestureFeed, TaskRunner, fetch_task, simulated_cell
 from edge.task import MAX_TCP_SPEED_M_S, TaskEvent, TaskObject
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,24 +52,6 @@ def wait_for(what: str, condition: Callable[[], bool], deadline_s: float) -> Non
         if time.monotonic() > deadline:
             pytest.fail(f"{what}: not within {deadline_s:g} s")
         time.sleep(0.02)
-
-
-class Recogniser(threading.Thread):
-    """Reports ``label`` and the hand at 30 Hz until told otherwise (``show``)."""
-
-    def __init__(self, runner: TaskRunner) -> None:
-        super().__init__(name="fake-recogniser", daemon=True)
-        self.runner = runner
-        self.label: str | None = None
-        self.hand: tuple[float, ...] | None = None
-        self.done = threading.Event()
-
-    def show(self, label: str | None, hand: tuple[float, ...] | None) -> None:
-        self.label, self.hand = label, hand
-
-    def run(self) -> None:
-        while not self.done.wait(1 / 30):
-            self.runner.observe(self.label, self.hand)
 
 
 def test_a_gesture_fetches_its_object_into_the_hand_and_an_unreachable_one_moves_nothing(
@@ -112,9 +93,7 @@ def test_a_gesture_fetches_its_object_into_the_hand_and_an_unreachable_one_moves
 
         wait_for("the probe's events subscription matched",
                  lambda: node.node.count_subscribers(profile.topics.events) >= 1, 20.0)
-        with TaskRunner(task, node, on_event=on_event) as runner:
-            fake = Recogniser(runner)
-            fake.start()
+        with TaskRunner(task, node, on_event=on_event) as runner, GestureFeed(runner) as fake:
             fake.show("closed_fist", HAND)
             wait_for("the grasp started", lambda: any(
                 e.kind == "stage" and e.stage == "grasp" for e, *_ in events), 10.0)
@@ -139,8 +118,6 @@ def test_a_gesture_fetches_its_object_into_the_hand_and_an_unreachable_one_moves
             wait_for("joint states after the refusal", lambda: len(samples) >= after + 50, 10.0)
             wait_for("the refusal on the events topic", lambda: any(
                 p.get("type") == "task" and p.get("kind") == "refused" for p in published), 5.0)
-            fake.done.set()
-            fake.join(2.0)
         assert node.counts()["trajectories"] == sent_before
         assert node.counts()["refused"] == 0 and node.counts()["clamped"] == 0
 

@@ -133,7 +133,8 @@ def test_the_runner_carries_the_task_over_the_node_and_the_sink_feeds_it() -> No
     for _ in range(2000):
         clock["t"] += 20_000_000
         node.t_ns = clock["t"]
-        sink.send(Decision(clock["t"], "fist", 0.9, None, {}))
+        # The window's own best class is noise; the accepted (voted) gesture is what counts.
+        sink.send(Decision(clock["t"], "far", 0.9, None, {}, accepted="fist"))
         runner.tick_once()
         if c.task.deliveries:
             break
