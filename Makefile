@@ -9,7 +9,7 @@ PROFILE ?= profiles/dev-2core.toml
 STAMP   := $(VENV)/.installed
 EXTRAS  := edge,ros,ros-build,ble,export,view,record,dev
 
-.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-smoothed export-mhi export-hands profile profile-camera profile-camera-arm lint clean-venv
+.PHONY: venv device-venv ros-prefix doctor run run-camera test export export-smoothed export-mhi export-hands profile profile-camera profile-camera-arm task-trials lint clean-venv
 
 venv: $(STAMP)
 
@@ -107,6 +107,12 @@ profile-camera: $(STAMP)
 profile-camera-arm: $(STAMP)
 	$(BIN)/edge-render-gestures --seed 3 --clips 22 --out /tmp/mhi-demo
 	$(BIN)/edge-profile --profile profiles/dev-camera-arm.toml --replay /tmp/mhi-demo/replay.toml
+
+# The fetch-and-deliver task (issue 18): 24 held-out hand photos (fist, index finger, open palm)
+# recognised in-process, the task on the simulated UR3 and Robotiq; time per delivery and
+# success into profiles/reports/dev-camera-task.md (about 4 minutes).
+task-trials: $(STAMP)
+	$(PY) -m app.task_trials --profile profiles/dev-camera-task.toml --data $(DATA) --per-class 8 --report profiles/reports/dev-camera-task.md
 
 lint: $(STAMP)
 	$(BIN)/ruff check app edge export firmware_sim drivers tests
