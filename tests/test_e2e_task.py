@@ -10,6 +10,11 @@ it moved at) and the robots' records are checked: the TCP reaches the pick posit
 gripper closes there, the TCP comes down over the hand and the gripper opens above it, the
 approach is vertical, and the tool never moves faster than 0.5 m/s; then an object out of
 reach is a refusal on the events topic and the arm does not move.
+
+The second test runs ``edge-run`` itself as a process on a replay of two real photos (a
+closed fist, then an open palm) through models/hand-shape: the accepted gesture and the hand's
+base-frame position (edge.handpose through a calibration file written here, which puts the
+camera above the table so that the palm is at ``HAND``) drive the task to the same delivery.
 """
 
 from __future__ import annotations
@@ -21,12 +26,19 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
-from test_e2e_run import ros_probe
+from test_e2e_run import edge_run_until, ros_probe
 
 from app.profile import load_profile
+from app.run import load_model
 from app.task import GestureFeed, TaskRunner, fetch_task, simulated_cell
+from drivers.camera.backends import RawFrame
+from drivers.camera.camera import convert
+from drivers.camera.config import ColorOrder
+from edge.handeye import CALIBRATION_FORMAT
+from edge.handpose import CameraIntrinsics, hand_pose
 from edge.task import MAX_TCP_SPEED_M_S, TaskEvent, TaskObject
 
 REPO = Path(__file__).resolve().parents[1]
@@ -167,3 +179,77 @@ def test_a_gesture_fetches_its_object_into_the_hand_and_an_unreachable_one_moves
     assert robots["ur3"]["trajectories"] == sent_before + 1
     assert np.abs(np.subtract(robots["ur3"]["positions"], task_settings.home)).max() < \
         task_settings.settle_rad
+
+
+# ---- edge-run as a process: replayed photos -> hand-shape model -> task -> robots ----------
+
+FIST_PHOTO = "1528664299.56_pic00087.jpg"  # 0 fingers: closed fist -> the bowl
+PALM_PHOTO = "2_pic00027.jpg"  # 5 fingers: an open palm held out for it
+# A pinhole camera for the replayed 640x480 photos (they come from no calibrated camera).
+CAMERA = CameraIntrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+# The camera looks straight down: its x along the base's x, its y along -y, its z along -z.
+DOWN = np.diag([1.0, -1.0, -1.0])
+# The palm's position varies by up to a centimetre from frame to frame (depth from its width).
+HAND_TOL_M = 0.03
+
+
+def hand_in_camera(model: Any, image_bgr: np.ndarray, frames: int = 15) -> tuple[str, np.ndarray]:
+    """The recogniser's class and the palm's mean camera-frame position over ``frames`` frames
+    of one photo, converted as the camera replay converts it."""
+    model.classifier.tracker.reset()
+    positions, label = [], ""
+    for k in range(frames):
+        frame = convert(RawFrame(image_bgr, ColorOrder.BGR, index=k, t_ns=k, label=None),
+                        (CAMERA.width, CAMERA.height), ColorOrder.RGB)
+        label = model.labels[int(np.argmax(model.classifier.predict(frame)))]
+        hand = model.classifier.last_hand[1]
+        if hand is not None:
+            positions.append(hand_pose(hand.landmarks, CAMERA, handedness=hand.handedness,
+                                       palm_width_m=0.08).position)
+    assert positions, "no hand found in the photo"
+    return label, np.mean(positions, axis=0)
+
+
+def test_edge_run_fetches_on_a_replayed_fist_and_delivers_to_the_palm(
+        tmp_path: Path, shared_data: Path) -> None:
+    photos = shared_data / "hand-photos"
+    profile = load_profile(PROFILE)
+    assert profile.task is not None
+    model = load_model(profile)
+    fist, fist_cam = hand_in_camera(model, cv2.imread(str(photos / "images" / FIST_PHOTO)))
+    palm, palm_cam = hand_in_camera(model, cv2.imread(str(photos / "images" / PALM_PHOTO)))
+    if (fist, palm) != ("closed_fist", "open_palm"):
+        pytest.fail(f"models/hand-shape calls the photos {fist!r} and {palm!r} in process, not"
+                    " closed_fist and open_palm: the model changed; choose other photos")
+    # The calibration puts the camera above the table so that the palm is where HAND is.
+    base_T_cam = np.eye(4)
+    base_T_cam[:3, :3] = DOWN
+    base_T_cam[:3, 3] = np.asarray(HAND) - DOWN @ palm_cam
+    (tmp_path / "camera-calibration.json").write_text(json.dumps({
+        "format": CALIBRATION_FORMAT, "image_size": [CAMERA.width, CAMERA.height],
+        "camera_matrix": CAMERA.matrix.tolist(), "dist_coeffs": [0.0] * 5,
+        "base_T_camera": base_T_cam.tolist()}))
+    script = tmp_path / "photos.toml"
+    script.write_text(f'root = "{photos}"\nfps = 15\n'
+                      f'[[segment]]\nfile = "images/{FIST_PHOTO}"\nseconds = 3.0\nlabel = "0"\n'
+                      f'[[segment]]\nfile = "images/{PALM_PHOTO}"\nseconds = 15.0\nlabel = "5"\n')
+    text = PROFILE.read_text().replace('manifest = "../', f'manifest = "{REPO}/')
+    text = text.replace('replay = "camera-demo-script.toml"', f'replay = "{script}"')
+    run_profile = tmp_path / "task.toml"  # the calibration beside it is the one it uses
+    run_profile.write_text(text)
+
+    proc, records, robots = edge_run_until(
+        tmp_path, run_profile, lambda out: "task idle done:" in out or "task aborted" in out,
+        deadline_s=90.0)
+    task = [r for r in records if r.get("type") == "task"]
+    kinds = [f"{r['kind']}:{r['stage']}" for r in task]
+    assert kinds == ["stage:recognised", "stage:wait", "stage:grasp", "gripper:grasp",
+                     "stage:deliver", "gripper:deliver", "stage:home", "done:idle"], \
+        proc.stdout[-3000:]
+    assert task[0]["gesture"] == "closed_fist" and task[-1]["object"] == "bowl"
+    deliver = next(r for r in task if r["kind"] == "stage" and r["stage"] == "deliver")
+    assert np.linalg.norm(np.subtract(deliver["hand"], HAND)) <= HAND_TOL_M, deliver
+    assert robots["violations"] == 0
+    assert [g["goal_rad"] for g in robots["robotiq"]["history"]] == [CLOSED_RAD, 0.0]
+    assert np.abs(np.subtract(robots["ur3"]["positions"], profile.task.home)).max() < \
+        profile.task.settle_rad
