@@ -56,7 +56,8 @@ def fetch_task(profile: Any, arm_limits: Any) -> FetchTask:
 
 def gripper_feedback(status: Mapping[str, Any]) -> GripperFeedback | None:
     """The task's view of ``EdgeRosNode.gripper_status()``: None before the first goal; done
-    when the goal has a result or was not accepted (then with the reason)."""
+    when the goal has a result or was not accepted. Failed when not accepted, or when it ended
+    neither at its position nor stalled on an object (the driver aborted or cancelled it)."""
     if "t_sent_ns" not in status:
         return None
     result = status.get("result")
@@ -66,7 +67,8 @@ def gripper_feedback(status: Mapping[str, Any]) -> GripperFeedback | None:
         return GripperFeedback(int(status["t_sent_ns"]), False)
     detail = (f"at {result['position']:.3f} rad, reached_goal {result['reached_goal']},"
               f" stalled {result['stalled']}")
-    return GripperFeedback(int(status["t_sent_ns"]), True, detail)
+    failed = not (result["reached_goal"] or result["stalled"])
+    return GripperFeedback(int(status["t_sent_ns"]), True, detail, failed=failed)
 
 
 @contextlib.contextmanager

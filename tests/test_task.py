@@ -174,6 +174,7 @@ class FakeCell:
     events: list[dict[str, Any]] = field(default_factory=list)
     gripper: GripperFeedback | None = None
     tcp_at_grip: list[np.ndarray] = field(default_factory=list)
+    gripper_fails: bool = False
 
     def run(self, seconds: float, label: str | None = None,
             hand: Sequence[float] | None = HAND) -> None:
@@ -193,7 +194,8 @@ class FakeCell:
                 self.joints = tick.command.positions
             elif isinstance(tick.command, GripperCommand):
                 self.tcp_at_grip.append(self.task.planner.tcp(self.joints))
-                self.gripper = GripperFeedback(self.t_ns, True, "reached")
+                self.gripper = GripperFeedback(self.t_ns, True, "reached",
+                                               failed=self.gripper_fails)
 
     def kinds(self) -> list[str]:
         return [f"{e['kind']}:{e['stage']}" for e in self.events]
@@ -358,3 +360,12 @@ def test_planning_is_from_where_the_arm_is_and_goes_home_first() -> None:
     speeds = executed_tcp_speeds(p, away, [t.positions for t in first])
     assert max(speeds) <= MAX_TCP_SPEED_M_S
     assert not math.isclose(p.tcp(away)[0], p.tcp(s.home)[0], abs_tol=1e-3)
+
+
+def test_a_gripper_goal_that_fails_aborts_with_a_hold() -> None:
+    c = cell(gripper_fails=True)
+    c.run(0.6, "fist")
+    c.run(2.0, None)
+    assert c.task.stage == Stage.ABORTED and isinstance(c.sent[-1], Stop)
+    assert "gripper goal 1" in c.events[-1]["detail"]
+    assert [g.position for g in c.sent if isinstance(g, GripperCommand)] == [1.0]

@@ -84,6 +84,9 @@ def test_gripper_feedback_reads_the_nodes_goal_record() -> None:
     done = gripper_feedback({"t_sent_ns": 5, "accepted": True, "result": {
         "position": 0.41, "reached_goal": False, "stalled": True}})
     assert done.done and not done.failed and "stalled True" in done.detail
+    aborted = gripper_feedback({"t_sent_ns": 5, "accepted": True, "result": {
+        "position": 0.2, "reached_goal": False, "stalled": False}})
+    assert aborted.done and aborted.failed
 
 
 class FakeNode:
