@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -118,6 +119,9 @@ class TaskRunner:
         self._lock = threading.Lock()  # the task is not thread-safe: observe vs tick
         self._done = threading.Event()
         self._thread: threading.Thread | None = None
+        #: How long each tick's task logic took (ns; planning a delivery is the longest), the
+        #: newest ones; read them after ``close``.
+        self.tick_ns: deque[int] = deque(maxlen=100_000)
 
     def __enter__(self) -> TaskRunner:
         self.start()
@@ -165,7 +169,9 @@ class TaskRunner:
         gripper = gripper_feedback(self.node.gripper_status())
         with self._lock:
             now = self.clock()
+            t0 = time.perf_counter_ns()
             tick = self.task.tick(now, joints, gripper)
+            self.tick_ns.append(time.perf_counter_ns() - t0)
             if tick.command is not None:
                 outcome = self.node.publish(tick.command)
                 self.task.outcome(outcome.status, outcome.detail, self.clock())

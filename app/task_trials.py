@@ -29,6 +29,7 @@ import dataclasses
 import json
 import statistics
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -69,6 +70,9 @@ class Trial:
     detail: str = ""
     delivery_s: float | None = None
     cycle_s: float | None = None
+    #: From the task's decision to fetch (its grasp event) to the UR3 receiving the first step.
+    to_first_step_ms: float | None = None
+    t_grasp_ns: int | None = None
 
     @property
     def success(self) -> bool:
@@ -116,11 +120,13 @@ def recognised_labels(profile: Profile, model: Any, image_bgr: np.ndarray,
     return out
 
 
-def run_trials(profile: Profile, trials: list[Trial], print_line: Any) -> None:
-    """Play every trial to the task on the simulated robots; fills in each trial's outcome."""
+def run_trials(profile: Profile, trials: list[Trial], print_line: Any,
+               stats: Path) -> list[int]:
+    """Play every trial to the task on the simulated robots; fills in each trial's outcome
+    and returns the task logic's tick durations (ns). ``stats``: the robots' record."""
     assert profile.task is not None
     events: list[TaskEvent] = []
-    with simulated_cell(profile, None, ["--gripper-object-at", "150"]) as node:
+    with simulated_cell(profile, stats, ["--gripper-object-at", "150"]) as node:
         task = fetch_task(profile, node.config.arm_limits)
         with TaskRunner(task, node, on_event=events.append) as runner, \
                 GestureFeed(runner, FPS) as feed:
@@ -149,6 +155,9 @@ def run_trials(profile: Profile, trials: list[Trial], print_line: Any) -> None:
                     trial.detail = "; ".join(f"{e.kind}: {e.detail}" for e in new) or "-"
                 else:
                     trial.outcome, trial.detail = end.kind, end.detail
+                    grasp = next((e for e in new if e.kind == "stage" and e.stage == "grasp"),
+                                 None)
+                    trial.t_grasp_ns = None if grasp is None else grasp.t_ns
                     if end.kind == "done":
                         trial.delivered = str(end.data["object"])
                         trial.delivery_s = float(end.data["delivery_s"])
@@ -159,6 +168,15 @@ def run_trials(profile: Profile, trials: list[Trial], print_line: Any) -> None:
                 print_line(trial)
             if runner.failure is not None:
                 raise runner.failure
+    # The simulated UR3 stamps each trajectory it receives on CLOCK_MONOTONIC, which the
+    # task's events share.
+    receipts = sorted(json.loads(stats.read_text())["ur3"]["receipts_ns"])
+    for trial in trials:
+        if trial.t_grasp_ns is not None:
+            first = next((r for r in receipts if r >= trial.t_grasp_ns), None)
+            if first is not None:
+                trial.to_first_step_ms = round((first - trial.t_grasp_ns) / 1e6, 2)
+    return list(runner.tick_ns)
 
 
 def _line(trial: Trial) -> str:
@@ -168,7 +186,7 @@ def _line(trial: Trial) -> str:
             f" {trial.delivered or ''}{took}  [{trial.detail}]")
 
 
-def summary(trials: list[Trial]) -> dict[str, Any]:
+def summary(trials: list[Trial], tick_ns: list[int] | None = None) -> dict[str, Any]:
     times = [t.delivery_s for t in trials if t.delivery_s is not None]
     cycles = [t.cycle_s for t in trials if t.cycle_s is not None]
     by_class: dict[str, Any] = {}
@@ -183,6 +201,12 @@ def summary(trials: list[Trial]) -> dict[str, Any]:
         "wrong_object": sum(t.delivered not in (None, t.expected) for t in trials),
         "by_class": by_class,
         "delivery_s": _spread(times), "cycle_s": _spread(cycles),
+        "to_first_step_ms": _spread([t.to_first_step_ms for t in trials
+                                     if t.to_first_step_ms is not None]),
+        "tick_us": None if not tick_ns else {
+            "n": len(tick_ns), "median": round(statistics.median(tick_ns) / 1e3, 1),
+            "p99": round(float(np.percentile(tick_ns, 99)) / 1e3, 1),
+            "max": round(max(tick_ns) / 1e3, 1)},
     }
 
 
@@ -231,19 +255,32 @@ def report_markdown(profile: Profile, trials: list[Trial], figures: dict[str, An
             f" median {d['median']:.2f} s (min {d['min']:.2f}, max {d['max']:.2f}, n {d['n']});"
             f" back home: median {c['median']:.2f} s.",
         ]
+    first, tick = figures["to_first_step_ms"], figures["tick_us"]
+    if first is not None and tick is not None:
+        lines += [
+            f"- From the task's decision to fetch (the gesture held {s.dwell_s:g} s, the whole"
+            " delivery planned) to the simulated UR3 receiving the first step: median"
+            f" {first['median']:.1f} ms (max {first['max']:.1f}, n {first['n']}). The task's"
+            f" logic per 50 Hz tick: median {tick['median']:.1f} us, p99 {tick['p99']:.1f} us,"
+            f" max {tick['max'] / 1e3:.1f} ms (the ticks that plan a grasp and its delivery;"
+            f" n {tick['n']}), on this machine's x86 core; no Pi 4 was at hand to measure"
+            " rpi4-camera-task there.",
+        ]
     lines += [
         "- The paper: 17.6-19.4 s per delivery and 94.6-98.1 % success over three lighting"
         " conditions, with a real arm, people and objects; here one lighting (the photos'),"
         " simulated robots and a fixed hand, so the figures say what the runtime and the"
         " motion take, not what a cell would.", "",
         "## Trials", "",
-        "| photo | fingers | wants | outcome | delivered | delivery s | cycle s |",
-        "|---|---:|---|---|---|---:|---:|",
+        "| photo | fingers | wants | outcome | delivered | delivery s | cycle s |"
+        " to first step ms |",
+        "|---|---:|---|---|---|---:|---:|---:|",
     ]
     for t in trials:
         lines.append(f"| {t.photo} | {t.fingers} | {t.expected or '-'} | {t.outcome} |"
                      f" {t.delivered or '-'} | {'' if t.delivery_s is None else t.delivery_s} |"
-                     f" {'' if t.cycle_s is None else t.cycle_s} |")
+                     f" {'' if t.cycle_s is None else t.cycle_s} |"
+                     f" {'' if t.to_first_step_ms is None else t.to_first_step_ms} |")
     return "\n".join(lines) + "\n"
 
 
@@ -274,11 +311,13 @@ def main(argv: list[str] | None = None) -> int:
             trials.append(Trial(name, fingers, objects[gesture].name if gesture else None,
                                 recognised_labels(profile, model, image,
                                                   round(args.seconds * FPS))))
-        run_trials(profile, trials, lambda t: print(_line(t), flush=True))
+        with tempfile.TemporaryDirectory(prefix="task-trials-") as tmp:
+            tick_ns = run_trials(profile, trials, lambda t: print(_line(t), flush=True),
+                                 Path(tmp) / "robots.json")
     except GestureEdgeError as exc:
         print(f"task_trials: {exc}", file=sys.stderr)
         return EXIT_USER if isinstance(exc, DatasetError | ValueError) else EXIT_RUNTIME
-    figures = summary(trials)
+    figures = summary(trials, tick_ns)
     print(json.dumps(figures, indent=1))
     if args.report is not None:
         shown = [a if not a.startswith("/") else str(Path(a).name) for a in (argv or sys.argv[1:])]

@@ -506,10 +506,9 @@ class FetchTask:
             *(_Step("move", q) for q in to_pick + down), _Step("grip", GripperCommand(1.0)),
             *(_Step("move", q) for q in up), _Step("deliver"),
         ]
-        peak = self.planner.peak_speed_m_s(joints, to_pick + down + up)
         self._enter(Stage.GRASP, t_ns, f"fetching the {obj.name} from {list(obj.pick)}",
                     gesture=label, object=obj.name, steps=len(to_pick) + len(down) + len(up),
-                    peak_speed_bound_m_s=round(peak, 3))
+                    step_m=round(self.planner.step_m, 4))
 
     def _tick_steps(self, t_ns: int, joints: Sequence[float] | None,
                     gripper: GripperFeedback | None) -> Command | None:
