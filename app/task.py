@@ -23,14 +23,12 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from app.launch import ROBOTS_READY_TIMEOUT_S, Subprocess, sim_robots_argv
 from drivers.ros.config import node_config
 from edge.decision import Decision
 from edge.errors import ConfigError, DeviceError
-from edge.handeye import load_calibration
 from edge.handpose import hand_pose
 from edge.task import FetchTask, GripperFeedback, TaskEvent, TaskPlanner, TaskSettings
 
@@ -201,6 +199,9 @@ class HandLocator:
                 f"the task needs the hand's position, and the model's recogniser"
                 f" ({type(recogniser).__name__}) finds no hand; use a hand-landmark model"
                 " (models/hand-shape)")
+        # OpenCV (and edge.handeye, which needs it) only for a task: an EMG run never loads it.
+        from edge.handeye import load_calibration
+
         intrinsics, self.dist, self.base_T_camera = load_calibration(calibration)
         self.intrinsics = intrinsics.scaled(*frame_size)
         self.recogniser = recogniser
@@ -211,6 +212,8 @@ class HandLocator:
         hand = found[1] if isinstance(found, tuple) else found
         if hand is None:
             return None
+        import cv2
+
         landmarks = np.array(hand.landmarks, dtype=np.float64)
         k = self.intrinsics.matrix
         landmarks[:, :2] = cv2.undistortPoints(
