@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -218,7 +219,7 @@ def _spread(values: list[float]) -> dict[str, float] | None:
 
 
 def report_markdown(profile: Profile, trials: list[Trial], figures: dict[str, Any],
-                    argv: list[str], seconds: float) -> str:
+                    argv: list[str], seconds: float, load: tuple[Any, Any]) -> str:
     s = profile.task
     assert s is not None
     when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
@@ -240,7 +241,9 @@ def report_markdown(profile: Profile, trials: list[Trial], figures: dict[str, An
         f"- The receiving hand is at a fixed position {list(HAND_M)} m in the base frame: the"
         " photos come from no calibrated camera, so no hand position is measured here; the"
         " hand-pose chain (edge.handpose + the camera calibration) is not part of these"
-        " figures.", "",
+        " figures.",
+        f"- {os.cpu_count()} CPUs visible, shared with other work; load average (1, 5, 15 min)"
+        f" before: {load[0]}, after: {load[1]}.", "",
         "## Results", "",
         f"- Trials: {figures['trials']}, successful {figures['success']}"
         f" ({100 * figures['success'] / max(1, figures['trials']):.1f} %); deliveries asked"
@@ -294,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", type=Path, help="write the Markdown report here")
     ap.add_argument("--json", type=Path, help="write the trials and figures here")
     args = ap.parse_args(argv)
+    load_before = [round(v, 2) for v in os.getloadavg()]
     try:
         profile = load_profile(args.profile)
         if profile.task is None:
@@ -321,8 +325,9 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(figures, indent=1))
     if args.report is not None:
         shown = [a if not a.startswith("/") else str(Path(a).name) for a in (argv or sys.argv[1:])]
-        args.report.write_text(report_markdown(profile, trials, figures, shown,
-                                                   args.seconds))
+        args.report.write_text(report_markdown(
+            profile, trials, figures, shown, args.seconds,
+            (load_before, [round(v, 2) for v in os.getloadavg()])))
     if args.json is not None:
         args.json.write_text(json.dumps({"figures": figures, "trials": [
             {k: v for k, v in dataclasses.asdict(t).items() if k != "labels"} for t in trials]},
