@@ -36,7 +36,7 @@ from export.train import TrainConfig, train_baseline, train_crnn
 #: The armband modes a model is exported for (``--mode``) and where each one's models go.
 DEFAULT_OUTS = {"raw": Path("models/emg-raw"), "smoothed": Path("models/emg-smoothed")}
 #: What ``--pipeline`` exports; every one but emg hands the rest of the arguments to its module.
-PIPELINES = ("emg", "hands", "crops", "mhi")
+PIPELINES = ("emg", "hands", "crops", "mhi", "dyn3d")
 MYO_SUBDIR = Path("myo-armband-dataset/PreTrainingDataset")
 #: Training takes every 10th sample's window: neighbouring windows at stride 5 overlap by 90 %
 #: and add time, not information. Evaluation always uses the manifest's stride.
@@ -262,13 +262,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         from export.mhi_train import main as mhi_main
 
         return mhi_main(rest, prog="edge-export --pipeline mhi")
+    if known.pipeline == "dyn3d":
+        from export.dyn3d_train import main as dyn3d_main
+
+        return dyn3d_main(rest, prog="edge-export --pipeline dyn3d")
     ap = argparse.ArgumentParser(prog="edge-export", description=__doc__.split("\n")[0])
     ap.add_argument("--pipeline", choices=PIPELINES, default="emg",
                     help="emg (default): the Myo models; hands: the hand-shape and trajectory "
                          "classifiers (export.hands_train); crops: the hand-crop CNN, contour "
                          "matcher and fusion (export.crops_train); mhi: the motion-history "
                          "gesture CNN from rendered clips (export.mhi_train; see "
-                         "`edge-export --pipeline mhi --help`)")
+                         "`edge-export --pipeline mhi --help`); dyn3d: the 3D-CNN + LSTM for "
+                         "dynamic hand gestures from composed clips (export.dyn3d_train)")
     ap.add_argument("--data", required=True, type=Path,
                     help="shared data folder (holding myo-armband-dataset/) or a root laid out "
                          "as <person>/<session>/classe_<i>.dat")

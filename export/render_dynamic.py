@@ -176,7 +176,7 @@ def motion(label: str, src: Sources, rng: np.random.Generator) -> tuple[Motion, 
     cw, ch = CANVAS
     # One gain for every class: point_history is relative to its camera's image, and the
     # hand here is nearer the camera; "still" keeps its tiny real amplitude.
-    gain = rng.uniform(2.0, 3.2)
+    gain = rng.uniform(3.0, 4.5)
     t = np.arange(FRAMES) / FRAMES
     ones = np.ones(FRAMES)
     if label in TRAJECTORY_OF:
@@ -189,7 +189,7 @@ def motion(label: str, src: Sources, rng: np.random.Generator) -> tuple[Motion, 
         cycles, phase = rng.uniform(1.2, 2.5), rng.uniform(0, 2 * np.pi)
         wave = np.sin(2 * np.pi * cycles * t + phase)
         if label == "wave":  # side to side, the wrist swinging the hand about its base
-            amp = rng.uniform(0.1, 0.22) * cw
+            amp = rng.uniform(0.12, 0.25) * cw
             path = np.stack([amp * wave, 0.04 * ch * np.cos(4 * np.pi * cycles * t)], 1)
             rot, scale, squash = rng.uniform(10, 25) * wave, ones.copy(), ones.copy()
         elif label == "beckon":  # a backward curl: tilts back (squash), moves away (shrinks)
@@ -276,7 +276,7 @@ def render_clip(src: Sources, seed: int, number: int, label: str
     m, row = motion(label, src, rng)
     mode = CROP_MODES[int(rng.integers(len(CROP_MODES)))]
     window = _crop_window(mode, rng)
-    hand_px = CANVAS[1] * rng.uniform(0.55, 0.8)
+    hand_px = CANVAS[1] * rng.uniform(0.4, 0.6)
     frames = compose(sprite, bg, m, hand_px, window, rng.uniform(0.5, 2.5), rng)
     rec = ClipRecord(f"{number:05d}_{label}", label, hand_photo.filename, bg_photo.filename,
                      row, mode)

@@ -1,0 +1,106 @@
+"""``models/dyn3d/report.md``: the 3D-CNN + LSTM's size, cost, choice, held-out figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from export.report import confusion_png
+
+
+def _table(header: str, rows: list[str]) -> list[str]:
+    cols = header.count("|") - 1
+    return [header, "|" + "---|" * cols, *rows]
+
+
+def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) -> Path:
+    """Write ``report.md`` and ``confusion_<variant>.png`` into ``out``."""
+    tr, m = manifest["training"], manifest["model"]
+    gate = manifest["models"]["int8"]["gate"]
+    render, held = tr["render"], manifest["evaluation"]["render"]
+    fl = m["flops_per_clip"]
+    lines = [
+        "# Dynamic hand gestures, 3D-CNN + LSTM: export report",
+        "",
+        "**What the clips are.** Synthetic clips, not video of people: no real video of these "
+        "gestures exists here. Each 20-frame 48x64 RGB clip is a real hand crop (a labelled "
+        "box of `hand-photos`, under a feathered elliptical mask) moved over a real photo "
+        "background (a region of another photo away from its hand) along a real index-"
+        "fingertip trajectory of `hand-landmarks/point_history.csv` (clockwise, counter-"
+        "clockwise, move; \"still\" is a real \"stop\" row), or along a parametric wave "
+        "(side to side, the hand swinging) or beckon (a backward curl: the hand tilting back "
+        "and shrinking) with a real \"stop\" row's tremor; each clip has the paper's random, "
+        "centre or corner crop with scale jitter. The hand shape is random in every class. "
+        "Figures on such clips say the network separates these motions; they are not a "
+        "measure on real camera video.",
+        "",
+        f"- training clips: `{tr['clips_dir']}`, {tr['clips']} clips, render seed "
+        f"{render['seed']}, part `{render['part']}` (training + validation photos and "
+        "trajectory rows)",
+        f"- held-out clips: `{manifest['evaluation']['dataset']}`, {result['clips']} clips, "
+        f"render seed {held['seed']}, part `{held['part']}` (the test photos and rows only: "
+        "no source photo or trajectory row of training appears in them)",
+        f"- command: `{manifest['created_from']}`",
+        f"- classes: {', '.join(manifest['classes'])}",
+        "",
+        "## Network",
+        "",
+        "Conv3D(3->{w}, 3x3x3, stride 1x2x2) + BN + ReLU -> MaxPool3D(1x2x2) -> Conv3D({w}->24, "
+        "3x3x3) + BN + ReLU -> MaxPool3D(1x3x4) -> per frame 24x4x4 = 384 values, L2-"
+        "normalised -> LSTM({h}) -> dense -> softmax (the paper's structure; the time axis is "
+        "never pooled).".format(w=m["width"], h=m["hidden"]),
+        "",
+        f"- parameters: {m['parameters']:,} (the paper's: 5.5 M)",
+        f"- FLOPs per clip (2 x multiply-adds): {fl['total'] / 1e6:.1f} M (Conv3D "
+        f"{fl['conv3d'] / 1e6:.1f} M, LSTM {fl['lstm'] / 1e6:.2f} M, dense "
+        f"{fl['dense'] / 1e3:.1f} k)",
+        f"- files: fp32 {manifest['models']['fp32']['size_bytes'] / 1e3:.0f} kB, int8 "
+        f"{manifest['models']['int8']['size_bytes'] / 1e3:.0f} kB",
+        "",
+        f"## Choice by cross-validation (inside the training clips, {tr['cv_folds']} folds "
+        "grouped by the hand photo's frame block)",
+        "",
+    ]
+    if tr["cross_validation"]:
+        lines += _table("| LSTM width | fold clip accuracy | mean |", [
+            f"| {k} | {', '.join(f'{a * 100:.1f} %' for a in cv['fold_accuracy'])} | "
+            f"{cv['mean'] * 100:.1f} % |" for k, cv in tr["cross_validation"].items()])
+        lines += ["", f"Chosen: LSTM width {tr['hidden']} ({tr['cv_epochs']} epochs per fold; "
+                  f"the final model {tr['epochs']} epochs on all training clips).", ""]
+    else:
+        lines += [f"No choice to make: one LSTM width ({tr['hidden']}) was given.", ""]
+    lines += ["## Held-out clips", "", "Clip accuracy: the argmax of the 20-frame clip.", ""]
+    lines += _table("| variant | accuracy | " + " | ".join(manifest["classes"]) + " |", [
+        f"| {v} | {result[v]['accuracy'] * 100:.1f} % | " + " | ".join(
+            f"{result[v]['per_class'].get(c, float('nan')) * 100:.0f} %"
+            for c in manifest["classes"]) + " |" for v in ("fp32", "int8")])
+    fit = "fit" if manifest["models"]["int8"]["fit"] else "unfit"
+    lines += ["", f"ONNX fp32 against torch on 16 clips: largest probability difference "
+              f"{result['fp32']['max_abs_diff_vs_torch']:.1e} (the LSTM exports as one ONNX "
+              "LSTM node and runs in onnxruntime).", "",
+              f"int8 (static QDQ of the convs, pools and dense layer; LSTM and softmax fp32) "
+              f"gate: loses {gate['loss_points']:.2f} points against fp32 (limit "
+              f"{gate['max_loss_points']}): **{fit}**; per-clip agreement with fp32 "
+              f"{gate['agreement'] * 100:.1f} %.", ""]
+    for v in ("fp32", "int8"):
+        png = confusion_png(result[v]["confusion"], manifest["classes"],
+                            f"{v}, held-out clips", out / f"confusion_{v}.png")
+        lines += [f"![confusion {v}]({png.name})", ""]
+    timing = result.get("timing")
+    if timing:
+        first = next(iter(timing.values()))
+        lines += ["## Time per clip", "",
+                  f"onnxruntime, batch 1, {first['threads']} thread, {first['runs']} runs after "
+                  "20 untimed, `time.perf_counter` around `session.run` (the float conversion "
+                  f"included), CPU cores {first['affinity']} of this x86 machine, load average "
+                  f"{first['load_average_1min']} over the minute before (a shared machine: wall "
+                  "times include waiting for a core).", ""]
+        lines += _table("| variant | p50 | p99 | max |", [
+            f"| {v} | {t['p50_ms']} ms | {t['p99_ms']} ms | {t['max_ms']} ms |"
+            for v, t in timing.items()])
+        faster = min(timing, key=lambda v: timing[v]["p50_ms"])
+        lines += ["", f"Faster here: {faster}. On a device, measure both: the choice is "
+                  "per device.", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

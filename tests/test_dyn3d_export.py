@@ -1,0 +1,96 @@
+"""The 3D-CNN + LSTM: its structure, and the export end to end at toy size (compose clips,
+cross-validate, train, export fp32 + int8, check against torch, gate, manifest, report)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from edge.dyn3d import load_dyn3d_manifest, network_input
+from edge.errors import ModelError
+from edge.inference import sha256_file
+from export.cli import main as edge_export
+from export.dyn3d_model import STEP_FEATURES, Dyn3dNet, flops, parameter_count
+from export.render_dynamic import DYN_CLASSES, load_sources, write_set
+
+
+def test_the_network_has_the_papers_structure():
+    torch.manual_seed(0)
+    net = Dyn3dNet(len(DYN_CLASSES), width=4, hidden=16).eval()
+    x = torch.rand(3, 20, 48, 64, 3)
+    steps = net.steps(x)
+    assert steps.shape == (3, 20, STEP_FEATURES)  # one 384-d vector per frame
+    assert torch.allclose(steps.norm(dim=2), torch.ones(3, 20), atol=1e-4)  # unit-normalised
+    probs = net(x)
+    assert probs.shape == (3, len(DYN_CLASSES))
+    assert torch.allclose(probs.sum(1), torch.ones(3), atol=1e-5)
+    f = flops(net)
+    # LSTM: 20 steps x 4 gates x hidden x (input + hidden) multiply-adds, x 2
+    assert f["lstm"] == 2 * 20 * 4 * 16 * (384 + 16)
+    assert f["total"] == f["conv3d"] + f["lstm"] + f["dense"] and f["conv3d"] > f["lstm"]
+    assert parameter_count(net) == sum(p.numel() for p in net.parameters())
+    with pytest.raises(ValueError, match="64x48"):
+        Dyn3dNet(6, size=(96, 72))
+
+
+@pytest.fixture(scope="module")
+def toy_export(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    root = tmp_path_factory.mktemp("dyn3d")
+    photos = shared_data / "hand-photos"
+    ph = shared_data / "hand-landmarks" / "point_history.csv"
+    train, test, out = root / "train", root / "test", root / "model"
+    write_set(train, load_sources(photos, ph, "train"), 1, 24, ph)
+    write_set(test, load_sources(photos, ph, "test"), 2, 12, ph)
+    argv = ["--pipeline", "dyn3d", "--train", str(train), "--test", str(test), "--out",
+            str(out), "--hiddens", "8,16", "--epochs", "1", "--bench-runs", "5",
+            "--threads", "1"]
+    assert edge_export(argv) == 0
+    return {"out": out, "argv": argv, "test": test}
+
+
+def test_edge_export_writes_a_gated_dyn3d_folder(toy_export: dict):
+    out = toy_export["out"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["created_from"] == ("edge-export --pipeline dyn3d "
+                                        + " ".join(toy_export["argv"][2:]))
+    assert manifest["kind"] == "dyn3d" and manifest["classes"] == list(DYN_CLASSES)
+    for v in ("fp32", "int8"):
+        entry = manifest["models"][v]
+        assert sha256_file(out / entry["file"]) == entry["sha256"]
+        assert entry["accuracy"]["held-out-clips"]["clips"] == 12
+    gate = manifest["models"]["int8"]["gate"]
+    assert manifest["models"]["int8"]["fit"] == (gate["loss_points"] <= gate["max_loss_points"])
+    cv = manifest["training"]["cross_validation"]
+    assert set(cv) == {"8", "16"} and all(len(c["fold_accuracy"]) == 3 for c in cv.values())
+    assert str(manifest["training"]["hidden"]) == max(cv, key=lambda k: (cv[k]["mean"],
+                                                                          -int(k)))
+    assert manifest["model"]["flops_per_clip"]["total"] > 0
+    ev = json.loads((out / "evaluation.json").read_text())
+    assert ev["fp32"]["max_abs_diff_vs_torch"] < 1e-3
+    assert np.asarray(ev["fp32"]["confusion"]).sum() == 12
+    assert set(ev["timing"]) == {"fp32", "int8"} and ev["timing"]["int8"]["runs"] == 5
+    report = (out / "report.md").read_text()
+    assert "Synthetic clips, not video of people" in report and "Held-out clips" in report
+    assert (out / "confusion_int8.png").is_file()
+
+
+def test_the_exported_int8_model_runs_and_the_manifest_validates(toy_export: dict):
+    import onnxruntime as ort
+
+    out = toy_export["out"]
+    loaded = load_dyn3d_manifest(out)
+    assert loaded.settings.frames == 20 and loaded.settings.size == (64, 48)
+    sess = ort.InferenceSession(str(out / loaded.models["int8"]["file"]),
+                                providers=["CPUExecutionProvider"])
+    clips = np.zeros((3, 20, 48, 64, 3), np.uint8)
+    (probs,) = sess.run(None, {"clip": network_input(clips)})
+    assert probs.shape == (3, len(DYN_CLASSES)) and np.allclose(probs.sum(1), 1, atol=1e-3)
+    bad = json.loads((out / "manifest.json").read_text())
+    bad["models"]["int8"]["input"]["shape"] = ["batch", 16, 48, 64, 3]
+    (out / "bad.json").write_text(json.dumps(bad))
+    with pytest.raises(ModelError, match="input.shape"):
+        load_dyn3d_manifest(out / "bad.json")
