@@ -9,7 +9,8 @@ one below the threshold, ends it). numpy + OpenCV + onnxruntime only.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,8 @@ import cv2
 import numpy as np
 
 from edge.errors import ConfigError, ModelError
-from edge.manifest import read_manifest_json
+from edge.manifest import Manifest, load_manifest, verify_file
+from edge.mhi import Recognition
 
 MANIFEST_KIND = "dyn3d"
 MANIFEST_SCHEMA = 2
@@ -95,53 +97,246 @@ def network_input(clips: np.ndarray) -> np.ndarray:
     return x.astype(np.float32) * np.float32(1 / 255)
 
 
-@dataclass(frozen=True)
-class Dyn3dManifest:
-    path: Path
-    classes: tuple[str, ...]
-    settings: Dyn3dSettings
-    models: dict[str, dict[str, Any]]
-    raw: dict[str, Any]
+def load_dyn3d_manifest(path: str | Path) -> Manifest:
+    """Read and validate the manifest of a dyn3d model folder (``edge.manifest``'s parser,
+    through this module's model kind); ``ModelError`` when it is another kind's."""
+    manifest = load_manifest(path)
+    if manifest.kind != MANIFEST_KIND:
+        raise ModelError(f"manifest {manifest.path}: kind is {manifest.kind!r}, not "
+                         f"{MANIFEST_KIND!r}; pass a folder written by edge-export --pipeline "
+                         "dyn3d (models/dyn3d)")
+    if STILL_LABEL not in manifest.classes:
+        raise ModelError(f"manifest {manifest.path}: field 'classes' {list(manifest.classes)} "
+                         f"lacks {STILL_LABEL!r}, the no-gesture class the runtime needs")
+    return manifest
 
 
-def parse_dyn3d_manifest(data: Any, path: Path) -> Dyn3dManifest:
-    """Validate a dyn3d model manifest; ``ModelError`` names the field, the value, the fix."""
-    where = f"manifest {path}"
-    if not isinstance(data, Mapping):
-        raise ModelError(f"{where}: must be a JSON object")
-    if data.get("schema_version") != MANIFEST_SCHEMA or data.get("kind") != MANIFEST_KIND:
-        raise ModelError(f"{where}: schema_version/kind are {data.get('schema_version')!r}/"
-                         f"{data.get('kind')!r}; a dyn3d model has {MANIFEST_SCHEMA}/"
-                         f"{MANIFEST_KIND!r} (export one with edge-export --pipeline dyn3d)")
-    classes = data.get("classes")
-    if (not isinstance(classes, list) or STILL_LABEL not in classes
-            or len(set(classes)) != len(classes) or not all(isinstance(c, str) for c in classes)):
-        raise ModelError(f"{where}: field 'classes' must list distinct names including "
-                         f"{STILL_LABEL!r}, got {classes!r}")
-    try:
-        settings = Dyn3dSettings.from_dict(data.get("preprocessing") or {},
-                                           f"{where}: preprocessing")
-    except ConfigError as exc:
-        raise ModelError(str(exc)) from exc
-    models = data.get("models")
-    if not isinstance(models, Mapping) or not models:
-        raise ModelError(f"{where}: field 'models' must name at least one variant")
-    want = list(settings.input_shape())
-    for variant, entry in models.items():
-        if not isinstance(entry, Mapping) or entry.get("kind") != MODEL_KIND:
-            raise ModelError(f"{where}: field 'models.{variant}.kind' must be {MODEL_KIND!r}")
-        shape = (entry.get("input") or {}).get("shape")
-        if shape != want:
-            raise ModelError(f"{where}: field 'models.{variant}.input.shape' is {shape!r}; "
-                             f"preprocessing gives {want}")
-        if not isinstance(entry.get("fit", True), bool):
-            raise ModelError(f"{where}: field 'models.{variant}.fit' must be true or false")
-    return Dyn3dManifest(path, tuple(classes), settings, {k: dict(v) for k, v in
-                                                          models.items()}, dict(data))
+class FrameRing:
+    """The newest ``frames`` frames of the acquisition (the paper's buffer queue): ``push``
+    copies one frame in, overwriting the oldest; ``clip`` returns them oldest first. Never
+    blocks; one frame copy per push (9 kB at 64x48)."""
+
+    def __init__(self, frames: int, size: tuple[int, int]) -> None:
+        w, h = size
+        self._buf = np.zeros((frames, h, w, 3), np.uint8)
+        self._next = 0
+        self.count = 0  # frames pushed since the last reset, capped at ``frames``
+
+    @property
+    def full(self) -> bool:
+        return self.count == len(self._buf)
+
+    def push(self, frame: np.ndarray) -> None:
+        if frame.shape != self._buf.shape[1:] or frame.dtype != np.uint8:
+            raise ValueError(f"ring frame is {frame.dtype} {frame.shape}; expected uint8 "
+                             f"{self._buf.shape[1:]} (RGB at the clip size)")
+        self._buf[self._next] = frame
+        self._next = (self._next + 1) % len(self._buf)
+        self.count = min(self.count + 1, len(self._buf))
+
+    def clip(self) -> np.ndarray:
+        """``(frames, H, W, 3)`` uint8, oldest first (a copy)."""
+        return np.roll(self._buf, -self._next, axis=0)
+
+    def reset(self) -> None:
+        self._next = self.count = 0
 
 
-def load_dyn3d_manifest(path: str | Path) -> Dyn3dManifest:
-    """Read and validate the ``manifest.json`` of a dyn3d model folder (or the file itself)."""
-    p, data = read_manifest_json(path, "dyn3d manifest", "pass a folder written by "
-                                 "edge-export --pipeline dyn3d (models/dyn3d)")
-    return parse_dyn3d_manifest(data, p)
+class GestureLatch:
+    """One label per gesture: a gesture label fires when it is the best class at the
+    threshold or above and was not already firing; it stays latched (no re-fire) while the
+    classifications keep it the best class, whatever their confidence, and is released by a
+    classification whose best class is another one (``still`` included). Pure: no clock."""
+
+    def __init__(self, threshold: float) -> None:
+        self.threshold = threshold
+        self.latched: str | None = None
+
+    def step(self, best: str, confidence: float) -> tuple[str | None, str]:
+        """(label fired or None, reason) for one classification's best class."""
+        if best == self.latched:
+            return None, "same-gesture-continues"
+        self.latched = None
+        if best == STILL_LABEL:
+            return None, "still-class"
+        if confidence < self.threshold:
+            return None, "below-threshold"
+        self.latched = best
+        return best, "fired"
+
+    def reset(self) -> None:
+        self.latched = None
+
+
+class Dyn3dRecogniser:
+    """Frame -> ring of the last ``frames`` frames -> every ``stride`` frames the 3D-CNN +
+    LSTM -> one label per gesture (``GestureLatch``).
+
+    ``run(clip_input)`` maps a ``(1, frames, H, W, 3)`` float32 batch to class probabilities
+    ``(1, n_classes)``: an onnxruntime session (``from_manifest``) or, in tests, a fake.
+    ``push`` blocks for a resize and a copy, and on every ``stride``-th frame of a full ring
+    for one model run (a few ms on one x86 core, see models/dyn3d/report.md). For the
+    pipeline's single recognition thread.
+    """
+
+    def __init__(self, settings: Dyn3dSettings, classes: Sequence[str],
+                 run: Callable[[np.ndarray], np.ndarray], variant: str = "fp32") -> None:
+        if STILL_LABEL not in classes:
+            raise ConfigError(f"classes {list(classes)} lack {STILL_LABEL!r}")
+        self.settings, self.classes, self.variant = settings, tuple(classes), variant
+        self._run = run
+        self.ring = FrameRing(settings.frames, settings.size)
+        self.latch = GestureLatch(settings.threshold)
+        self._since = 0  # frames since the last classification
+        self._last_index: int | None = None
+        self.frames = 0  # frames pushed (and lost) since the last reset
+        self.manifest: Manifest | None = None  # set by from_manifest
+        self.last_probabilities: np.ndarray | None = None
+        self.decisions: deque[Recognition] = deque(maxlen=256)
+
+    @classmethod
+    def from_manifest(cls, path: str | Path, variant: str = "int8", threads: int = 1,
+                      force: bool = False) -> Dyn3dRecogniser:
+        """Load ``variant`` of the dyn3d model at ``path`` (sha256 checked). ``ModelError``
+        for a missing or changed file, or an int8 model the gate marked unfit unless
+        ``force``. Blocks while onnxruntime loads and optimises (tens of ms)."""
+        import onnxruntime as ort
+
+        from edge.inference import session_options
+
+        manifest = load_dyn3d_manifest(path)
+        if variant not in manifest.models:
+            raise ModelError(f"{manifest.path}: no variant {variant!r}; has "
+                             f"{sorted(manifest.models)}")
+        entry = manifest.models[variant]
+        if not entry.fit and not force:
+            raise ModelError(f"{manifest.path}: the {variant} model is marked unfit by the "
+                             f"accuracy gate ({entry.extra.get('gate')}); use variant='fp32'")
+        file = verify_file(entry, manifest)
+        sess = ort.InferenceSession(str(file), sess_options=session_options(threads),
+                                    providers=["CPUExecutionProvider"])
+        name = sess.get_inputs()[0].name
+
+        def run(x: np.ndarray) -> np.ndarray:
+            return sess.run([entry.output], {name: x})[0]
+
+        rec = cls(manifest.preprocessing, manifest.classes, run, variant)
+        rec.manifest = manifest
+        return rec
+
+    def reset(self) -> None:
+        """Start afresh: an empty ring, no gesture latched."""
+        self.ring.reset()
+        self.latch.reset()
+        self._since = self.frames = 0
+        self._last_index = None
+
+    def classify(self, clip: np.ndarray) -> np.ndarray:
+        """Probabilities ``(n_classes,)`` of one ``(frames, H, W, 3)`` uint8 clip."""
+        return np.asarray(self._run(network_input(clip))[0], np.float32)
+
+    def push(self, image_rgb: np.ndarray, t_ns: int = 0,
+             index: int | None = None) -> Recognition | None:
+        """One RGB camera frame; a ``Recognition`` on the frames the model runs, else None.
+
+        ``index`` is the camera's frame number: frames lost before this one are filled with
+        the last frame seen (the clip keeps its time scale); a gap of a whole ring or more
+        starts afresh."""
+        frame = frame_for_clip(image_rgb, self.settings.size)
+        lost = 0
+        if index is not None:
+            if self._last_index is not None and index > self._last_index + 1:
+                lost = index - self._last_index - 1
+            self._last_index = index
+        if lost >= self.settings.frames:
+            self.ring.reset()
+            self.latch.reset()
+            self._since = lost = 0
+        if lost and self.ring.count:
+            last = self.ring.clip()[-1]
+            for _ in range(lost):
+                self.ring.push(last)
+        self.ring.push(frame)
+        self._since += 1 + lost
+        self.frames += 1 + lost
+        if not self.ring.full or self._since < self.settings.stride:
+            return None
+        self._since = 0
+        probs = self.last_probabilities = self.classify(self.ring.clip())
+        i = int(np.argmax(probs))
+        label, reason = self.latch.step(self.classes[i], float(probs[i]))
+        rec = Recognition(label, self.classes[i], float(probs[i]), self.frames - 1, t_ns,
+                          reason)
+        self.decisions.append(rec)
+        return rec
+
+
+class Dyn3dFrameRecogniser:
+    """``Dyn3dRecogniser`` as the pipeline's recogniser (``edge.pipeline.Recogniser``):
+    ``predict(frame)`` returns the model's probabilities on the frame a label fires and
+    certainty of ``still`` on every other frame, so the decision layer sees one firing per
+    gesture. Blocks as ``Dyn3dRecogniser.push``."""
+
+    window = 1
+    channels = 3
+
+    def __init__(self, recogniser: Dyn3dRecogniser, manifest: Any) -> None:
+        self.recogniser, self.manifest = recogniser, manifest
+        self.variant = recogniser.variant
+        self.classes: tuple[str, ...] = recogniser.classes
+        self._still = np.zeros(len(self.classes), np.float32)
+        self._still[self.classes.index(STILL_LABEL)] = 1.0
+
+    def predict(self, frame: np.ndarray, index: int | None = None) -> np.ndarray:
+        rec = self.recogniser.push(np.asarray(frame), index=index)
+        if rec is None or rec.label is None or self.recogniser.last_probabilities is None:
+            return self._still.copy()
+        return self.recogniser.last_probabilities.copy()
+
+    def predict_indexed(self, frame: np.ndarray, index: int) -> np.ndarray:
+        return self.predict(frame, index)
+
+    def reset(self) -> None:
+        self.recogniser.reset()
+
+
+def _input_shape(settings: Dyn3dSettings, model: str) -> tuple[int, ...]:
+    w, h = settings.size
+    return (settings.frames, h, w, 3)
+
+
+def _not_prepared(frame: np.ndarray, settings: Dyn3dSettings, model: str) -> np.ndarray:
+    raise ModelError("dyn3d models run through Dyn3dFrameRecogniser (edge.inference."
+                     "load_recogniser): one frame is not an input on its own")
+
+
+def _check_camera(settings: Dyn3dSettings, sensor: Any) -> None:
+    color = str(getattr(sensor, "color", "rgb"))
+    if color != "rgb":
+        # Trained on RGB clips: BGR frames swap the hand's skin tones.
+        raise ConfigError(f"sensor.color = {color!r} does not fit a dyn3d model (trained on "
+                          "RGB clips); set sensor.color = \"rgb\"")
+    w, h = settings.size
+    width, height = getattr(sensor, "width", None), getattr(sensor, "height", None)
+    if not (isinstance(width, int) and isinstance(height, int)) or width * h != height * w:
+        # Frames are resized to the clip size without a crop: another aspect ratio squashes
+        # the hand and its motion.
+        raise ConfigError(f"sensor.width x height = {width} x {height} does not fit a dyn3d "
+                          f"model of {w} x {h} (aspect {w}:{h}); use e.g. {10 * w} x {10 * h}")
+
+
+def _recogniser(manifest: Any, variant: str, threads: int) -> Dyn3dFrameRecogniser:
+    rec = Dyn3dRecogniser.from_manifest(manifest.path, variant, threads=threads)
+    return Dyn3dFrameRecogniser(rec, manifest)
+
+
+def _register() -> None:
+    from edge.modelkinds import ModelKind, register_model_kind
+
+    register_model_kind(ModelKind(
+        name=MANIFEST_KIND, parse=Dyn3dSettings.from_dict, input_shape=_input_shape,
+        prepare=_not_prepared, sensor_kinds=("camera",), check_sensor=_check_camera,
+        acquisition="frame", recogniser=_recogniser))
+
+
+_register()

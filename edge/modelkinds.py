@@ -62,7 +62,8 @@ ALIASES = {"emg-gesture": "emg"}
 # Kinds whose module registers them when first asked for (the edge runtime imports only what
 # a manifest needs: an EMG-only device never loads the hand pipeline).
 LAZY_KINDS = {"landmarks": "edge.hand_models", "trajectory": "edge.hand_models",
-              "mhi": "edge.mhi", "image": "edge.image_models", "fusion": "edge.image_models"}
+              "mhi": "edge.mhi", "dyn3d": "edge.dyn3d", "image": "edge.image_models",
+              "fusion": "edge.image_models"}
 
 
 def register_model_kind(kind: ModelKind) -> None:

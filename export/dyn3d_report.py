@@ -45,10 +45,11 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) ->
         "",
         "## Network",
         "",
-        "Conv3D(3->{w}, 3x3x3, stride 1x2x2) + BN + ReLU -> MaxPool3D(1x2x2) -> Conv3D({w}->24, "
-        "3x3x3) + BN + ReLU -> MaxPool3D(1x3x4) -> per frame 24x4x4 = 384 values, L2-"
-        "normalised -> LSTM({h}) -> dense -> softmax (the paper's structure; the time axis is "
-        "never pooled).".format(w=m["width"], h=m["hidden"]),
+        "Conv3D(3->{w}, 3x3x3, stride 1x2x2) + BN + ReLU -> MaxPool3D(1x2x2) -> Conv3D({w}->{c}, "
+        "3x3x3) + BN + ReLU -> MaxPool3D to a {r}x{q} grid -> per frame {c}x{r}x{q} = 384 values, "
+        "L2-normalised -> LSTM({h}) -> dense -> softmax (the paper's structure; the time axis "
+        "is never pooled).".format(w=m["width"], h=m["hidden"], r=m["grid"][0], q=m["grid"][1],
+                                   c=384 // (m["grid"][0] * m["grid"][1])),
         "",
         f"- parameters: {m['parameters']:,} (the paper's: 5.5 M)",
         f"- FLOPs per clip (2 x multiply-adds): {fl['total'] / 1e6:.1f} M (Conv3D "
@@ -62,13 +63,15 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) ->
         "",
     ]
     if tr["cross_validation"]:
-        lines += _table("| LSTM width | fold clip accuracy | mean |", [
+        lines += _table("| pool grid / LSTM width | fold clip accuracy | mean |", [
             f"| {k} | {', '.join(f'{a * 100:.1f} %' for a in cv['fold_accuracy'])} | "
             f"{cv['mean'] * 100:.1f} % |" for k, cv in tr["cross_validation"].items()])
-        lines += ["", f"Chosen: LSTM width {tr['hidden']} ({tr['cv_epochs']} epochs per fold; "
-                  f"the final model {tr['epochs']} epochs on all training clips).", ""]
+        lines += ["", f"Chosen: grid {tr['grid'][0]}x{tr['grid'][1]}, LSTM width {tr['hidden']} "
+                  f"({tr['cv_epochs']} epochs per fold; the final model {tr['epochs']} epochs on "
+                  f"all training clips, peak learning rate {tr['lr']:g}).", ""]
     else:
-        lines += [f"No choice to make: one LSTM width ({tr['hidden']}) was given.", ""]
+        lines += [f"No choice to make: one candidate (grid {tr['grid'][0]}x{tr['grid'][1]}, "
+                  f"LSTM {tr['hidden']}) was given.", ""]
     lines += ["## Held-out clips", "", "Clip accuracy: the argmax of the 20-frame clip.", ""]
     lines += _table("| variant | accuracy | " + " | ".join(manifest["classes"]) + " |", [
         f"| {v} | {result[v]['accuracy'] * 100:.1f} % | " + " | ".join(

@@ -37,8 +37,8 @@ from edge.dyn3d import (
     MANIFEST_SCHEMA,
     MODEL_KIND,
     Dyn3dSettings,
+    load_dyn3d_manifest,
     network_input,
-    parse_dyn3d_manifest,
 )
 from edge.errors import GestureEdgeError
 from export.dyn3d_model import Dyn3dNet, flops, parameter_count
@@ -50,8 +50,11 @@ from export.render_dynamic import DYN_CLASSES, LABELS_FILE, read_set
 FILES = {"fp32": "dyn3d_fp32.onnx", "int8": "dyn3d_int8.onnx"}
 CHECKPOINT = "dyn3d.pt"
 EVALUATION = "evaluation.json"
-#: LSTM widths cross-validation chooses from.
-HIDDENS = (32, 64)
+#: LSTM widths and pool grids (export.dyn3d_model.GRIDS) cross-validation chooses from.
+HIDDENS = (64,)
+GRIDS = ((4, 4), (6, 8))
+#: The one-cycle schedule's peak learning rate.
+LR = 1e-2
 CONV_WIDTH = 8
 CV_FOLDS = 3
 #: torch and onnxruntime compute in different orders: probabilities agree to about 1e-5;
@@ -79,15 +82,15 @@ def mirror_index() -> np.ndarray:
 
 def train_net(x: np.ndarray, y: np.ndarray, hidden: int, seed: int, epochs: int,
               grid: tuple[int, int] = (4, 4), width: int = CONV_WIDTH, batch: int = 32,
-              log: Any = print) -> Dyn3dNet:
+              lr: float = LR, log: Any = print) -> Dyn3dNet:
     """Train on clips ``x`` (uint8) with labels ``y``; deterministic for a seed on one
     machine. Blocks for about 0.3 s per batch of 32 on one core."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = Dyn3dNet(len(DYN_CLASSES), width=width, hidden=hidden, grid=grid)
     steps = epochs * ((len(x) + batch - 1) // batch)
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=steps)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
     mirror = torch.from_numpy(mirror_index())
     loss_fn = nn.CrossEntropyLoss()
     model.train()
@@ -133,21 +136,43 @@ def folds_of(y: np.ndarray, groups: np.ndarray, seed: int, folds: int = CV_FOLDS
     return list(cv.split(np.zeros(len(y)), y, groups))
 
 
+def candidate_key(grid: tuple[int, int], hidden: int) -> str:
+    return f"{grid[0]}x{grid[1]}/{hidden}"
+
+
+def parse_candidate(key: str) -> tuple[tuple[int, int], int]:
+    g, h = key.split("/")
+    rows, cols = g.split("x")
+    return (int(rows), int(cols)), int(h)
+
+
 def cross_validate(x: np.ndarray, y: np.ndarray, groups: np.ndarray, seed: int, epochs: int,
-                   hiddens: Sequence[int] = HIDDENS, log: Any = print) -> dict[str, Any]:
-    """Clip accuracy of each LSTM width per fold, inside the training clips."""
+                   candidates: Sequence[tuple[tuple[int, int], int]], lr: float = LR,
+                   log: Any = print) -> dict[str, Any]:
+    """Clip accuracy per fold of each (pool grid, LSTM width), inside the training clips."""
     out: dict[str, Any] = {}
     folds = folds_of(y, groups, seed)
-    for hidden in hiddens:
+    for grid, hidden in candidates:
+        key = candidate_key(grid, hidden)
         accs = []
         for k, (tr, va) in enumerate(folds):
-            log(f"  cv hidden {hidden} fold {k + 1}/{len(folds)} ({len(tr)} clips)")
-            model = train_net(x[tr], y[tr], hidden, seed, epochs, log=log)
+            log(f"  cv grid/LSTM {key} fold {k + 1}/{len(folds)} ({len(tr)} clips)")
+            model = train_net(x[tr], y[tr], hidden, seed, epochs, grid=grid, lr=lr, log=log)
             accs.append(float((predict(model, x[va]).argmax(1) == y[va]).mean()))
-            log(f"  cv hidden {hidden} fold {k + 1}: {accs[-1] * 100:.1f} %")
-        out[str(hidden)] = {"fold_accuracy": [round(a, 4) for a in accs],
-                            "mean": round(float(np.mean(accs)), 4)}
+            log(f"  cv grid/LSTM {key} fold {k + 1}: {accs[-1] * 100:.1f} %")
+        out[key] = {"fold_accuracy": [round(a, 4) for a in accs],
+                    "mean": round(float(np.mean(accs)), 4)}
     return out
+
+
+def choose(cv: dict[str, Any]) -> str:
+    """The best mean; on a tie the cheaper model (smaller LSTM, then coarser grid: fewer
+    FLOPs)."""
+    def cost(key: str) -> tuple[int, int]:
+        grid, hidden = parse_candidate(key)
+        return hidden, grid[0] * grid[1]
+
+    return max(cv, key=lambda k: (cv[k]["mean"], tuple(-c for c in cost(k))))
 
 
 def export_onnx(model: Dyn3dNet, path: Path) -> Path:
@@ -238,10 +263,12 @@ def evaluate(folder: Path, x: np.ndarray, y: np.ndarray, model: Dyn3dNet | None 
 
 def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 12,
           hiddens: Sequence[int] = HIDDENS, cv_epochs: int | None = None, bench_runs: int = 200,
-          threads: int = 2, command: str | None = None, log: Any = print) -> dict[str, Any]:
+          threads: int = 2, command: str | None = None, log: Any = print,
+          grids: Sequence[tuple[int, int]] = GRIDS, lr: float = LR) -> dict[str, Any]:
     """The whole export; returns the manifest written to ``out/manifest.json``.
 
-    Blocks for minutes: 3 x len(hiddens) + 1 trainings, two exports, evaluation, timing."""
+    Blocks for minutes: 3 x len(grids) x len(hiddens) + 1 trainings, two exports, evaluation,
+    timing."""
     from export.dyn3d_report import write_report
 
     torch.set_num_threads(threads)
@@ -254,14 +281,16 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 12,
                                "test (disjoint photos)")
     log(f"training clips {train}: {len(y)}; held-out clips {test}: {len(yt)}")
     cv_epochs = epochs if cv_epochs is None else cv_epochs
-    if len(hiddens) > 1:
+    candidates = [(tuple(g), int(h)) for g in grids for h in hiddens]
+    if len(candidates) > 1:
         log(f"cross-validation inside the training clips ({CV_FOLDS} folds by hand photo):")
-        cv = cross_validate(x, y, groups, seed, cv_epochs, hiddens, log)
-        hidden = int(max(cv, key=lambda k: (cv[k]["mean"], -int(k))))
+        cv = cross_validate(x, y, groups, seed, cv_epochs, candidates, lr, log)
+        grid, hidden = parse_candidate(choose(cv))
     else:
-        cv, hidden = {}, int(hiddens[0])
-    log(f"chosen LSTM width {hidden}; training on all {len(y)} clips")
-    model = train_net(x, y, hidden, seed, epochs, log=log)
+        cv, (grid, hidden) = {}, candidates[0]
+    log(f"chosen pool grid {grid[0]}x{grid[1]}, LSTM width {hidden}; training on all "
+        f"{len(y)} clips")
+    model = train_net(x, y, hidden, seed, epochs, grid=grid, lr=lr, log=log)
     out.mkdir(parents=True, exist_ok=True)
     fp32 = export_onnx(model, out / FILES["fp32"])
     calib = x[np.random.default_rng(seed).permutation(len(x))[:128]]
@@ -281,7 +310,8 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 12,
                    "int8": {**file_record(int8), **entry, "fit": False,
                             "quantisation": QUANT_SETTINGS}},
         "checkpoint": {**file_record(out / CHECKPOINT), "architecture":
-                       f"Dyn3dNet conv width {model.width}, LSTM {hidden} "
+                       f"Dyn3dNet conv width {model.width}, grid {grid[0]}x{grid[1]}, LSTM "
+                       f"{hidden} "
                        "(export/dyn3d_model.py)"},
         "model": {"parameters": parameter_count(model), "flops_per_clip": fl,
                   **model.architecture()},
@@ -290,7 +320,8 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 12,
                                                   / initializer_bytes(fp32), 3)},
         "training": {"clips_dir": str(train), "clips": int(len(y)), "seed": seed,
                      "render": info, "epochs": epochs, "cv_epochs": cv_epochs,
-                     "hidden": hidden, "cross_validation": cv, "cv_folds": CV_FOLDS,
+                     "hidden": hidden, "grid": list(grid), "lr": lr, "cross_validation": cv,
+                     "cv_folds": CV_FOLDS,
                      "int8_calibration_clips": int(len(calib))},
         "versions": library_versions(),
     }
@@ -326,8 +357,8 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 12,
 
 
 def _write(out: Path, manifest: dict[str, Any]) -> None:
-    parse_dyn3d_manifest(json.loads(json.dumps(manifest)), out / "manifest.json")
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    load_dyn3d_manifest(out)  # what the runtime will read: fails here, not on a device
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "python -m export.dyn3d_train") -> int:
@@ -344,6 +375,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m export.dyn3d_
                     "(default: --epochs)")
     ap.add_argument("--hiddens", default=",".join(map(str, HIDDENS)),
                     help="LSTM widths cross-validation chooses from")
+    ap.add_argument("--grids", default=",".join(f"{r}x{c}" for r, c in GRIDS),
+                    help="pool grids (rows x columns of the per-frame 384-d feature) "
+                         "cross-validation chooses from")
+    ap.add_argument("--lr", type=float, default=LR, help="peak learning rate")
     ap.add_argument("--bench-runs", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2, help="torch training threads")
     args = ap.parse_args(argv)
@@ -351,7 +386,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m export.dyn3d_
     try:
         build(args.train, args.test, args.out, args.seed, args.epochs,
               [int(h) for h in args.hiddens.split(",")], args.cv_epochs, args.bench_runs,
-              args.threads, command)
+              args.threads, command, grids=[parse_candidate(f"{g}/0")[0]
+                                            for g in args.grids.split(",")], lr=args.lr)
     except GestureEdgeError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

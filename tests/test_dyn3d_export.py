@@ -46,7 +46,7 @@ def toy_export(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> d
     write_set(train, load_sources(photos, ph, "train"), 1, 24, ph)
     write_set(test, load_sources(photos, ph, "test"), 2, 12, ph)
     argv = ["--pipeline", "dyn3d", "--train", str(train), "--test", str(test), "--out",
-            str(out), "--hiddens", "8,16", "--epochs", "1", "--bench-runs", "5",
+            str(out), "--hiddens", "8,16", "--grids", "4x4", "--epochs", "1", "--bench-runs", "5",
             "--threads", "1"]
     assert edge_export(argv) == 0
     return {"out": out, "argv": argv, "test": test}
@@ -65,9 +65,12 @@ def test_edge_export_writes_a_gated_dyn3d_folder(toy_export: dict):
     gate = manifest["models"]["int8"]["gate"]
     assert manifest["models"]["int8"]["fit"] == (gate["loss_points"] <= gate["max_loss_points"])
     cv = manifest["training"]["cross_validation"]
-    assert set(cv) == {"8", "16"} and all(len(c["fold_accuracy"]) == 3 for c in cv.values())
-    assert str(manifest["training"]["hidden"]) == max(cv, key=lambda k: (cv[k]["mean"],
-                                                                          -int(k)))
+    assert set(cv) == {"4x4/8", "4x4/16"}
+    assert all(len(c["fold_accuracy"]) == 3 for c in cv.values())
+    best = max(c["mean"] for c in cv.values())
+    # the best mean, the smaller LSTM on a tie
+    want = 8 if cv["4x4/8"]["mean"] == best else 16
+    assert manifest["training"]["hidden"] == want and manifest["training"]["grid"] == [4, 4]
     assert manifest["model"]["flops_per_clip"]["total"] > 0
     ev = json.loads((out / "evaluation.json").read_text())
     assert ev["fp32"]["max_abs_diff_vs_torch"] < 1e-3
@@ -83,8 +86,8 @@ def test_the_exported_int8_model_runs_and_the_manifest_validates(toy_export: dic
 
     out = toy_export["out"]
     loaded = load_dyn3d_manifest(out)
-    assert loaded.settings.frames == 20 and loaded.settings.size == (64, 48)
-    sess = ort.InferenceSession(str(out / loaded.models["int8"]["file"]),
+    assert loaded.preprocessing.frames == 20 and loaded.preprocessing.size == (64, 48)
+    sess = ort.InferenceSession(str(out / loaded.models["int8"].file),
                                 providers=["CPUExecutionProvider"])
     clips = np.zeros((3, 20, 48, 64, 3), np.uint8)
     (probs,) = sess.run(None, {"clip": network_input(clips)})
@@ -94,3 +97,21 @@ def test_the_exported_int8_model_runs_and_the_manifest_validates(toy_export: dic
     (out / "bad.json").write_text(json.dumps(bad))
     with pytest.raises(ModelError, match="input.shape"):
         load_dyn3d_manifest(out / "bad.json")
+
+
+def test_the_runtime_loads_the_export_and_classifies_a_ring_of_camera_frames(toy_export: dict):
+    from edge.dyn3d import Dyn3dFrameRecogniser
+    from edge.inference import load_recogniser
+    from export.render_dynamic import read_set
+
+    rec = load_recogniser(toy_export["out"], "fp32")
+    assert isinstance(rec, Dyn3dFrameRecogniser) and rec.classes == DYN_CLASSES
+    clips, _, _ = read_set(toy_export["test"])
+    # camera-sized frames (640x480 RGB): the recogniser resizes them to the clip size
+    import cv2
+
+    for k, f in enumerate(clips[0]):
+        probs = rec.predict(cv2.resize(f, (640, 480)), k)
+        assert probs.shape == (len(DYN_CLASSES),) and abs(float(probs.sum()) - 1) < 1e-3
+    decisions = list(rec.recogniser.decisions)
+    assert len(decisions) == 1 and decisions[0].frame == 19
