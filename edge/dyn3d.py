@@ -20,7 +20,13 @@ import numpy as np
 
 from edge.errors import ConfigError, ModelError
 from edge.manifest import Manifest, load_manifest, verify_file
-from edge.mhi import Recognition
+from edge.mhi import (
+    FiringFrameRecogniser,
+    Recognition,
+    check_rgb_camera,
+    gated_variant,
+    register_frame_kind,
+)
 
 MANIFEST_KIND = "dyn3d"
 MANIFEST_SCHEMA = 2
@@ -205,13 +211,8 @@ class Dyn3dRecogniser:
         from edge.inference import session_options
 
         manifest = load_dyn3d_manifest(path)
-        if variant not in manifest.models:
-            raise ModelError(f"{manifest.path}: no variant {variant!r}; has "
-                             f"{sorted(manifest.models)}")
-        entry = manifest.models[variant]
-        if not entry.fit and not force:
-            raise ModelError(f"{manifest.path}: the {variant} model is marked unfit by the "
-                             f"accuracy gate ({entry.extra.get('gate')}); use variant='fp32'")
+        entry = gated_variant(manifest.path, manifest.models, variant, force,
+                              lambda e: e.extra.get("gate"))
         file = verify_file(entry, manifest)
         sess = ort.InferenceSession(str(file), sess_options=session_options(threads),
                                     providers=["CPUExecutionProvider"])
@@ -271,33 +272,17 @@ class Dyn3dRecogniser:
         return rec
 
 
-class Dyn3dFrameRecogniser:
-    """``Dyn3dRecogniser`` as the pipeline's recogniser (``edge.pipeline.Recogniser``):
+class Dyn3dFrameRecogniser(FiringFrameRecogniser):
+    """``Dyn3dRecogniser`` as the pipeline's recogniser (``edge.mhi.FiringFrameRecogniser``):
     ``predict(frame)`` returns the model's probabilities on the frame a label fires and
     certainty of ``still`` on every other frame, so the decision layer sees one firing per
     gesture. Blocks as ``Dyn3dRecogniser.push``."""
 
-    window = 1
-    channels = 3
+    model_name = "a dyn3d model"
+    repeat_rule = "the recogniser fires one label per gesture"
 
     def __init__(self, recogniser: Dyn3dRecogniser, manifest: Any) -> None:
-        self.recogniser, self.manifest = recogniser, manifest
-        self.variant = recogniser.variant
-        self.classes: tuple[str, ...] = recogniser.classes
-        self._still = np.zeros(len(self.classes), np.float32)
-        self._still[self.classes.index(STILL_LABEL)] = 1.0
-
-    def predict(self, frame: np.ndarray, index: int | None = None) -> np.ndarray:
-        rec = self.recogniser.push(np.asarray(frame), index=index)
-        if rec is None or rec.label is None or self.recogniser.last_probabilities is None:
-            return self._still.copy()
-        return self.recogniser.last_probabilities.copy()
-
-    def predict_indexed(self, frame: np.ndarray, index: int) -> np.ndarray:
-        return self.predict(frame, index)
-
-    def reset(self) -> None:
-        self.recogniser.reset()
+        super().__init__(recogniser, manifest, STILL_LABEL)
 
 
 def _input_shape(settings: Dyn3dSettings, model: str) -> tuple[int, ...]:
@@ -305,24 +290,8 @@ def _input_shape(settings: Dyn3dSettings, model: str) -> tuple[int, ...]:
     return (settings.frames, h, w, 3)
 
 
-def _not_prepared(frame: np.ndarray, settings: Dyn3dSettings, model: str) -> np.ndarray:
-    raise ModelError("dyn3d models run through Dyn3dFrameRecogniser (edge.inference."
-                     "load_recogniser): one frame is not an input on its own")
-
-
 def _check_camera(settings: Dyn3dSettings, sensor: Any) -> None:
-    color = str(getattr(sensor, "color", "rgb"))
-    if color != "rgb":
-        # Trained on RGB clips: BGR frames swap the hand's skin tones.
-        raise ConfigError(f"sensor.color = {color!r} does not fit a dyn3d model (trained on "
-                          "RGB clips); set sensor.color = \"rgb\"")
-    w, h = settings.size
-    width, height = getattr(sensor, "width", None), getattr(sensor, "height", None)
-    if not (isinstance(width, int) and isinstance(height, int)) or width * h != height * w:
-        # Frames are resized to the clip size without a crop: another aspect ratio squashes
-        # the hand and its motion.
-        raise ConfigError(f"sensor.width x height = {width} x {height} does not fit a dyn3d "
-                          f"model of {w} x {h} (aspect {w}:{h}); use e.g. {10 * w} x {10 * h}")
+    check_rgb_camera(sensor, settings.size, "a dyn3d model")
 
 
 def _recogniser(manifest: Any, variant: str, threads: int) -> Dyn3dFrameRecogniser:
@@ -330,13 +299,5 @@ def _recogniser(manifest: Any, variant: str, threads: int) -> Dyn3dFrameRecognis
     return Dyn3dFrameRecogniser(rec, manifest)
 
 
-def _register() -> None:
-    from edge.modelkinds import ModelKind, register_model_kind
-
-    register_model_kind(ModelKind(
-        name=MANIFEST_KIND, parse=Dyn3dSettings.from_dict, input_shape=_input_shape,
-        prepare=_not_prepared, sensor_kinds=("camera",), check_sensor=_check_camera,
-        acquisition="frame", recogniser=_recogniser))
-
-
-_register()
+register_frame_kind(MANIFEST_KIND, Dyn3dSettings.from_dict, _input_shape, _check_camera,
+                    _recogniser)

@@ -340,6 +340,20 @@ def load_mhi_manifest(path: str | Path) -> MhiManifest:
     return parse_mhi_manifest(data, p)
 
 
+def gated_variant(where: Path, models: Mapping[str, Any], variant: str, force: bool,
+                  gate: Any) -> Any:
+    """``models[variant]``; ``ModelError`` if there is none, or if the export's accuracy gate
+    marked it unfit (``entry.fit``) and not ``force``. ``gate(entry)`` gives the gate record
+    the message shows."""
+    if variant not in models:
+        raise ModelError(f"{where}: no variant {variant!r}; has {sorted(models)}")
+    entry = models[variant]
+    if not entry.fit and not force:
+        raise ModelError(f"{where}: the {variant} model is marked unfit by the accuracy gate "
+                         f"({gate(entry)}); use variant='fp32'")
+    return entry
+
+
 @dataclass(frozen=True)
 class Recognition:
     """One decision of the recogniser: ``label`` is None when rejected (below threshold, the
@@ -393,13 +407,8 @@ class MhiRecogniser:
         from edge.inference import session_options, sha256_file
 
         manifest = load_mhi_manifest(path)
-        if variant not in manifest.models:
-            raise ModelError(f"{manifest.path}: no variant {variant!r}; has "
-                             f"{sorted(manifest.models)}")
-        entry = manifest.models[variant]
-        if not entry.fit and not force:
-            raise ModelError(f"{manifest.path}: the {variant} model is marked unfit by the "
-                             f"accuracy gate ({entry.raw.get('gate')}); use variant='fp32'")
+        entry = gated_variant(manifest.path, manifest.models, variant, force,
+                              lambda e: e.raw.get("gate"))
         file = manifest.path.parent / entry.file
         if not file.is_file():
             raise ModelError(f"{file}: model file named in {manifest.path} is missing")
@@ -486,38 +495,38 @@ class MhiRecogniser:
 MHI_FPS = 30.0
 
 
-class MhiFrameRecogniser:
-    """``MhiRecogniser`` as the pipeline's recogniser (``edge.pipeline.Recogniser``).
-
-    ``predict(frame)`` pushes one camera frame and returns probabilities over ``classes``: the
-    CNN's own on the frame a label fires (its best class is that label, at least the
-    manifest's threshold), and certainty of ``none`` on every other frame (no gesture ended,
-    or the recogniser rejected it: below threshold, the none class, the same label within
-    ``tau`` frames; ``recogniser.decisions`` keeps those). So the decision layer needs no vote
-    or counter: the recogniser has already thresholded and rate-limited per label, and a
-    profile's ``decision.threshold`` must not exceed the manifest's (see ``check_decision``).
-
-    Blocks as ``MhiRecogniser.push``: one MHI update per frame, one CNN run at a gesture's end.
-    Frame-stateful: the pipeline's single recognition thread is the only caller.
+class FiringFrameRecogniser:
+    """A recogniser that decides by itself, as the pipeline's recogniser
+    (``edge.pipeline.Recogniser``): ``predict(frame)`` pushes one camera frame into
+    ``recogniser`` (an object with ``push(frame, index=)``, ``last_probabilities``,
+    ``classes``, ``variant``, ``settings.threshold`` and ``reset``) and returns its
+    probabilities on the frame a label fires, and certainty of ``rest_label`` on every other
+    frame. So the decision layer needs no vote or counter, and ``check_decision`` refuses a
+    decision table that would drop or delay the one-frame firings. Frame-stateful: the
+    pipeline's single recognition thread is the only caller.
     """
 
     window = 1
     channels = 3
+    #: Named in the errors of ``check_decision``.
+    model_name = "this model"
+    #: How the recogniser limits repeats (why ``decision.refractory_s`` must be 0).
+    repeat_rule = "the recogniser limits repeats itself"
 
-    def __init__(self, recogniser: MhiRecogniser, manifest: Any) -> None:
+    def __init__(self, recogniser: Any, manifest: Any, rest_label: str) -> None:
         self.recogniser = recogniser
         self.manifest = manifest  # the edge.manifest.Manifest (kind, preprocessing)
         self.variant = recogniser.variant
         self.classes: tuple[str, ...] = recogniser.classes
-        self._none = np.zeros(len(self.classes), np.float32)
-        self._none[self.classes.index(NONE_LABEL)] = 1.0
+        self._rest = np.zeros(len(self.classes), np.float32)
+        self._rest[self.classes.index(rest_label)] = 1.0
 
     def predict(self, frame: np.ndarray, index: int | None = None) -> np.ndarray:
         """Probabilities for one frame; ``index`` is the camera's frame number, so frames lost
-        before it still count (``MhiRecogniser.push``)."""
+        before it still count (the recogniser's ``push``)."""
         rec = self.recogniser.push(np.asarray(frame), index=index)
         if rec is None or rec.label is None or self.recogniser.last_probabilities is None:
-            return self._none.copy()
+            return self._rest.copy()
         return self.recogniser.last_probabilities.copy()
 
     def predict_indexed(self, frame: np.ndarray, index: int) -> np.ndarray:
@@ -525,7 +534,7 @@ class MhiFrameRecogniser:
         return self.predict(frame, index)
 
     def reset(self) -> None:
-        """Forget the motion history (edge-run calls it after its start-up probe frame)."""
+        """Forget the frames seen (edge-run calls it after its start-up probe frame)."""
         self.recogniser.reset()
 
     def check_decision(self, config: Any) -> None:
@@ -539,20 +548,56 @@ class MhiFrameRecogniser:
             "stop_threshold": (config.stop_threshold > limit,
                                f"at most the model's threshold {limit:g} (a fired stop would "
                                "not stop)"),
-            # A firing is one frame between "none" frames: it never has a strict majority of a
+            # A firing is one frame between rest frames: it never has a strict majority of a
             # longer vote, never a run of gamma results, never lasts a hold.
             "vote_window": (config.vote_window != 1, "1 (a firing is one frame)"),
             "ci_counter": (config.ci_counter, "false (a firing is one frame)"),
             "min_hold_s": (config.min_hold_s > 0, "0 (a firing is one frame)"),
-            # The paper's rate limit is per label, which the recogniser applies (tau frames);
-            # a global one would drop a different gesture made right after.
-            "refractory_s": (config.refractory_s > 0,
-                             "0 (the recogniser limits each label to one per tau frames)"),
+            # The recogniser's rate limit is per label or per gesture; a global one would drop
+            # a different gesture made right after.
+            "refractory_s": (config.refractory_s > 0, f"0 ({self.repeat_rule})"),
         }
         for name, (bad, allowed) in problems.items():
             if bad:
-                raise ConfigError(f"decision.{name} = {getattr(config, name)!r} does not fit an "
-                                  f"MHI model; allowed: {allowed}")
+                raise ConfigError(f"decision.{name} = {getattr(config, name)!r} does not fit "
+                                  f"{self.model_name}; allowed: {allowed}")
+
+
+class MhiFrameRecogniser(FiringFrameRecogniser):
+    """``MhiRecogniser`` as the pipeline's recogniser (``FiringFrameRecogniser``).
+
+    ``predict(frame)`` returns probabilities over ``classes``: the CNN's own on the frame a
+    label fires (its best class is that label, at least the manifest's threshold), and
+    certainty of ``none`` on every other frame (no gesture ended, or the recogniser rejected
+    it: below threshold, the none class, the same label within ``tau`` frames;
+    ``recogniser.decisions`` keeps those). A profile's ``decision.threshold`` must not exceed
+    the manifest's (see ``check_decision``).
+
+    Blocks as ``MhiRecogniser.push``: one MHI update per frame, one CNN run at a gesture's end.
+    """
+
+    model_name = "an MHI model"
+    # The paper's rate limit is per label, which the recogniser applies (tau frames).
+    repeat_rule = "the recogniser limits each label to one per tau frames"
+
+    def __init__(self, recogniser: MhiRecogniser, manifest: Any) -> None:
+        super().__init__(recogniser, manifest, NONE_LABEL)
+
+
+def register_frame_kind(name: str, parse: Any, input_shape: Any, check_sensor: Any,
+                        recogniser: Any) -> None:
+    """Register a camera model kind whose recogniser takes whole frames (MHI, dyn3d): no
+    per-frame ``prepare``, the newest frame of a latest-frame slot."""
+    from edge.modelkinds import ModelKind, register_model_kind
+
+    def not_prepared(frame: np.ndarray, settings: Any, model: str) -> np.ndarray:
+        raise ModelError(f"{name} models run through their recogniser (edge.inference."
+                         "load_recogniser): one frame is not an input on its own")
+
+    register_model_kind(ModelKind(
+        name=name, parse=parse, input_shape=input_shape, prepare=not_prepared,
+        sensor_kinds=("camera",), check_sensor=check_sensor, acquisition="frame",
+        recogniser=recogniser))
 
 
 def _mhi_input_shape(settings: MhiSettings, model: str) -> tuple[int, ...]:
@@ -560,26 +605,27 @@ def _mhi_input_shape(settings: MhiSettings, model: str) -> tuple[int, ...]:
     return (1, h, w)
 
 
-def _mhi_not_prepared(frame: np.ndarray, settings: MhiSettings, model: str) -> np.ndarray:
-    raise ModelError("MHI models run through MhiFrameRecogniser (edge.inference."
-                     "load_recogniser): one frame is not an input on its own")
+def check_rgb_camera(sensor: Any, size: tuple[int, int], model: str) -> None:
+    """``ConfigError`` unless the camera gives RGB frames of ``size``'s aspect ratio: the
+    frame-sequence models (MHI, dyn3d) shrink whole RGB frames to ``size`` without a crop."""
+    color = str(getattr(sensor, "color", "rgb"))
+    if color != "rgb":
+        # The MHI converts RGB to luma and the dyn3d clips are RGB: BGR frames would weigh red
+        # and blue the wrong way round (which pixels pass xi, the hand's skin tones).
+        raise ConfigError(f"sensor.color = {color!r} does not fit {model} (its recogniser "
+                          "takes RGB frames); set sensor.color = \"rgb\"")
+    w, h = size
+    width, height = getattr(sensor, "width", None), getattr(sensor, "height", None)
+    if not (isinstance(width, int) and isinstance(height, int)) or width * h != height * w:
+        # The frame is shrunk without a crop: another aspect ratio would squash the person,
+        # and the trails or motions the network learnt would change shape.
+        raise ConfigError(f"sensor.width x height = {width} x {height} does not fit "
+                          f"{model} of {w} x {h} (aspect {w}:{h}); use a camera size of that "
+                          f"aspect, e.g. {10 * w} x {10 * h}")
 
 
 def _mhi_check_camera(settings: MhiSettings, sensor: Any) -> None:
-    color = str(getattr(sensor, "color", "rgb"))
-    if color != "rgb":
-        # The recogniser converts RGB to luma; BGR frames would weigh red and blue the wrong
-        # way round and change which pixels pass xi.
-        raise ConfigError(f"sensor.color = {color!r} does not fit an MHI model (its recogniser "
-                          "takes RGB frames); set sensor.color = \"rgb\"")
-    w, h = settings.size
-    width, height = getattr(sensor, "width", None), getattr(sensor, "height", None)
-    if not (isinstance(width, int) and isinstance(height, int)) or width * h != height * w:
-        # The frame is shrunk to the MHI size without a crop: another aspect ratio would
-        # squash the person, and the trails the CNN learnt would change shape.
-        raise ConfigError(f"sensor.width x height = {width} x {height} does not fit an MHI "
-                          f"model of {w} x {h} (aspect {w}:{h}); use a camera size of that "
-                          f"aspect, e.g. {10 * w} x {10 * h}")
+    check_rgb_camera(sensor, settings.size, "an MHI model")
     fps = getattr(sensor, "fps", None)
     if fps is None or float(fps) != MHI_FPS:
         raise ConfigError(f"sensor.fps = {fps!r} does not fit an MHI model: tau = "
@@ -592,13 +638,5 @@ def _mhi_recogniser(manifest: Any, variant: str, threads: int) -> MhiFrameRecogn
     return MhiFrameRecogniser(rec, manifest)
 
 
-def _register() -> None:
-    from edge.modelkinds import ModelKind, register_model_kind
-
-    register_model_kind(ModelKind(
-        name=MANIFEST_KIND, parse=MhiSettings.from_dict, input_shape=_mhi_input_shape,
-        prepare=_mhi_not_prepared, sensor_kinds=("camera",), check_sensor=_mhi_check_camera,
-        acquisition="frame", recogniser=_mhi_recogniser))
-
-
-_register()
+register_frame_kind(MANIFEST_KIND, MhiSettings.from_dict, _mhi_input_shape, _mhi_check_camera,
+                    _mhi_recogniser)

@@ -40,9 +40,10 @@ from edge.dyn3d import (
     load_dyn3d_manifest,
     network_input,
 )
-from edge.errors import GestureEdgeError
+from edge.errors import DatasetError, ModelError
 from export.dyn3d_model import Dyn3dNet, flops, parameter_count
 from export.hands_data import photo_group
+from export.jobs import exit_status
 from export.onnx_export import WindowReader, dynamo_export, initializer_bytes, strip_debug_info
 from export.package import INT8_MAX_LOSS_POINTS, file_record, library_versions
 from export.render_dynamic import DYN_CLASSES, LABELS_FILE, read_set
@@ -261,7 +262,7 @@ def evaluate(folder: Path, x: np.ndarray, y: np.ndarray, model: Dyn3dNet | None 
     return out
 
 
-def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 12,
+def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 20,
           hiddens: Sequence[int] = HIDDENS, cv_epochs: int | None = None, bench_runs: int = 200,
           threads: int = 2, command: str | None = None, log: Any = print,
           grids: Sequence[tuple[int, int]] = GRIDS, lr: float = LR) -> dict[str, Any]:
@@ -276,7 +277,7 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 12,
     x, y, groups, info = load_clips(train)
     xt, yt, _, info_t = load_clips(test)
     if info.get("part") == info_t.get("part"):
-        raise GestureEdgeError(f"--train {train} and --test {test} are both the "
+        raise DatasetError(f"--train {train} and --test {test} are both the "
                                f"{info.get('part')!r} part; render the test set with --part "
                                "test (disjoint photos)")
     log(f"training clips {train}: {len(y)}; held-out clips {test}: {len(yt)}")
@@ -329,7 +330,7 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 12,
     result = evaluate(out, xt, yt, model, log)
     diff = result["fp32"]["max_abs_diff_vs_torch"]
     if diff > ONNX_TOLERANCE:
-        raise GestureEdgeError(f"{fp32}: onnxruntime's probabilities differ from torch's by "
+        raise ModelError(f"{fp32}: onnxruntime's probabilities differ from torch's by "
                                f"{diff:.2e} (> {ONNX_TOLERANCE}); the export is wrong")
     loss = (result["fp32"]["accuracy"] - result["int8"]["accuracy"]) * 100
     manifest["models"]["int8"]["fit"] = bool(loss <= INT8_MAX_LOSS_POINTS)
@@ -370,9 +371,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m export.dyn3d_
                     help="held-out clips (render_dynamic --part test, another seed)")
     ap.add_argument("--out", type=Path, default=Path("models/dyn3d"))
     ap.add_argument("--seed", type=int, default=0, help="training seed")
-    ap.add_argument("--epochs", type=int, default=12)
-    ap.add_argument("--cv-epochs", type=int, help="epochs of each cross-validation training "
-                    "(default: --epochs)")
+    ap.add_argument("--epochs", type=int, default=20, help="epochs of the final training")
+    ap.add_argument("--cv-epochs", type=int, default=12,
+                    help="epochs of each cross-validation training (fewer than the final "
+                         "model's: 3 folds x candidates must fit in minutes on 2 cores)")
     ap.add_argument("--hiddens", default=",".join(map(str, HIDDENS)),
                     help="LSTM widths cross-validation chooses from")
     ap.add_argument("--grids", default=",".join(f"{r}x{c}" for r, c in GRIDS),
@@ -383,15 +385,11 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m export.dyn3d_
     ap.add_argument("--threads", type=int, default=2, help="torch training threads")
     args = ap.parse_args(argv)
     command = " ".join([prog, *(sys.argv[1:] if argv is None else argv)])
-    try:
-        build(args.train, args.test, args.out, args.seed, args.epochs,
-              [int(h) for h in args.hiddens.split(",")], args.cv_epochs, args.bench_runs,
-              args.threads, command, grids=[parse_candidate(f"{g}/0")[0]
-                                            for g in args.grids.split(",")], lr=args.lr)
-    except GestureEdgeError as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    grids = [parse_candidate(f"{g}/0")[0] for g in args.grids.split(",")]
+    return exit_status(prog, lambda: build(
+        args.train, args.test, args.out, args.seed, args.epochs,
+        [int(h) for h in args.hiddens.split(",")], args.cv_epochs, args.bench_runs,
+        args.threads, command, grids=grids, lr=args.lr))
 
 
 if __name__ == "__main__":

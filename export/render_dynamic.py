@@ -36,7 +36,6 @@ import argparse
 import csv
 import json
 import math
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +54,7 @@ from export.hands_data import (
     stratified_split,
 )
 from export.hands_eval import photo_split
+from export.jobs import exit_status
 
 DYN_CLASSES = ("wave", "beckon", "clockwise", "counter_clockwise", "move", "still")
 #: The paper's clip: 20 frames (its buffer queue of 20) of 48x64 RGB.
@@ -357,14 +357,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--clips", type=int, required=True, help="clips (classes balanced)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    try:
+
+    def job() -> None:
         src = load_sources(args.photos, args.point_history, args.part)
         recs = write_set(args.out, src, args.seed, args.clips, args.point_history)
-    except (ConfigError, DatasetError) as exc:
-        print(f"render_dynamic: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {len(recs)} clips ({args.part} part, seed {args.seed}) to {args.out}")
-    return 0
+        print(f"wrote {len(recs)} clips ({args.part} part, seed {args.seed}) to {args.out}")
+
+    return exit_status("render_dynamic", job)
 
 
 if __name__ == "__main__":

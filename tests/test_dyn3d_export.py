@@ -12,7 +12,7 @@ import torch
 
 from edge.dyn3d import load_dyn3d_manifest, network_input
 from edge.errors import ModelError
-from edge.inference import sha256_file
+from edge.manifest import verify_files
 from export.cli import main as edge_export
 from export.dyn3d_model import STEP_FEATURES, Dyn3dNet, flops, parameter_count
 from export.render_dynamic import DYN_CLASSES, load_sources, write_set
@@ -58,12 +58,12 @@ def test_edge_export_writes_a_gated_dyn3d_folder(toy_export: dict):
     assert manifest["created_from"] == ("edge-export --pipeline dyn3d "
                                         + " ".join(toy_export["argv"][2:]))
     assert manifest["kind"] == "dyn3d" and manifest["classes"] == list(DYN_CLASSES)
-    for v in ("fp32", "int8"):
-        entry = manifest["models"][v]
-        assert sha256_file(out / entry["file"]) == entry["sha256"]
-        assert entry["accuracy"]["held-out-clips"]["clips"] == 12
-    gate = manifest["models"]["int8"]["gate"]
-    assert manifest["models"]["int8"]["fit"] == (gate["loss_points"] <= gate["max_loss_points"])
+    loaded = load_dyn3d_manifest(out)
+    verify_files(loaded, checkpoint=True)  # every file present with its recorded sha256
+    assert {v: e.accuracy["held-out-clips"]["clips"] for v, e in loaded.models.items()} == {
+        "fp32": 12, "int8": 12}
+    gate = loaded.models["int8"].extra["gate"]
+    assert loaded.models["int8"].fit == (gate["loss_points"] <= gate["max_loss_points"])
     cv = manifest["training"]["cross_validation"]
     assert set(cv) == {"4x4/8", "4x4/16"}
     assert all(len(c["fold_accuracy"]) == 3 for c in cv.values())

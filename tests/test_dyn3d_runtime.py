@@ -108,6 +108,23 @@ def test_the_frame_recogniser_reports_a_firing_once_and_still_otherwise():
     assert rec.ring.count == 0
 
 
+def test_a_decision_table_that_would_drop_one_frame_firings_is_refused():
+    from edge.decision import DecisionConfig
+
+    rec, _ = recogniser(threshold=0.7)
+    pipe = Dyn3dFrameRecogniser(rec, manifest=None)
+    ok = {"labels": CLASSES, "threshold": 0.6, "stop_threshold": 0.6, "vote_window": 1,
+          "ci_counter": False,
+          "refractory_s": 0.0}
+    pipe.check_decision(DecisionConfig(**ok))
+    with pytest.raises(ConfigError, match="decision.vote_window = 5 does not fit a dyn3d"):
+        pipe.check_decision(DecisionConfig(**{**ok, "vote_window": 5}))
+    with pytest.raises(ConfigError, match="one label per gesture"):
+        pipe.check_decision(DecisionConfig(**{**ok, "refractory_s": 1.0}))
+    with pytest.raises(ConfigError, match="threshold 0.7"):
+        pipe.check_decision(DecisionConfig(**{**ok, "threshold": 0.8}))
+
+
 def test_the_model_kind_is_registered_for_the_camera():
     kind = model_kind("dyn3d")
     settings = kind.parse({"frames": 20, "size": [64, 48], "stride": 4, "threshold": 0.6})
