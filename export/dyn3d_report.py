@@ -104,6 +104,20 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) ->
         faster = min(timing, key=lambda v: timing[v]["p50_ms"])
         lines += ["", f"Faster here: {faster}. On a device, measure both: the choice is "
                   "per device.", ""]
+    alt = result.get("int8_alternatives")
+    if alt:
+        t0 = alt[0]["timing"]
+        lines += ["## int8 alternatives", "",
+                  f"`{result.get('int8_alternatives_command', 'python -m export.dyn3d_eval')}`:"
+                  " the LSTM through onnxruntime's `quantize_dynamic` (DynamicQuantizeLSTM, its "
+                  "only int8 LSTM) alone and on top of the shipped int8; held-out clips, batch 1,"
+                  f" {t0['threads']} thread, {t0['runs']} runs, load average "
+                  f"{t0['load_average_1min']}. Not shipped: measured to choose.", ""]
+        lines += _table("| variant | accuracy | agreement with fp32 | file | p50 | p99 |", [
+            f"| {r['variant']} | {r['accuracy'] * 100:.1f} % | "
+            f"{r['agreement_with_fp32'] * 100:.1f} % | {r['size_bytes'] / 1e3:.0f} kB | "
+            f"{r['timing']['p50_ms']} ms | {r['timing']['p99_ms']} ms |" for r in alt])
+        lines.append("")
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -115,3 +115,29 @@ def test_the_runtime_loads_the_export_and_classifies_a_ring_of_camera_frames(toy
         assert probs.shape == (len(DYN_CLASSES),) and abs(float(probs.sum()) - 1) < 1e-3
     decisions = list(rec.recogniser.decisions)
     assert len(decisions) == 1 and decisions[0].frame == 19
+
+
+def test_the_eval_command_rescores_as_the_export_did(toy_export: dict, capsys):
+    from export.dyn3d_eval import main as dyn3d_eval
+
+    out = toy_export["out"]
+    assert dyn3d_eval(["--model", str(out), "--dataset", str(toy_export["test"]), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    for v in ("fp32", "int8"):
+        assert result[v]["accuracy"] == manifest["models"][v]["accuracy"]["held-out-clips"][
+            "accuracy"]
+
+
+def test_the_lstm_quantises_dynamically_and_still_runs(toy_export: dict, tmp_path: Path):
+    import onnx
+    import onnxruntime as ort
+
+    from export.dyn3d_eval import _dynamic_lstm
+
+    q = _dynamic_lstm(toy_export["out"] / "dyn3d_fp32.onnx", tmp_path / "q.onnx")
+    ops = {n.op_type for n in onnx.load(str(q)).graph.node}
+    assert "DynamicQuantizeLSTM" in ops and "LSTM" not in ops
+    sess = ort.InferenceSession(str(q), providers=["CPUExecutionProvider"])
+    (probs,) = sess.run(None, {"clip": np.full((2, 20, 48, 64, 3), 0.5, np.float32)})
+    assert probs.shape == (2, len(DYN_CLASSES)) and np.allclose(probs.sum(1), 1, atol=1e-3)
