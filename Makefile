@@ -82,13 +82,15 @@ export-mhi: $(STAMP)
 # The 3D-CNN + LSTM for dynamic hand gestures (models/dyn3d/, issue 18): compose training clips
 # (seed 1) and held-out clips (seed 2, disjoint photos and trajectory rows) from the real hand
 # photos, backgrounds and fingertip trajectories; cross-validate, train, export fp32 + int8,
-# gate, time, report. About 20 min on 2 cores; the clips (about 300 MB) go to DYN3D_CLIPS.
+# gate, time, report, then the int8 LSTM alternatives. About 30 min on 2 cores; the clips
+# (about 300 MB) go to DYN3D_CLIPS.
 DYN3D_CLIPS ?= /tmp/gesture-edge-dyn3d-clips
 DYN3D_SOURCES = --photos $(DATA)/hand-photos --point-history $(DATA)/hand-landmarks/point_history.csv
 export-dyn3d: $(STAMP)
 	$(PY) -m export.render_dynamic $(DYN3D_SOURCES) --part train --seed 1 --clips 1800 --out $(DYN3D_CLIPS)/train-s1
 	$(PY) -m export.render_dynamic $(DYN3D_SOURCES) --part test --seed 2 --clips 600 --out $(DYN3D_CLIPS)/test-s2
 	$(BIN)/edge-export --pipeline dyn3d --train $(DYN3D_CLIPS)/train-s1 --test $(DYN3D_CLIPS)/test-s2 --out models/dyn3d
+	$(PY) -m export.dyn3d_eval --model models/dyn3d --dataset $(DYN3D_CLIPS)/test-s2 --int8-alternatives --write-report
 
 # MediaPipe's hand networks to ONNX (models/hands/), in a conversion-only venv that holds
 # tensorflow; the default venv never does. Then the hand classifiers in the default venv.

@@ -72,9 +72,10 @@ class Dyn3dSettings:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], where: str = "preprocessing") -> Dyn3dSettings:
         known = set(cls.__dataclass_fields__)
+        kw: dict[str, Any] = {k: (tuple(v) if k == "size" else v) for k, v in d.items()
+                              if k in known}
         try:
-            return cls(**{k: (tuple(v) if k == "size" else v) for k, v in d.items()
-                          if k in known})
+            return cls(**kw)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{where}: {exc}") from exc
 

@@ -46,7 +46,7 @@ def int8_alternatives(folder: Path, x: np.ndarray, y: np.ndarray, runs: int,
                       log: Any = print) -> list[dict[str, Any]]:
     """One row per variant: fp32, the shipped int8, dynamic-int8 LSTM alone, both."""
     fp32, int8 = folder / FILES["fp32"], folder / FILES["int8"]
-    rows = []
+    rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         variants = {
             "fp32": fp32,

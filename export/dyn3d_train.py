@@ -282,7 +282,7 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 20,
                                "test (disjoint photos)")
     log(f"training clips {train}: {len(y)}; held-out clips {test}: {len(yt)}")
     cv_epochs = epochs if cv_epochs is None else cv_epochs
-    candidates = [(tuple(g), int(h)) for g in grids for h in hiddens]
+    candidates = [((int(g[0]), int(g[1])), int(h)) for g in grids for h in hiddens]
     if len(candidates) > 1:
         log(f"cross-validation inside the training clips ({CV_FOLDS} folds by hand photo):")
         cv = cross_validate(x, y, groups, seed, cv_epochs, candidates, lr, log)
