@@ -72,6 +72,9 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) ->
     else:
         lines += [f"No choice to make: one candidate (grid {tr['grid'][0]}x{tr['grid'][1]}, "
                   f"LSTM {tr['hidden']}) was given.", ""]
+    lines += ["Training: AdamW, one-cycle schedule, batches of 32; half of each batch mirrored "
+              "left-right with clockwise and counter-clockwise swapped, a brightness gain of "
+              "0.8-1.2 per clip.", ""]
     lines += ["## Held-out clips", "", "Clip accuracy: the argmax of the 20-frame clip.", ""]
     lines += _table("| variant | accuracy | " + " | ".join(manifest["classes"]) + " |", [
         f"| {v} | {result[v]['accuracy'] * 100:.1f} % | " + " | ".join(
@@ -104,6 +107,15 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) ->
         faster = min(timing, key=lambda v: timing[v]["p50_ms"])
         lines += ["", f"Faster here: {faster}. On a device, measure both: the choice is "
                   "per device.", ""]
+    pre = manifest["preprocessing"]
+    lines += ["## Runtime", "",
+              f"`edge.dyn3d` (model kind `dyn3d`): a ring of the last {pre['frames']} camera "
+              f"frames (resized to {pre['size'][0]}x{pre['size'][1]}), classified every "
+              f"{pre['stride']} frames once full; a gesture label fires when it is the best class"
+              f" at {pre['threshold']:g} or above and does not fire again while it stays the "
+              "best class. The stride and threshold are the module's defaults, not chosen by "
+              "cross-validation, and the recogniser has not been scored on continuous streams "
+              "of gestures (only on whole held-out clips, above).", ""]
     alt = result.get("int8_alternatives")
     if alt:
         t0 = alt[0]["timing"]
