@@ -141,3 +141,24 @@ def test_the_model_kind_is_registered_for_the_camera():
         kind.check_sensor(settings, Camera())
     with pytest.raises(ConfigError, match="stride"):
         kind.parse({"stride": 0})
+
+
+def test_the_committed_model_recognises_fresh_held_out_clips(shared_data):
+    """models/dyn3d as shipped: its files match the manifest, and it classifies clips
+    rendered now from the held-out photos and trajectory rows (a seed no export used)."""
+    from pathlib import Path
+
+    from edge.manifest import verify_files
+    from export.render_dynamic import load_sources, render_set
+
+    folder = Path(__file__).resolve().parents[1] / "models" / "dyn3d"
+    rec = Dyn3dRecogniser.from_manifest(folder, "fp32")
+    assert rec.manifest is not None
+    verify_files(rec.manifest, checkpoint=True)
+    src = load_sources(shared_data / "hand-photos",
+                       shared_data / "hand-landmarks" / "point_history.csv", "test")
+    clips, y, _ = render_set(src, seed=7, clips=12)
+    pred = [rec.classify(c).argmax() for c in clips]
+    # 94 % on 600 held-out clips: 12 fresh ones give at least 8 right but for bad luck of
+    # under one in a thousand (binomial, p = 0.94)
+    assert sum(int(p == t) for p, t in zip(pred, y, strict=True)) >= 8
