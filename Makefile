@@ -90,7 +90,7 @@ export-dyn3d: $(STAMP)
 	$(PY) -m export.render_dynamic $(DYN3D_SOURCES) --part train --seed 1 --clips 1800 --out $(DYN3D_CLIPS)/train-s1
 	$(PY) -m export.render_dynamic $(DYN3D_SOURCES) --part test --seed 2 --clips 600 --out $(DYN3D_CLIPS)/test-s2
 	$(BIN)/edge-export --pipeline dyn3d --train $(DYN3D_CLIPS)/train-s1 --test $(DYN3D_CLIPS)/test-s2 --out models/dyn3d
-	$(PY) -m export.dyn3d_eval --model models/dyn3d --dataset $(DYN3D_CLIPS)/test-s2 --int8-alternatives --write-report
+	$(PY) -m export.dyn3d_eval --model models/dyn3d --dataset $(DYN3D_CLIPS)/test-s2 --int8-alternatives --streams --write-report
 
 # MediaPipe's hand networks to ONNX (models/hands/), in a conversion-only venv that holds
 # tensorflow; the default venv never does. Then the hand classifiers in the default venv.

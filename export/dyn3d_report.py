@@ -66,15 +66,24 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) ->
         lines += _table("| pool grid / LSTM width | fold clip accuracy | mean |", [
             f"| {k} | {', '.join(f'{a * 100:.1f} %' for a in cv['fold_accuracy'])} | "
             f"{cv['mean'] * 100:.1f} % |" for k, cv in tr["cross_validation"].items()])
+        if len(tr["cross_validation"]) == 1:
+            lines += ["", "One candidate was given: the cross-validation measures it and "
+                      "chooses nothing."]
         lines += ["", f"Chosen: grid {tr['grid'][0]}x{tr['grid'][1]}, LSTM width {tr['hidden']} "
                   f"({tr['cv_epochs']} epochs per fold; the final model {tr['epochs']} epochs on "
                   f"all training clips, peak learning rate {tr['lr']:g}).", ""]
     else:
         lines += [f"No choice to make: one candidate (grid {tr['grid'][0]}x{tr['grid'][1]}, "
                   f"LSTM {tr['hidden']}) was given.", ""]
+    held = tr.get("held_windows", {"fraction": 0})
     lines += ["Training: AdamW, one-cycle schedule, batches of 32; half of each batch mirrored "
               "left-right with clockwise and counter-clockwise swapped, a brightness gain of "
-              "0.8-1.2 per clip.", ""]
+              "0.8-1.2 per clip" + (
+                  f"; {held['fraction'] * 100:.0f} % of the clips shifted by up to "
+                  f"{held['max_shift']} frames with the first or last frame held (what the "
+                  "runtime's ring holds as a gesture starts or ends), labelled still when "
+                  f"fewer than {held['min_gesture_frames']} gesture frames remain"
+                  if held["fraction"] else "; whole clips only") + ".", ""]
     lines += ["## Held-out clips", "", "Clip accuracy: the argmax of the 20-frame clip.", ""]
     lines += _table("| variant | accuracy | " + " | ".join(manifest["classes"]) + " |", [
         f"| {v} | {result[v]['accuracy'] * 100:.1f} % | " + " | ".join(
@@ -114,8 +123,25 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) ->
               f"{pre['stride']} frames once full; a gesture label fires when it is the best class"
               f" at {pre['threshold']:g} or above and does not fire again while it stays the "
               "best class. The stride and threshold are the module's defaults, not chosen by "
-              "cross-validation, and the recogniser has not been scored on continuous streams "
-              "of gestures (only on whole held-out clips, above).", ""]
+              "cross-validation.", ""]
+    streams = result.get("streams")
+    if not streams:
+        lines += ["The recogniser has not been scored on streams (only on whole held-out "
+                  "clips, above).", ""]
+    else:
+        lines += [f"`{result.get('streams_command', 'python -m export.dyn3d_eval --streams')}`:"
+                  " each held-out clip as a stream through the recogniser: its first frame held "
+                  f"for {next(iter(streams.values()))['hold_frames']} frames, the clip, its last "
+                  "frame held as long. A gesture clip scores when it fires exactly its label "
+                  "once, a still clip when it fires nothing. Not measured: several gestures in "
+                  "a row, or a hand entering and leaving the view.", ""]
+        lines += _table("| variant | scored | " + " | ".join(manifest["classes"])
+                        + " | wrong label | >1 label | gesture silent |", [
+            f"| {v} | {r['scored'] * 100:.1f} % | " + " | ".join(
+                f"{r['per_class'].get(c, float('nan')) * 100:.0f} %" for c in manifest["classes"])
+            + f" | {r['wrong_label_clips']} | {r['multiple_labels']} | {r['silent_gestures']} |"
+            for v, r in streams.items()])
+        lines.append("")
     alt = result.get("int8_alternatives")
     if alt:
         t0 = alt[0]["timing"]

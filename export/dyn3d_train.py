@@ -36,6 +36,7 @@ from edge.dyn3d import (
     MANIFEST_KIND,
     MANIFEST_SCHEMA,
     MODEL_KIND,
+    STILL_LABEL,
     Dyn3dSettings,
     load_dyn3d_manifest,
     network_input,
@@ -56,6 +57,12 @@ HIDDENS = (64,)
 GRIDS = ((4, 4), (6, 8))
 #: The one-cycle schedule's peak learning rate.
 LR = 1e-2
+#: ``held_windows``: the fraction of training clips shifted as the ring sees a gesture begin or
+#: end, the largest shift, and the gesture frames a window needs to keep its gesture's label
+#: (half the ring: fewer, and the window is labelled still).
+HELD_FRACTION = 0.5
+MAX_HOLD_SHIFT = 15
+MIN_GESTURE_FRAMES = 10
 CONV_WIDTH = 8
 CV_FOLDS = 3
 #: torch and onnxruntime compute in different orders: probabilities agree to about 1e-5;
@@ -81,11 +88,34 @@ def mirror_index() -> np.ndarray:
     return np.array([DYN_CLASSES.index(MIRRORED.get(c, c)) for c in DYN_CLASSES])
 
 
+def held_windows(x: np.ndarray, y: np.ndarray, rng: np.random.Generator,
+                 fraction: float = HELD_FRACTION) -> tuple[np.ndarray, np.ndarray]:
+    """What the runtime's ring holds as a gesture starts or ends: ``fraction`` of the clips
+    shifted by 1..``MAX_HOLD_SHIFT`` frames, the gap filled by holding the first frame (the
+    gesture not yet begun) or the last (ended). A window keeping fewer than
+    ``MIN_GESTURE_FRAMES`` gesture frames is labelled still: no gesture is there to fire yet,
+    so the recogniser waits rather than naming the start of every gesture "move"."""
+    x, y = x.copy(), y.copy()
+    frames = x.shape[1]
+    still = DYN_CLASSES.index(STILL_LABEL)
+    for k in np.flatnonzero(rng.random(len(x)) < fraction):
+        shift = int(rng.integers(1, MAX_HOLD_SHIFT + 1)) * (1 if rng.random() < 0.5 else -1)
+        clip = x[k]
+        if shift > 0:  # the gesture starts `shift` frames into the window
+            x[k] = np.concatenate([np.repeat(clip[:1], shift, 0), clip[:frames - shift]])
+        else:  # it ended |shift| frames ago
+            x[k] = np.concatenate([clip[-shift:], np.repeat(clip[-1:], -shift, 0)])
+        if frames - abs(shift) < MIN_GESTURE_FRAMES:
+            y[k] = still
+    return x, y
+
+
 def train_net(x: np.ndarray, y: np.ndarray, hidden: int, seed: int, epochs: int,
               grid: tuple[int, int] = (4, 4), width: int = CONV_WIDTH, batch: int = 32,
-              lr: float = LR, log: Any = print) -> Dyn3dNet:
-    """Train on clips ``x`` (uint8) with labels ``y``; deterministic for a seed on one
-    machine. Blocks for about 0.3 s per batch of 32 on one core."""
+              lr: float = LR, held: float = HELD_FRACTION, log: Any = print) -> Dyn3dNet:
+    """Train on clips ``x`` (uint8) with labels ``y``, ``held`` of each batch as
+    ``held_windows``; deterministic for a seed on one machine. Blocks for about 0.3 s per
+    batch of 32 on one core."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = Dyn3dNet(len(DYN_CLASSES), width=width, hidden=hidden, grid=grid)
@@ -101,8 +131,9 @@ def train_net(x: np.ndarray, y: np.ndarray, hidden: int, seed: int, epochs: int,
         total = 0.0
         for i in range(0, len(x), batch):
             idx = order[i:i + batch]
-            xb = torch.from_numpy(network_input(x[idx]))
-            yb = torch.from_numpy(y[idx])
+            xw, yw = held_windows(x[idx], y[idx], rng, held) if held else (x[idx], y[idx])
+            xb = torch.from_numpy(network_input(xw))
+            yb = torch.from_numpy(yw)
             # Half the batch mirrored left-right with the mirrored labels.
             flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
             xb = torch.where(flip[:, None, None, None, None], xb.flip(3), xb)
@@ -149,7 +180,7 @@ def parse_candidate(key: str) -> tuple[tuple[int, int], int]:
 
 def cross_validate(x: np.ndarray, y: np.ndarray, groups: np.ndarray, seed: int, epochs: int,
                    candidates: Sequence[tuple[tuple[int, int], int]], lr: float = LR,
-                   log: Any = print) -> dict[str, Any]:
+                   held: float = HELD_FRACTION, log: Any = print) -> dict[str, Any]:
     """Clip accuracy per fold of each (pool grid, LSTM width), inside the training clips."""
     out: dict[str, Any] = {}
     folds = folds_of(y, groups, seed)
@@ -158,7 +189,8 @@ def cross_validate(x: np.ndarray, y: np.ndarray, groups: np.ndarray, seed: int, 
         accs = []
         for k, (tr, va) in enumerate(folds):
             log(f"  cv grid/LSTM {key} fold {k + 1}/{len(folds)} ({len(tr)} clips)")
-            model = train_net(x[tr], y[tr], hidden, seed, epochs, grid=grid, lr=lr, log=log)
+            model = train_net(x[tr], y[tr], hidden, seed, epochs, grid=grid, lr=lr, held=held,
+                              log=log)
             accs.append(float((predict(model, x[va]).argmax(1) == y[va]).mean()))
             log(f"  cv grid/LSTM {key} fold {k + 1}: {accs[-1] * 100:.1f} %")
         out[key] = {"fold_accuracy": [round(a, 4) for a in accs],
@@ -265,7 +297,8 @@ def evaluate(folder: Path, x: np.ndarray, y: np.ndarray, model: Dyn3dNet | None 
 def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 20,
           hiddens: Sequence[int] = HIDDENS, cv_epochs: int | None = None, bench_runs: int = 200,
           threads: int = 2, command: str | None = None, log: Any = print,
-          grids: Sequence[tuple[int, int]] = GRIDS, lr: float = LR) -> dict[str, Any]:
+          grids: Sequence[tuple[int, int]] = GRIDS, lr: float = LR,
+          held: float = HELD_FRACTION) -> dict[str, Any]:
     """The whole export; returns the manifest written to ``out/manifest.json``.
 
     Blocks for minutes: 3 x len(grids) x len(hiddens) + 1 trainings, two exports, evaluation,
@@ -283,15 +316,15 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 20,
     log(f"training clips {train}: {len(y)}; held-out clips {test}: {len(yt)}")
     cv_epochs = epochs if cv_epochs is None else cv_epochs
     candidates = [((int(g[0]), int(g[1])), int(h)) for g in grids for h in hiddens]
-    if len(candidates) > 1:
+    if cv_epochs > 0:
         log(f"cross-validation inside the training clips ({CV_FOLDS} folds by hand photo):")
-        cv = cross_validate(x, y, groups, seed, cv_epochs, candidates, lr, log)
+        cv = cross_validate(x, y, groups, seed, cv_epochs, candidates, lr, held, log)
         grid, hidden = parse_candidate(choose(cv))
     else:
         cv, (grid, hidden) = {}, candidates[0]
     log(f"chosen pool grid {grid[0]}x{grid[1]}, LSTM width {hidden}; training on all "
         f"{len(y)} clips")
-    model = train_net(x, y, hidden, seed, epochs, grid=grid, lr=lr, log=log)
+    model = train_net(x, y, hidden, seed, epochs, grid=grid, lr=lr, held=held, log=log)
     out.mkdir(parents=True, exist_ok=True)
     fp32 = export_onnx(model, out / FILES["fp32"])
     calib = x[np.random.default_rng(seed).permutation(len(x))[:128]]
@@ -322,6 +355,8 @@ def build(train: Path, test: Path, out: Path, seed: int = 0, epochs: int = 20,
         "training": {"clips_dir": str(train), "clips": int(len(y)), "seed": seed,
                      "render": info, "epochs": epochs, "cv_epochs": cv_epochs,
                      "hidden": hidden, "grid": list(grid), "lr": lr, "cross_validation": cv,
+                     "held_windows": {"fraction": held, "max_shift": MAX_HOLD_SHIFT,
+                                      "min_gesture_frames": MIN_GESTURE_FRAMES},
                      "cv_folds": CV_FOLDS,
                      "int8_calibration_clips": int(len(calib))},
         "versions": library_versions(),
@@ -374,13 +409,17 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m export.dyn3d_
     ap.add_argument("--epochs", type=int, default=20, help="epochs of the final training")
     ap.add_argument("--cv-epochs", type=int, default=12,
                     help="epochs of each cross-validation training (fewer than the final "
-                         "model's: 3 folds x candidates must fit in minutes on 2 cores)")
+                         "model's: 3 folds x candidates must fit in minutes on 2 cores); 0: no "
+                         "cross-validation, the first candidate")
     ap.add_argument("--hiddens", default=",".join(map(str, HIDDENS)),
                     help="LSTM widths cross-validation chooses from")
     ap.add_argument("--grids", default=",".join(f"{r}x{c}" for r, c in GRIDS),
                     help="pool grids (rows x columns of the per-frame 384-d feature) "
                          "cross-validation chooses from")
     ap.add_argument("--lr", type=float, default=LR, help="peak learning rate")
+    ap.add_argument("--held", type=float, default=HELD_FRACTION,
+                    help="fraction of training clips shifted as the ring sees a gesture begin "
+                         "or end (held_windows); 0: whole clips only")
     ap.add_argument("--bench-runs", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2, help="torch training threads")
     args = ap.parse_args(argv)
@@ -389,7 +428,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m export.dyn3d_
     return exit_status(prog, lambda: build(
         args.train, args.test, args.out, args.seed, args.epochs,
         [int(h) for h in args.hiddens.split(",")], args.cv_epochs, args.bench_runs,
-        args.threads, command, grids=grids, lr=args.lr))
+        args.threads, command, grids=grids, lr=args.lr, held=args.held))
 
 
 if __name__ == "__main__":
