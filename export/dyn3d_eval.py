@@ -78,11 +78,10 @@ def int8_alternatives(folder: Path, x: np.ndarray, y: np.ndarray, runs: int,
 HOLD_FRAMES = 20
 
 
-def stream_outcomes(model: Path, x: np.ndarray, y: np.ndarray, variant: str,
+def stream_outcomes(rec: Dyn3dRecogniser, x: np.ndarray, y: np.ndarray,
                     log: Any = print) -> dict[str, Any]:
-    """Each clip as a hold-gesture-hold stream through ``Dyn3dRecogniser`` (module doc)."""
-    rec = Dyn3dRecogniser.from_manifest(model, variant, threads=1, force=True)
-    classes = rec.classes
+    """Each clip as a hold-gesture-hold stream through ``rec`` (module doc)."""
+    classes, variant = rec.classes, rec.variant
     fired_all, ok = [], []
     for clip, label in zip(x, y, strict=True):
         frames = [clip[0]] * HOLD_FRAMES + list(clip) + [clip[-1]] * HOLD_FRAMES
@@ -145,7 +144,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra["int8_alternatives"] = int8_alternatives(args.model, x, y, args.bench_runs,
                                                            log)
         if args.streams:
-            extra["streams"] = {v: stream_outcomes(args.model, x, y, v, log) for v in FILES}
+            extra["streams"] = {v: stream_outcomes(Dyn3dRecogniser.from_manifest(
+                args.model, v, threads=1, force=True), x, y, log) for v in FILES}
         result.update(extra)
         if args.write_report and extra:
             from export.dyn3d_report import write_report

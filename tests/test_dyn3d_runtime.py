@@ -162,3 +162,33 @@ def test_the_committed_model_recognises_fresh_held_out_clips(shared_data):
     # 94 % on 600 held-out clips: 12 fresh ones give at least 8 right but for bad luck of
     # under one in a thousand (binomial, p = 0.94)
     assert sum(int(p == t) for p, t in zip(pred, y, strict=True)) >= 8
+
+
+def test_streams_score_exactly_one_right_label_per_gesture_clip():
+    from export.dyn3d_eval import stream_outcomes
+
+    rec, _ = recogniser(stride=4)
+    clips = np.stack([np.stack([frame(c)] * 20) for c in (1, 1, 0, 3)])
+    # a wave that fires wave, a "beckon" that fires wave, a still clip, a hesitant wave
+    y = np.array([0, 1, 2, 0])
+    out = stream_outcomes(rec, clips, y, log=lambda s: None)
+    assert out["scored"] == 0.5 and out["per_class"] == {"wave": 0.5, "beckon": 0.0,
+                                                         "still": 1.0}
+    assert out["wrong_label_clips"] == 1 and out["silent_gestures"] == 1
+    assert out["multiple_labels"] == 0
+
+
+def test_held_windows_shift_clips_as_the_ring_sees_a_gesture_begin_or_end():
+    from export.dyn3d_train import MIN_GESTURE_FRAMES, held_windows
+    from export.render_dynamic import DYN_CLASSES
+
+    x = np.stack([np.stack([frame(k) for k in range(20)])] * 40)
+    y = np.zeros(40, np.int64)  # wave
+    xw, yw = held_windows(x, y, np.random.default_rng(3), fraction=1.0)
+    for clip, label in zip(xw, yw, strict=True):
+        codes = clip[:, 0, 0, 0].astype(int)
+        moving = len(set(codes.tolist())) - 1  # frames that differ from a held one
+        assert codes.tolist() == sorted(codes.tolist())  # order kept, a frame held at one end
+        assert (codes[0] == 0) or (codes[-1] == 19)
+        assert DYN_CLASSES[label] == ("wave" if moving + 1 >= MIN_GESTURE_FRAMES else "still")
+    assert not np.array_equal(xw, x) and (yw != y).any() and (yw == y).any()
