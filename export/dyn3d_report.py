@@ -73,8 +73,10 @@ def write_report(out: Path, manifest: dict[str, Any], result: dict[str, Any]) ->
                   f"({tr['cv_epochs']} epochs per fold; the final model {tr['epochs']} epochs on "
                   f"all training clips, peak learning rate {tr['lr']:g}).", ""]
     else:
-        lines += [f"No choice to make: one candidate (grid {tr['grid'][0]}x{tr['grid'][1]}, "
-                  f"LSTM {tr['hidden']}) was given.", ""]
+        lines += [f"No cross-validation in this export (`--cv-epochs 0`): one candidate (grid "
+                  f"{tr['grid'][0]}x{tr['grid'][1]}, LSTM {tr['hidden']}) was given, so nothing "
+                  f"was chosen here; {tr['epochs']} epochs on all training clips, peak learning "
+                  f"rate {tr['lr']:g}.", ""]
     held = tr.get("held_windows", {"fraction": 0})
     lines += ["Training: AdamW, one-cycle schedule, batches of 32; half of each batch mirrored "
               "left-right with clockwise and counter-clockwise swapped, a brightness gain of "
