@@ -82,14 +82,18 @@ export-mhi: $(STAMP)
 # The 3D-CNN + LSTM for dynamic hand gestures (models/dyn3d/, issue 18): compose training clips
 # (seed 1) and held-out clips (seed 2, disjoint photos and trajectory rows) from the real hand
 # photos, backgrounds and fingertip trajectories; cross-validate, train, export fp32 + int8,
-# gate, time, report, then the int8 LSTM alternatives. About 30 min on 2 cores; the clips
-# (about 300 MB) go to DYN3D_CLIPS.
+# gate, time, report, then the int8 LSTM alternatives and the streams. About 15 min on 2 cores;
+# the clips (about 300 MB) go to DYN3D_CLIPS.
 DYN3D_CLIPS ?= /tmp/gesture-edge-dyn3d-clips
 DYN3D_SOURCES = --photos $(DATA)/hand-photos --point-history $(DATA)/hand-landmarks/point_history.csv
+# The shipped model's settings: grid 4x4 and LSTM 64 were chosen by 3-fold CV inside the
+# training clips in the first export (4x4 83.9 %, 6x8 75.7 %; git log models/dyn3d), which
+# `make export-dyn3d DYN3D_TRAIN="--grids 4x4,6x8 --cv-epochs 12"` repeats (about 30 min more).
+DYN3D_TRAIN ?= --grids 4x4 --hiddens 64 --cv-epochs 0 --epochs 20
 export-dyn3d: $(STAMP)
 	$(PY) -m export.render_dynamic $(DYN3D_SOURCES) --part train --seed 1 --clips 1800 --out $(DYN3D_CLIPS)/train-s1
 	$(PY) -m export.render_dynamic $(DYN3D_SOURCES) --part test --seed 2 --clips 600 --out $(DYN3D_CLIPS)/test-s2
-	$(BIN)/edge-export --pipeline dyn3d --train $(DYN3D_CLIPS)/train-s1 --test $(DYN3D_CLIPS)/test-s2 --out models/dyn3d
+	$(BIN)/edge-export --pipeline dyn3d --train $(DYN3D_CLIPS)/train-s1 --test $(DYN3D_CLIPS)/test-s2 --out models/dyn3d $(DYN3D_TRAIN)
 	$(PY) -m export.dyn3d_eval --model models/dyn3d --dataset $(DYN3D_CLIPS)/test-s2 --int8-alternatives --streams --write-report
 
 # MediaPipe's hand networks to ONNX (models/hands/), in a conversion-only venv that holds

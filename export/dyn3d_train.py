@@ -55,8 +55,9 @@ EVALUATION = "evaluation.json"
 #: LSTM widths and pool grids (export.dyn3d_model.GRIDS) cross-validation chooses from.
 HIDDENS = (64,)
 GRIDS = ((4, 4), (6, 8))
-#: The one-cycle schedule's peak learning rate.
-LR = 1e-2
+#: The one-cycle schedule's peak learning rate: 1e-2 trained whole clips well (the first
+#: export) but diverged for a few epochs once held windows were added; 3e-3 did not.
+LR = 3e-3
 #: ``held_windows``: the fraction of training clips shifted as the ring sees a gesture begin or
 #: end, the largest shift, and the gesture frames a window needs to keep its gesture's label
 #: (half the ring: fewer, and the window is labelled still).

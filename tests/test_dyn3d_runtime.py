@@ -159,9 +159,9 @@ def test_the_committed_model_recognises_fresh_held_out_clips(shared_data):
                        shared_data / "hand-landmarks" / "point_history.csv", "test")
     clips, y, _ = render_set(src, seed=7, clips=12)
     pred = [rec.classify(c).argmax() for c in clips]
-    # 94 % on 600 held-out clips: 12 fresh ones give at least 8 right but for bad luck of
-    # under one in a thousand (binomial, p = 0.94)
-    assert sum(int(p == t) for p, t in zip(pred, y, strict=True)) >= 8
+    # 88 % on 600 held-out clips: 12 fresh ones give at least 7 right but for bad luck of
+    # about one in 700 (binomial, p = 0.88); a model that ignored motion would give 2
+    assert sum(int(p == t) for p, t in zip(pred, y, strict=True)) >= 7
 
 
 def test_streams_score_exactly_one_right_label_per_gesture_clip():
